@@ -1,0 +1,184 @@
+//! The simulator processes of a run: spawning, their stderr, and exit status.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+
+use crate::project::Project;
+
+/// Errors of starting or supervising simulator processes.
+#[derive(Debug, thiserror::Error)]
+pub enum FleetError {
+    /// The interpreter could not be started.
+    #[error("cannot start simulator {sim} ({python}): {source}")]
+    Spawn {
+        /// Simulator id.
+        sim: usize,
+        /// Interpreter.
+        python: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// A simulator exited before or during the run; `message` is its last stderr line.
+    #[error("simulator {sim} exited ({status}): {message}")]
+    Exited {
+        /// Simulator id.
+        sim: usize,
+        /// Exit status as text.
+        status: String,
+        /// Its last words.
+        message: String,
+    },
+}
+
+/// How to start each simulator.
+#[derive(Debug, Clone)]
+pub struct SimLaunch {
+    /// Task name as the simulator knows it (built-in name, or the user target's label).
+    pub task: String,
+    /// `pkg.module:make_env` for a user's own target.
+    pub target_env: Option<String>,
+    /// Registered source of a user's own target.
+    pub source: Option<String>,
+    /// MuJoCo threads per simulator.
+    pub threads: usize,
+}
+
+struct SimProc {
+    child: Child,
+    stderr: Arc<Mutex<Vec<String>>>,
+}
+
+/// The running simulators of one run. Dropping the fleet kills whatever is still running.
+pub struct Fleet {
+    procs: Vec<SimProc>,
+}
+
+impl Fleet {
+    /// Starts `count` simulators of run `run_id`.
+    pub fn spawn(project: &Project, run_id: &str, count: usize, launch: &SimLaunch) -> Result<Self, FleetError> {
+        let mut procs = Vec::with_capacity(count);
+        let mut pythonpath = project.python_path().into_os_string();
+        if let Some(old) = std::env::var_os("PYTHONPATH") {
+            pythonpath.push(":");
+            pythonpath.push(old);
+        }
+        for sim in 0..count {
+            let mut cmd = Command::new(&project.python);
+            cmd.arg("-m").arg("lumos_bridge.sim")
+                .args(["--run-id", run_id])
+                .args(["--sim-id", &sim.to_string()])
+                .args(["--task", &launch.task])
+                .args(["--threads", &launch.threads.to_string()])
+                .args(["--parent-pid", &std::process::id().to_string()])
+                .env("PYTHONPATH", &pythonpath)
+                // One BLAS thread per simulator: MuJoCo's own threads are what should use the cores.
+                .env("OMP_NUM_THREADS", "1")
+                .env("OPENBLAS_NUM_THREADS", "1")
+                .env("MKL_NUM_THREADS", "1")
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped());
+            if let Some(t) = &launch.target_env {
+                cmd.args(["--target-env", t]);
+            }
+            if let Some(s) = &launch.source {
+                cmd.args(["--source", s]);
+            }
+            let mut child = cmd.spawn().map_err(|e| FleetError::Spawn {
+                sim,
+                python: project.python.display().to_string(),
+                source: e,
+            })?;
+            let stderr = Arc::new(Mutex::new(Vec::new()));
+            if let Some(pipe) = child.stderr.take() {
+                let sink = Arc::clone(&stderr);
+                std::thread::spawn(move || {
+                    for line in BufReader::new(pipe).lines().map_while(Result::ok) {
+                        if std::env::var_os("LUMOS_SIM_STDERR").is_some() {
+                            eprintln!("[sim {sim}] {line}");
+                        }
+                        let mut lines = sink.lock().unwrap_or_else(|p| p.into_inner());
+                        lines.push(line);
+                        let excess = lines.len().saturating_sub(200);
+                        lines.drain(..excess);
+                    }
+                });
+            }
+            procs.push(SimProc { child, stderr });
+        }
+        Ok(Self { procs })
+    }
+
+    /// Number of simulators.
+    pub fn len(&self) -> usize {
+        self.procs.len()
+    }
+
+    /// True when the fleet has no simulators.
+    pub fn is_empty(&self) -> bool {
+        self.procs.is_empty()
+    }
+
+    /// Process id of simulator `sim`.
+    pub fn pid(&self, sim: usize) -> u32 {
+        self.procs[sim].child.id()
+    }
+
+    /// The last meaningful stderr line of `sim` (a traceback's final line, or a
+    /// `lumos-sim:` message).
+    pub fn last_words(&self, sim: usize) -> String {
+        // Give the reader thread a moment to drain the pipe of a process that just died.
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        let lines = self.procs[sim].stderr.lock().unwrap_or_else(|p| p.into_inner());
+        lines
+            .iter()
+            .rev()
+            .find(|l| !l.trim().is_empty())
+            .map(|l| l.trim().trim_start_matches("lumos-sim: ").to_string())
+            .unwrap_or_else(|| "(no output)".to_string())
+    }
+
+    /// Fails with [`FleetError::Exited`] if any simulator has exited.
+    pub fn check_alive(&mut self) -> Result<(), FleetError> {
+        for sim in 0..self.procs.len() {
+            if let Ok(Some(status)) = self.procs[sim].child.try_wait() {
+                // The stderr thread may still hold the final line; wait for it.
+                std::thread::sleep(std::time::Duration::from_millis(100));
+                return Err(FleetError::Exited { sim, status: status.to_string(), message: self.last_words(sim) });
+            }
+        }
+        Ok(())
+    }
+
+    /// Waits up to `timeout` for every simulator to exit; kills the rest.
+    pub fn wait_or_kill(&mut self, timeout: std::time::Duration) {
+        let deadline = std::time::Instant::now() + timeout;
+        for p in &mut self.procs {
+            loop {
+                match p.child.try_wait() {
+                    Ok(Some(_)) => break,
+                    Ok(None) if std::time::Instant::now() < deadline => {
+                        std::thread::sleep(std::time::Duration::from_millis(5))
+                    }
+                    _ => {
+                        let _ = p.child.kill();
+                        let _ = p.child.wait();
+                        break;
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        for p in &mut self.procs {
+            if let Ok(None) = p.child.try_wait() {
+                let _ = p.child.kill();
+            }
+            let _ = p.child.wait();
+        }
+    }
+}

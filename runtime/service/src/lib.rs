@@ -1,0 +1,22 @@
+//! # lumos-service: runtime services
+//!
+//! The third layer of the runtime (wire types ← statistics/fitting ← **services** ← CLI).
+//! It owns everything that involves other processes and shared memory:
+//!
+//! - [`project::Project`]: where the project lives (simulator package, `models/`, the Python
+//!   interpreter) — found once, passed everywhere.
+//! - [`task::TaskSpec`]: a task as described by `models/tasks/<name>.json` (dimensions,
+//!   family, and the ground-truth undo used **only** to verify a fitted map).
+//! - [`transport::Transport`]: the iceoryx2 node and services of one run (observation
+//!   subscriber, one job publisher per simulator).
+//! - [`fleet::Fleet`]: the simulator processes (spawn, handshake, exit, stderr).
+//! - [`calibrate::calibrate`]: a whole LUMOS-LIN calibration — jobs out, batches in, every
+//!   sample accounted for, fit, verification, map file.
+#![deny(missing_docs)]
+
+pub mod actions;
+pub mod calibrate;
+pub mod fleet;
+pub mod project;
+pub mod task;
+pub mod transport;

@@ -1,0 +1,278 @@
+"""A lumos simulator process: receives jobs over iceoryx2, publishes observation batches.
+
+Started by the Rust runtime (`lumos calibrate` spawns `--sims K` of these), one per core
+group. It serves both roles of one task: role "source" produces source observations,
+role "target" the transformed target observations, each through the same `Simulator` API
+(`lumos_bridge.tasks.make_simulator`).
+
+Protocol (contract in `wire.py`, mirrored in `runtime/wire`):
+  1. open the run's observation service (created by the runtime) and this simulator's job
+     service; publish a HELLO batch (dimensions + action bounds);
+  2. for every OPEN_LOOP job chunk: simulate `num_worlds` rollouts, publish the observations
+     as OBS batches of at most MAX_BATCH_ELEMS floats, written straight into the loaned
+     shared-memory sample, then a CHUNK_DONE batch; a failure becomes an ERROR batch;
+  3. on SHUTDOWN (or when the runtime process disappears) publish BYE and exit.
+
+Run by hand for debugging: `python -m lumos_bridge.sim --run-id R --sim-id 0 --task rotated-swimmer`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import dataclasses
+import os
+import sys
+import time
+
+import numpy as np
+
+from . import wire
+
+
+@dataclasses.dataclass
+class Args:
+    run_id: str
+    sim_id: int
+    task: str
+    threads: int = 1
+    target_env: str | None = None
+    source: str | None = None
+    parent_pid: int = 0
+    log_every: float = 0.0
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run-id", required=True)
+    p.add_argument("--sim-id", type=int, required=True)
+    p.add_argument("--task", required=True)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--target-env", default=None)
+    p.add_argument("--source", default=None)
+    p.add_argument("--parent-pid", type=int, default=0,
+                   help="exit when this process is gone (the runtime)")
+    p.add_argument("--log-every", type=float, default=0.0,
+                   help="print env steps/s to stderr every N seconds (0: never)")
+    ns = p.parse_args(argv)
+    return Args(**vars(ns))
+
+
+class FatalError(Exception):
+    """An error that makes this simulator useless (reported once, then exit code 2)."""
+
+
+class SimProcess:
+    def __init__(self, args: Args):
+        import iceoryx2 as iox2  # imported late so `--help` works without shared memory
+
+        from .tasks import make_simulator
+
+        self.iox2 = iox2
+        self.args = args
+        self.task_hash = wire.task_hash(args.task)
+        self.seq = 0
+        self.pid = os.getpid()
+        self._make_simulator = make_simulator
+        self._sims: dict[int, object] = {}
+        iox2.set_log_level_from_env_or(iox2.LogLevel.Warn)
+        self.node = (
+            iox2.NodeBuilder.new()
+            .name(iox2.NodeName.new(f"lumos-sim-{args.sim_id}"))
+            .create(iox2.ServiceType.Ipc)
+        )
+        obs_service = (
+            self.node.service_builder(iox2.ServiceName.new(wire.obs_service(args.run_id)))
+            .publish_subscribe(iox2.Slice[ctypes.c_float])
+            .user_header(wire.BatchHeader)
+            .open()
+        )
+        self.publisher = (
+            obs_service.publisher_builder()
+            .initial_max_slice_len(1 << 16)
+            .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+            .backpressure_strategy(iox2.BackpressureStrategy.RetryUntilDelivered)
+            .create()
+        )
+        job_service = (
+            self.node.service_builder(
+                iox2.ServiceName.new(wire.jobs_service(args.run_id, args.sim_id)))
+            .publish_subscribe(iox2.Slice[ctypes.c_float])
+            .user_header(wire.JobHeader)
+            .open()
+        )
+        self.jobs = job_service.subscriber_builder().create()
+        # Both roles are created up front so that a bad task or a bad --target-env fails
+        # before any job is accepted, with the simulator's own one-line message.
+        for role in (wire.ROLE_SOURCE, wire.ROLE_TARGET):
+            self._sims[role] = self._make_simulator(
+                args.task, "source" if role == wire.ROLE_SOURCE else "target",
+                args.threads, target_env=args.target_env, source=args.source)
+        self.src = self._sims[wire.ROLE_SOURCE]
+        self.tgt = self._sims[wire.ROLE_TARGET]
+        if self.src.act_dim != self.tgt.act_dim:
+            raise FatalError(
+                f"task {args.task}: source act_dim {self.src.act_dim} != target act_dim {self.tgt.act_dim}")
+        self.steps_done = 0
+        self.t_start = time.perf_counter()
+        self.t_log = self.t_start
+
+    # -- publishing ---------------------------------------------------------------------
+    def _header(self, kind: int, role: int, job=None, **kw) -> wire.BatchHeader:
+        h = wire.BatchHeader()
+        h.magic = wire.MAGIC
+        h.version = wire.WIRE_VERSION
+        h.task_hash = self.task_hash
+        h.seq = self.seq
+        h.kind = kind
+        h.role = role
+        h.sim_id = self.args.sim_id
+        h.obs_dim = self.tgt.obs_dim if role == wire.ROLE_TARGET else self.src.obs_dim
+        h.act_dim = self.src.act_dim
+        h.source_obs_dim = self.src.obs_dim
+        h.pid = self.pid
+        if job is not None:
+            h.job_id = job.job_id
+            h.chunk_id = job.chunk_id
+            h.rollout_begin = job.rollout_begin
+            h.num_worlds = job.num_worlds
+        for k, v in kw.items():
+            setattr(h, k, v)
+        return h
+
+    def _send(self, header: wire.BatchHeader, payload: np.ndarray | None) -> None:
+        n = 0 if payload is None else int(payload.size)
+        sample = self.publisher.loan_slice_uninit(n)
+        ctypes.memmove(sample.user_header_ptr, ctypes.byref(header), ctypes.sizeof(header))
+        if n:
+            view = np.ctypeslib.as_array(
+                (ctypes.c_float * n).from_address(sample.payload_ptr))
+            np.copyto(view, payload.reshape(-1), casting="same_kind")
+        sample.assume_init().send()
+        self.seq += 1
+
+    def _send_obs(self, job, obs: np.ndarray) -> None:
+        """Publishes obs (horizon, n, d) in step slices, written straight into shared memory."""
+        horizon, n, d = obs.shape
+        per_step = n * d
+        steps_per_batch = max(1, wire.MAX_BATCH_ELEMS // max(per_step, 1))
+        for s in range(0, horizon, steps_per_batch):
+            k = min(steps_per_batch, horizon - s)
+            count = k * per_step
+            header = self._header(wire.BATCH_OBS, job.role, job,
+                                  step_begin=s, num_steps=k)
+            sample = self.publisher.loan_slice_uninit(count)
+            ctypes.memmove(sample.user_header_ptr, ctypes.byref(header),
+                           ctypes.sizeof(header))
+            view = np.ctypeslib.as_array(
+                (ctypes.c_float * count).from_address(sample.payload_ptr)).reshape(k, n, d)
+            np.copyto(view, obs[s:s + k], casting="same_kind")
+            sample.assume_init().send()
+            self.seq += 1
+
+    def hello(self) -> None:
+        bounds = np.concatenate([self.src.act_low, self.src.act_high]).astype(np.float32)
+        self._send(self._header(wire.BATCH_HELLO, wire.ROLE_TARGET), bounds)
+
+    def send_error(self, job, message: str) -> None:
+        raw = message.encode()[:4000]
+        padded = raw + b"\0" * (-len(raw) % 4)
+        payload = np.frombuffer(padded, dtype=np.float32)
+        h = self._header(wire.BATCH_ERROR, job.role if job else 0, job)
+        h.num_worlds = len(raw)
+        self._send(h, payload)
+
+    # -- jobs ---------------------------------------------------------------------------
+    def run_job(self, job, actions: np.ndarray) -> None:
+        sim = self._sims.get(job.role)
+        if sim is None:
+            raise ValueError(f"unknown role {job.role}")
+        if job.act_dim != sim.act_dim:
+            raise ValueError(f"job act_dim {job.act_dim} != simulator act_dim {sim.act_dim}")
+        seeds = [(int(job.seed), int(job.role), int(job.job_id), int(r))
+                 for r in range(job.rollout_begin, job.rollout_begin + job.num_worlds)]
+        obs = sim.open_loop(actions, seeds, int(job.horizon))
+        expected = (job.horizon, job.num_worlds, sim.obs_dim)
+        if obs.shape != expected:
+            raise ValueError(f"simulator returned obs of shape {obs.shape}, expected {expected}")
+        self._send_obs(job, obs)
+        self._send(self._header(wire.BATCH_CHUNK_DONE, job.role, job,
+                                num_steps=job.horizon), None)
+        self.steps_done += job.num_worlds * job.horizon
+        if self.args.log_every > 0:
+            now = time.perf_counter()
+            if now - self.t_log >= self.args.log_every:
+                rate = self.steps_done / (now - self.t_start)
+                print(f"[sim {self.args.sim_id}] {self.steps_done} obs, {rate:.0f}/s",
+                      file=sys.stderr, flush=True)
+                self.t_log = now
+
+    def parent_alive(self) -> bool:
+        if self.args.parent_pid <= 0:
+            return True
+        try:
+            os.kill(self.args.parent_pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            return True
+        return True
+
+    def serve(self) -> int:
+        self.hello()
+        idle = 0
+        last_parent_check = time.monotonic()
+        while True:
+            sample = self.jobs.receive()
+            if sample is None:
+                idle += 1
+                # Spin briefly, then back off: jobs arrive in bursts and a sleeping
+                # simulator must not cost the runtime a core.
+                time.sleep(0 if idle < 100 else 0.0005)
+                now = time.monotonic()
+                if now - last_parent_check > 0.5:
+                    last_parent_check = now
+                    if not self.parent_alive():
+                        return 0
+                continue
+            idle = 0
+            job = wire.JobHeader.from_buffer_copy(
+                ctypes.string_at(sample.user_header_ptr, ctypes.sizeof(wire.JobHeader)))
+            payload = sample.payload()
+            n = payload.len()
+            actions = np.ctypeslib.as_array(
+                (ctypes.c_float * n).from_address(payload.as_ptr())).copy() if n else np.zeros(0, np.float32)
+            sample.delete()
+            if job.magic != wire.MAGIC or job.version != wire.WIRE_VERSION:
+                self.send_error(job, f"bad job header magic/version {job.magic:#x}/{job.version}")
+                continue
+            if job.kind == wire.JOB_SHUTDOWN:
+                self._send(self._header(wire.BATCH_BYE, wire.ROLE_TARGET), None)
+                return 0
+            if job.kind != wire.JOB_OPEN_LOOP:
+                self.send_error(job, f"unknown job kind {job.kind}")
+                continue
+            if job.task_hash != self.task_hash:
+                self.send_error(job, "job is for another task (task hash mismatch)")
+                continue
+            try:
+                if job.act_dim == 0 or n % job.act_dim:
+                    raise ValueError(f"action payload of {n} floats is not a multiple of act_dim {job.act_dim}")
+                self.run_job(job, actions.reshape(-1, job.act_dim))
+            except Exception as e:  # noqa: BLE001 - reported to the runtime, which decides
+                self.send_error(job, f"{type(e).__name__}: {e}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        proc = SimProcess(args)
+    except Exception as e:  # noqa: BLE001 - one line for the runtime to show the user
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"lumos-sim: {msg}", file=sys.stderr, flush=True)
+        return 2
+    return proc.serve()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

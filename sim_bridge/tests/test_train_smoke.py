@@ -1,0 +1,84 @@
+"""Smoke test of sim_bridge/scripts/train_ppo.py: a tiny training run end to end.
+
+Checks that every artifact of models/<task>/ is written, the metadata fields are present,
+and the TorchScript export equals SB3's deterministic predict (after clipping) on 32
+random normalised observations within 1e-5.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("mujoco")
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+sys.path.insert(0, str(SCRIPTS))
+
+import train_ppo  # noqa: E402
+
+FILES = ("ppo.zip", "vecnormalize.pkl", "obs_norm.json", "policy.pt", "metadata.json")
+META_KEYS = (
+    "task", "env_id", "obs_dim", "action_dim", "action_low", "action_high", "command", "seed",
+    "total_timesteps", "hyperparameters", "eval", "steps_per_s", "train_wall_s", "date_utc",
+    "versions", "normalisation_convention",
+)
+
+
+@pytest.mark.parametrize(
+    "task, obs_dim, extra",
+    [
+        ("halfcheetah", 17, []),
+        # the masked task keeps [pole angle, pole ang-vel]; also exercise checkpointing
+        ("invertedpendulum-masked", 2, ["--checkpoint-every", "512"]),
+    ],
+)
+def test_smoke_training(tmp_path: Path, task: str, obs_dim: int, extra: list[str]):
+    out = tmp_path / "models" / task
+    ckpt = tmp_path / "runs" / task
+    argv = ["--task", task, "--seed", "0", "--total-timesteps", "1024", "--eval-episodes", "1",
+            "--out", str(out), "--checkpoint-dir", str(ckpt), "--log-every", "512", *extra]
+    if not extra:
+        argv.append("--smoke")
+    train_ppo.main(argv)
+
+    for f in FILES:
+        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    if extra:
+        assert any(ckpt.glob("ppo_*_steps.zip")) and any(ckpt.glob("ppo_vecnormalize_*_steps.pkl"))
+
+    meta = json.loads((out / "metadata.json").read_text())
+    for k in META_KEYS:
+        assert k in meta, k
+    assert meta["task"] == task and meta["seed"] == 0 and meta["obs_dim"] == obs_dim
+    assert meta["total_timesteps"] >= 1024
+    for k in ("episodes", "return_mean", "return_std"):
+        assert k in meta["eval"], k
+    assert meta["eval"]["episodes"] == 1
+    for k in ("stable_baselines3", "torch", "gymnasium"):
+        assert k in meta["versions"], k
+    for k in ("n_steps", "batch_size", "gamma", "learning_rate", "vecnormalize"):
+        assert k in meta["hyperparameters"], k
+
+    norm = json.loads((out / "obs_norm.json").read_text())
+    assert len(norm["mean"]) == len(norm["var"]) == obs_dim
+    assert norm["epsilon"] == 1e-8 and norm["clip_obs"] == 10.0
+
+    from stable_baselines3 import PPO
+
+    sb3 = PPO.load(str(out / "ppo.zip"), device="cpu")
+    ts = torch.jit.load(str(out / "policy.pt"))
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(32, obs_dim)).astype(np.float32) * 2.0
+    with torch.no_grad():
+        a_ts = ts(torch.from_numpy(x)).numpy()
+    a_sb3, _ = sb3.predict(x, deterministic=True)
+    low, high = sb3.action_space.low, sb3.action_space.high
+    assert a_ts.shape == a_sb3.shape == (32, meta["action_dim"])
+    assert np.abs(np.clip(a_ts, low, high) - a_sb3).max() <= 1e-5
