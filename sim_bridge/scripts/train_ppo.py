@@ -320,7 +320,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             save_freq=max(args.checkpoint_every // cfg["n_envs"], 1), save_path=str(ckpt_dir),
             name_prefix="ppo", save_vecnormalize=True))
     t0 = time.time()
-    model.learn(total_timesteps=args.total_timesteps, callback=CallbackList(callbacks),
+    # learn() counts steps from num_timesteps when resuming: ask only for the remainder
+    remaining = max(args.total_timesteps - (model.num_timesteps if args.resume else 0), 0)
+    model.learn(total_timesteps=remaining, callback=CallbackList(callbacks),
                 reset_num_timesteps=not args.resume)
     wall = time.time() - t0
     sps = progress.steps_per_s()

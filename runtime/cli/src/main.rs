@@ -1,1 +1,38 @@
-fn main() {}
+//! `lumos`: the command-line front end of the lumos runtime.
+//!
+//! Subcommands live one per file in `cmd/`. Parsing (clap) validates flags; each command
+//! then opens shared memory, starts simulators and loads models in a second stage.
+
+mod cmd;
+
+use clap::{Parser, Subcommand};
+
+/// lumos — learn to undo a state-space transformation and reuse a source policy on it.
+#[derive(Debug, Parser)]
+#[command(name = "lumos", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Fit an undo map for a target task from matched open-loop feature sums.
+    Calibrate(cmd::calibrate::Args),
+    /// List the built-in tasks.
+    Tasks(cmd::tasks::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Calibrate(a) => cmd::calibrate::run(a),
+        Command::Tasks(a) => cmd::tasks::run(a),
+    };
+    if let Err(e) = result {
+        // One line: the context chain joined, never a backtrace.
+        let msg = format!("{e:#}").replace('\n', " ");
+        eprintln!("lumos: error: {msg}");
+        std::process::exit(2);
+    }
+}

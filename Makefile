@@ -1,0 +1,43 @@
+# lumos developer entry points. `make run` and `make test` each do the whole set-up first
+# (Python virtualenv with pinned packages, Rust release build); re-running is cheap.
+SHELL := /bin/bash
+VENV  := .venv
+PY    := $(VENV)/bin/python
+BIN   := target/release/lumos
+# tch (later crates) links the libtorch of the venv's torch wheel.
+export LIBTORCH_USE_PYTORCH := 1
+export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
+
+.PHONY: setup build run test test-rust test-python bench clean-shm
+
+setup: $(VENV)/.installed build
+
+$(VENV)/.installed: requirements.txt
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements.txt
+	$(PY) -m pip check
+	touch $@
+
+build: $(VENV)/.installed
+	cargo build --release --workspace --bins
+
+## The main job: calibrate the default task (RotatedHalfCheetah) with LUMOS-LIN.
+run: setup
+	$(BIN) calibrate --task rotated-halfcheetah
+
+## All tests: Rust unit + integration tests, Python tests, end-to-end tests.
+test: setup test-rust test-python
+
+test-rust:
+	cargo test --release --workspace
+
+test-python:
+	LUMOS_BIN=$(CURDIR)/$(BIN) $(PY) -m pytest -q sim_bridge/tests tests
+
+bench: setup
+	$(PY) sim_bridge/scripts/bench_calibrate.py
+
+# Shared-memory segments of crashed runs (iceoryx2 also cleans dead nodes at start).
+clean-shm:
+	rm -f /dev/shm/iox2_* /tmp/iceoryx2/* 2>/dev/null || true

@@ -1,0 +1,200 @@
+//! `lumos calibrate`: fit an undo map for a target task.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use lumos_service::actions::ActionPlan;
+use lumos_service::calibrate::{calibrate, CalibrateConfig, CalibrationReport, Progress, ProgressState};
+use lumos_service::project::Project;
+use serde::Deserialize;
+
+/// Flags of `lumos calibrate`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Target task (see `lumos tasks`) [default: rotated-halfcheetah].
+    #[arg(long)]
+    task: Option<String>,
+    /// Fitting method: `lin` (LUMOS-LIN, closed-form least squares).
+    #[arg(long, default_value = "lin", value_parser = ["lin"])]
+    method: String,
+    /// A user's own target env, `pkg.module:make_env` (needs --source).
+    #[arg(long)]
+    target_env: Option<String>,
+    /// Registered source task of --target-env.
+    #[arg(long)]
+    source: Option<String>,
+    /// Target rollouts per action sequence (paper: ~5000).
+    #[arg(long)]
+    rollouts: Option<u64>,
+    /// Source rollouts per action sequence (free samples; default: --rollouts).
+    #[arg(long)]
+    source_rollouts: Option<u64>,
+    /// Action sequences whose equations are stacked.
+    #[arg(long)]
+    sequences: Option<usize>,
+    /// Observations per rollout (default: d_T, as in the paper).
+    #[arg(long)]
+    horizon: Option<usize>,
+    /// Simulator processes.
+    #[arg(long)]
+    sims: Option<usize>,
+    /// MuJoCo threads per simulator (default: cores / sims, at least 1).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Run seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Action sequences: `random` (seeded uniform) or `source` (a rollout of the source policy).
+    #[arg(long, value_parser = ["random", "source"])]
+    actions: Option<String>,
+    /// Fit φ_S = A φ_T (no bias column) instead of the default affine φ_S = A φ_T + b.
+    #[arg(long)]
+    no_affine: bool,
+    /// Ridge penalty (default 0).
+    #[arg(long)]
+    ridge: Option<f64>,
+    /// Rollouts per job chunk.
+    #[arg(long)]
+    chunk_worlds: Option<usize>,
+    /// Output path of the map (default: models/maps/<task>.json).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Read settings from a JSON file (flags override it).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Python interpreter for the simulators (default: .venv/bin/python).
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// Print one JSON object on stdout instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The same settings as a file (`--config`); unknown keys are an error.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileConfig {
+    task: Option<String>,
+    target_env: Option<String>,
+    source: Option<String>,
+    rollouts: Option<u64>,
+    source_rollouts: Option<u64>,
+    sequences: Option<usize>,
+    horizon: Option<usize>,
+    sims: Option<usize>,
+    threads: Option<usize>,
+    seed: Option<u64>,
+    actions: Option<String>,
+    affine: Option<bool>,
+    ridge: Option<f64>,
+    chunk_worlds: Option<usize>,
+    out: Option<PathBuf>,
+}
+
+struct Bar(ProgressBar);
+
+impl Progress for Bar {
+    fn update(&self, s: ProgressState) {
+        self.0.set_length(s.target_total + s.source_total);
+        self.0.set_position(s.target_done + s.source_done);
+        self.0.set_message(format!("target {}/{}", s.target_done, s.target_total));
+    }
+    fn phase(&self, name: &str) {
+        self.0.set_prefix(name.to_string());
+    }
+}
+
+fn load_file(path: &PathBuf) -> anyhow::Result<FileConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("failed to read config {}", path.display()))?;
+    serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))
+}
+
+fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfig> {
+    let file = match &args.config {
+        Some(p) => load_file(p)?,
+        None => FileConfig::default(),
+    };
+    let task = args.task.clone().or(file.task).unwrap_or_else(|| "rotated-halfcheetah".to_string());
+    let sims = args.sims.or(file.sims).unwrap_or(1);
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let rollouts = args.rollouts.or(file.rollouts).unwrap_or(5000);
+    let actions = match args.actions.clone().or(file.actions.clone()).as_deref() {
+        None | Some("random") => ActionPlan::Random,
+        Some("source") => ActionPlan::Source,
+        Some(other) => anyhow::bail!("config: field `actions` must be \"random\" or \"source\", got \"{other}\""),
+    };
+    let target_env = args.target_env.clone().or(file.target_env);
+    let label = match &target_env {
+        Some(t) => format!("user-{}", t.replace([':', '.', '/'], "_")),
+        None => task.clone(),
+    };
+    Ok(CalibrateConfig {
+        task,
+        target_env,
+        source: args.source.clone().or(file.source),
+        rollouts,
+        source_rollouts: args.source_rollouts.or(file.source_rollouts).unwrap_or(rollouts),
+        sequences: args.sequences.or(file.sequences).unwrap_or(1),
+        horizon: args.horizon.or(file.horizon),
+        sims,
+        threads_per_sim: args.threads.or(file.threads).unwrap_or((cores / sims).max(1)),
+        seed: args.seed.or(file.seed).unwrap_or(0),
+        actions,
+        affine: if args.no_affine { false } else { file.affine.unwrap_or(true) },
+        ridge: args.ridge.or(file.ridge).unwrap_or(0.0),
+        chunk_worlds: args.chunk_worlds.or(file.chunk_worlds),
+        out: args.out.clone().or(file.out).unwrap_or_else(|| project.models().join("maps").join(format!("{label}.json"))),
+        stall_timeout: Duration::from_secs(120),
+    })
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map(|x| format!("{x:.4e}")).unwrap_or_else(|| "n/a (no ground truth)".into())
+}
+
+fn print_table(r: &CalibrationReport) {
+    let rows: Vec<(&str, String)> = vec![
+        ("task", format!("{} (source {})", r.task, r.source)),
+        ("method", format!("{} ({} actions, affine {}, ridge {})", r.method, r.actions, r.affine, r.ridge)),
+        ("dimensions", format!("d_T {} -> d_S {}, horizon {}, sequences {}", r.d_t, r.d_s, r.horizon, r.sequences)),
+        ("target samples", format!("{} ({} rollouts)", r.target_samples, r.target_rollouts)),
+        ("source samples", format!("{}", r.source_samples)),
+        ("rejected", format!("target {}, source {}", r.target.rejected.total(), r.source_accounting.rejected.total())),
+        ("lambda_min(Sigma)", format!("{:.4e}", r.lambda_min)),
+        ("condition number", format!("{:.4e} (rank {} of {})", r.condition_number, r.rank, r.unknowns)),
+        ("residual", format!("rms {:.4e}, max {:.4e}", r.residual, r.residual_max)),
+        ("|U^ - U*|_max", format!("{} (all entries: {})", fmt_opt(r.undo_error_max), fmt_opt(r.undo_error_max_raw))),
+        ("throughput", format!("{:.0} env steps/s ({:.0} target), {} sims", r.env_steps_per_s, r.target_steps_per_s, r.sims)),
+        ("time", format!("sampling {:.2} s, fit {:.3} s", r.sampling_s, r.fit_s)),
+        ("map", r.out.clone()),
+    ];
+    for (k, v) in rows {
+        println!("{k:>18}  {v}");
+    }
+}
+
+/// Runs `lumos calibrate`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let project = Project::discover(args.python.as_deref()).context("failed to locate the project")?;
+    let cfg = build_config(&args, &project)?;
+    cfg.validate().context("failed to start calibration")?;
+    let bar = ProgressBar::new(1);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>20} [{bar:40}] {percent:>3}% {msg} ({per_sec}, eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let progress = Bar(bar);
+    let label = cfg.target_env.as_deref().map(|t| format!("user target {t}")).unwrap_or_else(|| cfg.task.clone());
+    let report = calibrate(&project, &cfg, &progress).with_context(|| format!("failed to calibrate {label}"));
+    progress.0.finish_and_clear();
+    let report = report?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print_table(&report);
+    }
+    Ok(())
+}
