@@ -21,15 +21,19 @@ How it works
 * Ant (documented exception, a per-world loop): Gymnasium's Ant observation contains
   clip(cfrc_ext[1:]) from `mj_rnePostConstraint` called after `mj_step`. Ant integrates
   with RK4, so at that point mjData holds the contacts, constraint forces and xpos of RK4's
-  LAST STAGE of the last substep (not of the recorded pre-step or post-step state), and the
-  constraint solve there depends on qacc_warmstart, which rollout neither records nor
-  returns. Sensors cannot help: MuJoCo evaluates sensors only in the first stage (RK4's
-  intermediate evaluations skip sensors), so a force/contact sensor added with MjSpec reads
-  a different state. Recomputing cfrc_ext from recorded states therefore cannot be exact.
-  Ant's open_loop instead steps one MjData per world with `mujoco.mj_step(m, d, frame_skip)`
-  + `mj_rnePostConstraint` (the C calls release the GIL; worlds are spread over `nthreads`
-  Python threads), which is exactly Gymnasium's computation. The Python cost is a few
-  microseconds per env step against ~150-300 us of RK4 physics per Ant env step.
+  LAST STAGE of the last substep, which is neither a recorded pre-step nor post-step state.
+  Measured over 108 contact steps: mj_forward + mj_rnePostConstraint at the post-step state
+  misses Gymnasium's cfrc_ext by up to 75 (median 1.2), at the last substep's pre-state by
+  up to 348 (contacts appear and vanish within a substep). Sensors cannot help either: RK4's
+  intermediate evaluations skip sensors, so a force/contact sensor added with MjSpec reads
+  the first stage. Replaying the last substep from its recorded pre-state (mj_step +
+  mj_rnePostConstraint) is exact with the true qacc_warmstart (which rollout does not
+  return) and within 1e-12 with a zero warmstart, but costs one more substep per env step in
+  a per-world Python loop anyway. So Ant's open_loop simply steps one MjData per world with
+  `mujoco.mj_step(m, d, frame_skip)` + `mj_rnePostConstraint`, exactly Gymnasium's
+  computation (the C calls release the GIL; worlds are spread over `nthreads` Python
+  threads). Its Python cost is a few microseconds per env step against ~300 us of RK4
+  physics: measured 4-5 % below raw rollout, which does not even produce cfrc_ext.
 * Closed loop (`reset`/`step`): one persistent MjData per world, stepped with
   `mujoco.mj_step(m, d, frame_skip)` (threads as above). This is a deliberate deviation from
   "rollout for everything": rollout cannot return the solver warmstart, and restarting a
@@ -38,16 +42,18 @@ How it works
   persistent MjData carries it exactly. For the small batches of a deployment loop this is
   also the lowest-latency path (no pool dispatch for n < 4).
 
-Measured (this 2-core VM, shared with other builds, so +-15%; `python -m
-lumos_bridge.backend_cpu --bench`): HalfCheetah, 256 worlds, 2 threads, horizon 200
-(50,944 env steps per call, best of 3):
+Measured 2026-12-13 on this 2-core VM while other builds ran (load average ~3; FACTS.md
+measured raw rollout at 33k env-steps/s on a quieter machine, so compare ratios, not
+absolute numbers),
+`python -m lumos_bridge.backend_cpu --bench` (best of 3, same call, same states recorded):
 
-    raw mujoco.rollout (same call, states recorded)   35.8k env-steps/s
-    CpuSimulator.open_loop (rollout + obs extraction)  35.2k env-steps/s  (-1.6 %)
-
-(the extraction + seeding + control tiling costs ~25 ms of a ~1.45 s call). Ant, 16 worlds,
-2 threads, horizon 50, per-world path: 6.2k env-steps/s; raw rollout on the same call
-(no cfrc_ext): 7.1k env-steps/s.
+    HalfCheetah, 256 worlds, 2 threads, horizon 200 (50,944 env steps per call):
+        raw mujoco.rollout                            21.5k env-steps/s
+        CpuSimulator.open_loop                        21.1k env-steps/s   (+1.6 % time)
+    time outside the rollout call (seeding, control tiling, obs extraction): 24 ms of
+    2.43 s = 1.0 % (67 ms on the first call, which allocates the state buffer)
+    Ant, 32 worlds, horizon 60, per-world path: 3.19k env-steps/s vs raw rollout 3.31k
+    (+3.9 % time, 2 threads; +4.9 % with 1 thread)
 
 Edge case: if MuJoCo flags a simulation warning (divergence), rollout freezes that world's
 state for the rest of the call, whereas Gymnasium would mj_resetData it; neither result is

@@ -130,7 +130,6 @@ pub struct StepAccumulator {
     sums: Vec<f64>,
     /// Row-major `horizon x dim`.
     sumsq: Vec<f64>,
-    rejected_batches: u64,
 }
 
 /// Unvalidated wire form, so a corrupt checkpoint becomes an error instead of an
@@ -143,7 +142,6 @@ struct StepAccumulatorRepr {
     counts: Vec<u64>,
     sums: Vec<f64>,
     sumsq: Vec<f64>,
-    rejected_batches: u64,
 }
 
 impl TryFrom<StepAccumulatorRepr> for StepAccumulator {
@@ -169,7 +167,6 @@ impl TryFrom<StepAccumulatorRepr> for StepAccumulator {
             counts: r.counts,
             sums: r.sums,
             sumsq: r.sumsq,
-            rejected_batches: r.rejected_batches,
         })
     }
 }
@@ -200,7 +197,6 @@ impl StepAccumulator {
             counts: vec![0; horizon],
             sums: vec![0.0; cells],
             sumsq: vec![0.0; cells],
-            rejected_batches: 0,
         }
     }
 
@@ -246,7 +242,6 @@ impl StepAccumulator {
             }
         }
         if let Some(first_index) = first_non_finite(data) {
-            self.rejected_batches = self.rejected_batches.saturating_add(1);
             return Ok(BatchOutcome::Rejected { reason: RejectReason::NonFinite { first_index } });
         }
 
@@ -278,11 +273,6 @@ impl StepAccumulator {
     /// Total accepted observations (the sum of [`counts`](Self::counts)).
     pub fn samples(&self) -> u64 {
         self.counts.iter().fold(0u64, |acc, &c| acc.saturating_add(c))
-    }
-
-    /// Number of batches dropped for non-finite values.
-    pub fn rejected_batches(&self) -> u64 {
-        self.rejected_batches
     }
 
     fn check_step(&self, step: usize) -> Result<u64, AccumulateError> {
@@ -386,7 +376,6 @@ impl StepAccumulator {
         for (a, b) in self.sumsq.iter_mut().zip(&other.sumsq) {
             *a += b;
         }
-        self.rejected_batches = self.rejected_batches.saturating_add(other.rejected_batches);
         Ok(())
     }
 }

@@ -1,1 +1,28 @@
-//! placeholder
+//! Streaming feature-sum statistics and LUMOS-LIN undo-map fitting.
+//!
+//! Main types:
+//!
+//! * [`StepAccumulator`] ([`accumulate`]): per-step counts, sums and sums of squares of
+//!   the observations of one job (open-loop action sequence), fed batch by batch; yields
+//!   the feature sums `psihat_h = sum_{t<h} mean_t` and their variance.
+//! * [`Equations`] and [`fit_lin`] ([`fit`]): stack source/target feature sums of one or
+//!   more jobs and solve `psibar^S_h ~= A psihat^T_h (+ h b)` by a truncated (optionally
+//!   ridge-regularised) SVD, returning a [`LinFit`] with [`FitDiagnostics`]
+//!   (conditioning, rank, residuals) and the identified [`RowSpace`].
+//! * [`UndoMap`] ([`map_file`]): the versioned JSON file a fitted map is saved to
+//!   atomically and loaded from with field-level validation.
+#![deny(missing_docs)]
+
+pub mod accumulate;
+pub mod fit;
+pub mod map_file;
+
+pub use accumulate::{AccumulateError, BatchOutcome, RejectReason, StepAccumulator};
+pub use fit::{
+    fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit, LinFitOptions, RowSpace,
+    UndoError,
+};
+pub use map_file::{MapFileError, UndoMap};
+
+#[cfg(test)]
+mod tests;

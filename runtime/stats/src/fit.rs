@@ -1,0 +1,564 @@
+//! LUMOS-LIN: the least-squares undo map from feature sums.
+//!
+//! For every job (open-loop action sequence) and `h = 1..=H` one equation
+//! `psibar^S_h ~= A psihat^T_h (+ h b)` is stacked into [`Equations`]; [`fit_lin`] solves
+//! all of them at once through a thin SVD of the design matrix `X` (rows `psihat^T_h`,
+//! plus a column `h` in affine mode — the per-step bias `b` sums to `h b`):
+//!
+//! `W = V diag(s / (s^2 + ridge)) U^T Y`, singular values `<= rcond * s_max` dropped.
+//!
+//! Dropping small singular values yields the minimum-norm solution when `X` is
+//! rank-deficient. That is an expected situation, not an error: in the Fusion tasks the
+//! target features span only a `d_s`-dimensional subspace of `R^{d_t}`. What the data does
+//! identify is described by [`LinFit::row_space`] and measured by [`undo_error_max`].
+
+use faer::Mat;
+use serde::{Deserialize, Serialize};
+
+/// Settings of [`fit_lin`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LinFitOptions {
+    /// Fit `psi^S_h = A psi^T_h + h b` instead of `psi^S_h = A psi^T_h`; must match the
+    /// [`Equations`] it is applied to.
+    pub affine: bool,
+    /// Tikhonov regularisation `>= 0` added to every `s_i^2`; 0 gives plain least squares.
+    pub ridge: f64,
+    /// Singular values `<= rcond * s_max` count as zero; in `[0, 1)`.
+    pub rcond: f64,
+}
+
+impl Default for LinFitOptions {
+    fn default() -> Self {
+        Self { affine: false, ridge: 0.0, rcond: 1e-10 }
+    }
+}
+
+/// Errors of building [`Equations`], of [`fit_lin`], and of the helpers that apply a fit
+/// ([`lift`], [`undo_error_max`], [`RowSpace::project`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitError {
+    /// A feature dimension is zero.
+    #[error("feature dimensions must be positive, got d_s = {d_s}, d_t = {d_t}")]
+    ZeroDimension {
+        /// Source feature dimension.
+        d_s: usize,
+        /// Target feature dimension.
+        d_t: usize,
+    },
+    /// A row-major matrix argument's length is not a multiple of its row length.
+    #[error("`{what}` has {len} values, not a multiple of its row length {row_len}")]
+    RaggedRows {
+        /// Which argument.
+        what: &'static str,
+        /// Its length.
+        len: usize,
+        /// The row length it must be a multiple of.
+        row_len: usize,
+    },
+    /// Source and target feature sums of one job have different horizons.
+    #[error("source_psi has {source_rows} rows but target_psi has {target_rows}")]
+    HorizonMismatch {
+        /// Rows of `source_psi`.
+        source_rows: usize,
+        /// Rows of `target_psi`.
+        target_rows: usize,
+    },
+    /// A job without any step.
+    #[error("job has no rows (horizon 0)")]
+    EmptyJob,
+    /// An input value is NaN or infinite.
+    #[error("`{what}` value {index} is not finite")]
+    NonFinite {
+        /// Which argument.
+        what: &'static str,
+        /// Index of the first bad value.
+        index: usize,
+    },
+    /// [`fit_lin`] was called on [`Equations`] without any row.
+    #[error("no equations to fit")]
+    NoEquations,
+    /// `LinFitOptions::affine` disagrees with how the equations were built.
+    #[error("options say affine = {options} but the equations were built with affine = {equations}")]
+    AffineMismatch {
+        /// `LinFitOptions::affine`.
+        options: bool,
+        /// `Equations::affine()`.
+        equations: bool,
+    },
+    /// `ridge` is negative or not finite.
+    #[error("ridge must be finite and >= 0, got {ridge}")]
+    InvalidRidge {
+        /// The value given.
+        ridge: f64,
+    },
+    /// `rcond` is outside `[0, 1)`.
+    #[error("rcond must be in [0, 1), got {rcond}")]
+    InvalidRcond {
+        /// The value given.
+        rcond: f64,
+    },
+    /// faer's SVD did not converge.
+    #[error("SVD of the {rows} x {cols} design matrix did not converge")]
+    SvdNoConvergence {
+        /// Rows of the design matrix.
+        rows: usize,
+        /// Columns of the design matrix.
+        cols: usize,
+    },
+    /// An argument has the wrong number of values.
+    #[error("`{what}` has {got} values, expected {expected}")]
+    Length {
+        /// Which argument.
+        what: &'static str,
+        /// The number required.
+        expected: usize,
+        /// The number given.
+        got: usize,
+    },
+}
+
+fn check_finite(what: &'static str, v: &[f64]) -> Result<(), FitError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(FitError::NonFinite { what, index }),
+        None => Ok(()),
+    }
+}
+
+fn check_len(what: &'static str, v: &[f64], expected: usize) -> Result<(), FitError> {
+    if v.len() == expected {
+        Ok(())
+    } else {
+        Err(FitError::Length { what, expected, got: v.len() })
+    }
+}
+
+/// The stacked LUMOS-LIN equations of one or more jobs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Equations {
+    d_s: usize,
+    d_t: usize,
+    affine: bool,
+    jobs: usize,
+    /// Row-major `rows x unknowns_per_row` design matrix.
+    x: Vec<f64>,
+    /// Row-major `rows x d_s` right-hand sides.
+    y: Vec<f64>,
+}
+
+impl Equations {
+    /// No equations yet, for source features of `d_s` and target features of `d_t`
+    /// components.
+    pub fn new(d_s: usize, d_t: usize, affine: bool) -> Self {
+        Self { d_s, d_t, affine, jobs: 0, x: Vec::new(), y: Vec::new() }
+    }
+
+    /// Appends the `H` equations of one job: `source_psi` is the row-major `H x d_s`
+    /// matrix of `psibar^S_h` and `target_psi` the `H x d_t` matrix of `psihat^T_h`, row
+    /// `h - 1` for `h = 1..=H`. On error nothing is appended.
+    pub fn push_job(&mut self, source_psi: &[f64], target_psi: &[f64]) -> Result<(), FitError> {
+        let (d_s, d_t) = (self.d_s, self.d_t);
+        if d_s == 0 || d_t == 0 {
+            return Err(FitError::ZeroDimension { d_s, d_t });
+        }
+        for (what, v, row_len) in [("source_psi", source_psi, d_s), ("target_psi", target_psi, d_t)] {
+            if v.len() % row_len != 0 {
+                return Err(FitError::RaggedRows { what, len: v.len(), row_len });
+            }
+        }
+        let (source_rows, target_rows) = (source_psi.len() / d_s, target_psi.len() / d_t);
+        if source_rows != target_rows {
+            return Err(FitError::HorizonMismatch { source_rows, target_rows });
+        }
+        if source_rows == 0 {
+            return Err(FitError::EmptyJob);
+        }
+        check_finite("source_psi", source_psi)?;
+        check_finite("target_psi", target_psi)?;
+
+        self.y.extend_from_slice(source_psi);
+        for (h, row) in target_psi.chunks_exact(d_t).enumerate() {
+            self.x.extend_from_slice(row);
+            if self.affine {
+                self.x.push((h + 1) as f64);
+            }
+        }
+        self.jobs += 1;
+        Ok(())
+    }
+
+    /// Source feature dimension.
+    pub fn d_s(&self) -> usize {
+        self.d_s
+    }
+
+    /// Target feature dimension.
+    pub fn d_t(&self) -> usize {
+        self.d_t
+    }
+
+    /// Whether a bias column `h` is part of the design.
+    pub fn affine(&self) -> bool {
+        self.affine
+    }
+
+    /// Jobs pushed so far.
+    pub fn jobs(&self) -> usize {
+        self.jobs
+    }
+
+    /// Equations (rows of the design matrix) stacked so far.
+    pub fn rows(&self) -> usize {
+        self.y.len() / self.d_s.max(1)
+    }
+
+    /// Unknowns per source component: `d_t`, plus one in affine mode.
+    pub fn unknowns_per_row(&self) -> usize {
+        self.d_t + usize::from(self.affine)
+    }
+}
+
+/// Conditioning and quality of a fit; stored in undo-map files.
+///
+/// `Sigma = X^T X / N` is the empirical second-moment matrix of the design rows.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FitDiagnostics {
+    /// Number of equations `N` (rows of `X`).
+    pub equations: usize,
+    /// Number of jobs the equations came from.
+    pub jobs: usize,
+    /// Columns `p` of `X`: `d_t`, plus one in affine mode.
+    pub unknowns_per_row: usize,
+    /// Smallest eigenvalue of `Sigma` (0 when `N < p`).
+    #[serde(with = "extended_f64")]
+    pub lambda_min: f64,
+    /// Largest eigenvalue of `Sigma`.
+    #[serde(with = "extended_f64")]
+    pub lambda_max: f64,
+    /// `lambda_max / lambda_min`; infinite when `rank < p`.
+    #[serde(with = "extended_f64")]
+    pub condition_number: f64,
+    /// Singular values of `X` above `rcond * s_max`.
+    pub rank: usize,
+    /// `N < p`: fewer equations than unknowns, so the solution is only the minimum-norm
+    /// one (or the ridge one) among many exact fits.
+    pub underdetermined: bool,
+    /// Root mean square of the entries of `Y - X W`.
+    #[serde(with = "extended_f64")]
+    pub residual_rms: f64,
+    /// Largest absolute entry of `Y - X W`.
+    #[serde(with = "extended_f64")]
+    pub residual_max: f64,
+    /// The ridge used.
+    #[serde(with = "extended_f64")]
+    pub ridge: f64,
+    /// The rcond used.
+    #[serde(with = "extended_f64")]
+    pub rcond: f64,
+    /// All `min(N, p)` singular values of `X`, largest first.
+    pub singular_values: Vec<f64>,
+}
+
+/// JSON has no infinity, and serde_json would write `null` and then fail to read it back;
+/// a rank-deficient fit has an infinite condition number, so non-finite values are
+/// written as the strings `"inf"`, `"-inf"`, `"nan"`.
+mod extended_f64 {
+    use serde::{de, Deserializer, Serializer};
+    use std::fmt;
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_f64(*v)
+        } else if v.is_nan() {
+            s.serialize_str("nan")
+        } else if *v > 0.0 {
+            s.serialize_str("inf")
+        } else {
+            s.serialize_str("-inf")
+        }
+    }
+
+    struct Visitor;
+
+    impl de::Visitor<'_> for Visitor {
+        type Value = f64;
+
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            f.write_str("a number or one of \"inf\", \"-inf\", \"nan\"")
+        }
+
+        fn visit_f64<E: de::Error>(self, v: f64) -> Result<f64, E> {
+            Ok(v)
+        }
+
+        fn visit_u64<E: de::Error>(self, v: u64) -> Result<f64, E> {
+            Ok(v as f64)
+        }
+
+        fn visit_i64<E: de::Error>(self, v: i64) -> Result<f64, E> {
+            Ok(v as f64)
+        }
+
+        fn visit_str<E: de::Error>(self, v: &str) -> Result<f64, E> {
+            match v {
+                "inf" => Ok(f64::INFINITY),
+                "-inf" => Ok(f64::NEG_INFINITY),
+                "nan" => Ok(f64::NAN),
+                _ => Err(E::invalid_value(de::Unexpected::Str(v), &self)),
+            }
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        d.deserialize_any(Visitor)
+    }
+}
+
+/// Orthonormal basis of the row space of the design matrix `X`: the directions of
+/// `(A | b)` that the equations identify. Directions orthogonal to it can be changed
+/// without changing any fitted value.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RowSpace {
+    dim: usize,
+    rank: usize,
+    /// Row-major `dim x rank`: the first `rank` right singular vectors of `X`.
+    basis: Vec<f64>,
+}
+
+impl RowSpace {
+    /// Dimension of the ambient space (`unknowns_per_row`).
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Dimension of the identified subspace.
+    pub fn rank(&self) -> usize {
+        self.rank
+    }
+
+    /// Row-major `dim x rank` orthonormal basis `V_r`.
+    pub fn basis(&self) -> &[f64] {
+        &self.basis
+    }
+
+    /// The row-major `dim x dim` orthogonal projector `P = V_r V_r^T`.
+    pub fn projector(&self) -> Vec<f64> {
+        let (p, r) = (self.dim, self.rank);
+        let mut out = vec![0.0; p * p];
+        for i in 0..p {
+            for j in 0..p {
+                out[i * p + j] = (0..r).map(|k| self.basis[i * r + k] * self.basis[j * r + k]).sum();
+            }
+        }
+        out
+    }
+
+    /// `P v`: the part of `v` (length `dim`) that lies in the identified subspace.
+    pub fn project(&self, v: &[f64]) -> Result<Vec<f64>, FitError> {
+        check_len("v", v, self.dim)?;
+        let (p, r) = (self.dim, self.rank);
+        let coef: Vec<f64> =
+            (0..r).map(|k| (0..p).map(|i| self.basis[i * r + k] * v[i]).sum()).collect();
+        Ok((0..p).map(|i| (0..r).map(|k| self.basis[i * r + k] * coef[k]).sum()).collect())
+    }
+}
+
+/// A fitted linear (or affine) undo map `phi_S = A phi_T (+ b)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LinFit {
+    /// Source feature dimension (rows of `a`).
+    pub d_s: usize,
+    /// Target feature dimension (columns of `a`).
+    pub d_t: usize,
+    /// Row-major `d_s x d_t` matrix `A`.
+    pub a: Vec<f64>,
+    /// Per-step bias `b` (length `d_s`) in affine mode.
+    pub b: Option<Vec<f64>>,
+    /// Conditioning and residuals.
+    pub diagnostics: FitDiagnostics,
+    /// What the data identifies: the row space of `X` in the coordinates
+    /// `(phi_T components, bias)`; see [`undo_error_max`].
+    pub row_space: RowSpace,
+}
+
+impl LinFit {
+    /// `A phi_t (+ b)` for one target feature vector.
+    pub fn lift(&self, phi_t: &[f64]) -> Result<Vec<f64>, FitError> {
+        check_len("phi_t", phi_t, self.d_t)?;
+        lift(&self.a, self.b.as_deref(), phi_t)
+    }
+}
+
+/// Solves the stacked equations; see the [module docs](self) for the method.
+pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError> {
+    if opts.affine != eq.affine {
+        return Err(FitError::AffineMismatch { options: opts.affine, equations: eq.affine });
+    }
+    if !(opts.ridge.is_finite() && opts.ridge >= 0.0) {
+        return Err(FitError::InvalidRidge { ridge: opts.ridge });
+    }
+    if !(opts.rcond >= 0.0 && opts.rcond < 1.0) {
+        return Err(FitError::InvalidRcond { rcond: opts.rcond });
+    }
+    let n = eq.rows();
+    if n == 0 {
+        return Err(FitError::NoEquations);
+    }
+    let (d_s, d_t, p) = (eq.d_s, eq.d_t, eq.unknowns_per_row());
+
+    let x = Mat::<f64>::from_fn(n, p, |i, j| eq.x[i * p + j]);
+    let y = Mat::<f64>::from_fn(n, d_s, |i, j| eq.y[i * d_s + j]);
+    let svd = x.thin_svd().map_err(|_| FitError::SvdNoConvergence { rows: n, cols: p })?;
+    let s: Vec<f64> = svd.S().column_vector().iter().copied().collect();
+    let s_max = s.first().copied().unwrap_or(0.0);
+    let cutoff = opts.rcond * s_max;
+    // Sorted largest first, so the kept values are a prefix.
+    let rank = s.iter().take_while(|&&v| v > cutoff && v > 0.0).count();
+
+    let u_r = svd.U().subcols(0, rank);
+    let v_r = svd.V().subcols(0, rank);
+    let mut coef = u_r.transpose() * y.as_ref();
+    for (i, &si) in s.iter().take(rank).enumerate() {
+        let f = si / (si * si + opts.ridge);
+        for j in 0..d_s {
+            coef[(i, j)] *= f;
+        }
+    }
+    let w = v_r * coef.as_ref();
+
+    let pred = x.as_ref() * w.as_ref();
+    let (mut sq, mut residual_max) = (0.0f64, 0.0f64);
+    for j in 0..d_s {
+        for i in 0..n {
+            let r = y[(i, j)] - pred[(i, j)];
+            sq += r * r;
+            residual_max = residual_max.max(r.abs());
+        }
+    }
+    let residual_rms = (sq / (n * d_s) as f64).sqrt();
+
+    let nf = n as f64;
+    let lambda_max = s_max * s_max / nf;
+    let lambda_min = if n < p { 0.0 } else { s[p - 1] * s[p - 1] / nf };
+    let condition_number = if rank < p { f64::INFINITY } else { lambda_max / lambda_min };
+
+    let a: Vec<f64> = (0..d_s).flat_map(|i| (0..d_t).map(move |j| (i, j))).map(|(i, j)| w[(j, i)]).collect();
+    let b = eq.affine.then(|| (0..d_s).map(|i| w[(d_t, i)]).collect());
+    let basis = (0..p).flat_map(|i| (0..rank).map(move |k| (i, k))).map(|(i, k)| v_r[(i, k)]).collect();
+
+    Ok(LinFit {
+        d_s,
+        d_t,
+        a,
+        b,
+        diagnostics: FitDiagnostics {
+            equations: n,
+            jobs: eq.jobs,
+            unknowns_per_row: p,
+            lambda_min,
+            lambda_max,
+            condition_number,
+            rank,
+            underdetermined: n < p,
+            residual_rms,
+            residual_max,
+            ridge: opts.ridge,
+            rcond: opts.rcond,
+            singular_values: s,
+        },
+        row_space: RowSpace { dim: p, rank, basis },
+    })
+}
+
+/// How far an estimated undo map is from a reference one (e.g. the ground truth known
+/// in tests). A measurement, not an error type.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct UndoError {
+    /// Largest absolute entry of `A_hat - A_star` and `b_hat - b_star`.
+    pub max_abs: f64,
+    /// Largest absolute entry of `[A_hat - A_star | b_hat - b_star] P`, with `P` the
+    /// projector onto the row space of the fit's design matrix: the error in the
+    /// directions the data identifies. Equals `max_abs` when `X` has full column rank.
+    pub max_abs_identifiable: f64,
+}
+
+/// Compares `(a_hat, b_hat)` with `(a_star, b_star)` (row-major `fit.d_s x fit.d_t`
+/// matrices, biases of length `fit.d_s`), using `fit` only for its dimensions and
+/// [`LinFit::row_space`].
+///
+/// A missing bias counts as zero when the other one is given, because a linear map is an
+/// affine one with `b = 0`. For an affine fit the bias is one more coordinate of the row
+/// space (the design column `h`), so an error in `A` that the data cannot tell apart from
+/// one in `b` is not identifiable either. For a linear fit there is no bias coordinate to
+/// project on, so a bias difference counts in full in both numbers.
+pub fn undo_error_max(
+    a_hat: &[f64],
+    b_hat: Option<&[f64]>,
+    a_star: &[f64],
+    b_star: Option<&[f64]>,
+    fit: &LinFit,
+) -> Result<UndoError, FitError> {
+    let (d_s, d_t) = (fit.d_s, fit.d_t);
+    check_len("a_hat", a_hat, d_s * d_t)?;
+    check_len("a_star", a_star, d_s * d_t)?;
+    let zeros = vec![0.0; d_s];
+    let with_bias = b_hat.is_some() || b_star.is_some();
+    let b_hat = b_hat.unwrap_or(&zeros);
+    let b_star = b_star.unwrap_or(&zeros);
+    check_len("b_hat", b_hat, d_s)?;
+    check_len("b_star", b_star, d_s)?;
+
+    let p = fit.row_space.dim;
+    if p != d_t && p != d_t + 1 {
+        return Err(FitError::Length { what: "fit.row_space", expected: d_t, got: p });
+    }
+    let affine = p == d_t + 1;
+    let mut max_abs = 0.0f64;
+    let mut max_abs_identifiable = 0.0f64;
+    let mut row = vec![0.0; p];
+    for i in 0..d_s {
+        for j in 0..d_t {
+            row[j] = a_hat[i * d_t + j] - a_star[i * d_t + j];
+        }
+        let db = b_hat[i] - b_star[i];
+        if affine {
+            row[d_t] = db;
+        }
+        if with_bias {
+            max_abs = max_abs.max(db.abs());
+            if !affine {
+                max_abs_identifiable = max_abs_identifiable.max(db.abs());
+            }
+        }
+        max_abs = row[..d_t].iter().fold(max_abs, |m, v| m.max(v.abs()));
+        let projected = fit.row_space.project(&row)?;
+        max_abs_identifiable = projected.iter().fold(max_abs_identifiable, |m, v| m.max(v.abs()));
+    }
+    Ok(UndoError { max_abs, max_abs_identifiable })
+}
+
+/// `A phi_t (+ b)` for one vector; `a` is row-major with `phi_t.len()` columns.
+pub fn lift(a: &[f64], b: Option<&[f64]>, phi_t: &[f64]) -> Result<Vec<f64>, FitError> {
+    let d_t = phi_t.len();
+    if d_t == 0 || a.len() % d_t != 0 {
+        return Err(FitError::RaggedRows { what: "a", len: a.len(), row_len: d_t });
+    }
+    let mut out = vec![0.0; a.len() / d_t];
+    lift_into(a, b, phi_t, &mut out)?;
+    Ok(out)
+}
+
+/// Allocation-free [`lift`]: writes `A phi_t (+ b)` into `out` (length `d_s`), with `a`
+/// row-major `out.len() x phi_t.len()`.
+pub fn lift_into(a: &[f64], b: Option<&[f64]>, phi_t: &[f64], out: &mut [f64]) -> Result<(), FitError> {
+    let (d_s, d_t) = (out.len(), phi_t.len());
+    check_len("a", a, d_s * d_t)?;
+    if let Some(b) = b {
+        check_len("b", b, d_s)?;
+    }
+    for (i, o) in out.iter_mut().enumerate() {
+        let dot: f64 = a[i * d_t..(i + 1) * d_t].iter().zip(phi_t).map(|(x, y)| x * y).sum();
+        *o = dot + b.map_or(0.0, |b| b[i]);
+    }
+    Ok(())
+}

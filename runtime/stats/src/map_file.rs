@@ -1,0 +1,392 @@
+//! The undo-map file: a fitted map plus what is needed to judge and reuse it.
+//!
+//! JSON, one object, `format = "lumos-undo-map"`, `version = 1`, `kind = "linear"`.
+//! [`UndoMap::save`] writes atomically (temporary file in the same directory, fsync,
+//! rename), so a reader never sees a half-written map. [`UndoMap::load`] checks every
+//! field and names the file and the field in its errors.
+
+use std::fs::{self, OpenOptions};
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+
+use crate::fit::{FitDiagnostics, LinFit};
+
+/// Value of the `format` field.
+pub const FORMAT: &str = "lumos-undo-map";
+/// The only `version` this build reads and writes.
+pub const VERSION: u32 = 1;
+/// Value of the `kind` field for a linear (or affine) map.
+pub const KIND_LINEAR: &str = "linear";
+
+/// A stored undo map `phi_S = A phi_T (+ b)` for one target task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UndoMap {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Always [`VERSION`].
+    pub version: u32,
+    /// Always [`KIND_LINEAR`].
+    pub kind: String,
+    /// Target task the map was fitted on.
+    pub task: String,
+    /// Source task whose policy the lifted observations feed.
+    pub source: String,
+    /// Target feature dimension (columns of `a`).
+    pub d_t: usize,
+    /// Source feature dimension (rows of `a`).
+    pub d_s: usize,
+    /// Whether `b` is present.
+    pub affine: bool,
+    /// `d_s` rows of `d_t` entries.
+    pub a: Vec<Vec<f64>>,
+    /// Per-step bias, `d_s` entries; present exactly when `affine`.
+    pub b: Option<Vec<f64>>,
+    /// Diagnostics of the fit that produced the map.
+    pub diagnostics: FitDiagnostics,
+    /// Accepted target observations the fit used.
+    pub target_samples: u64,
+    /// Creation time, RFC 3339 UTC.
+    pub created: String,
+    /// Free-form provenance (run configuration, seeds, ...).
+    #[serde(default)]
+    pub metadata: Value,
+}
+
+/// Errors of reading, writing, validating and checking undo-map files.
+#[derive(Debug, thiserror::Error)]
+pub enum MapFileError {
+    /// The file could not be read.
+    #[error("undo map {}: cannot read: {source}", .path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: io::Error,
+    },
+    /// The file (or its temporary sibling) could not be written or renamed.
+    #[error("undo map {}: cannot write: {source}", .path.display())]
+    Write {
+        /// The destination file.
+        path: PathBuf,
+        /// The I/O error.
+        source: io::Error,
+    },
+    /// The file is not a JSON object (syntax error, truncation, wrong top-level type).
+    #[error("undo map {}: invalid JSON: {source}", .path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The parser's error, with line and column.
+        source: serde_json::Error,
+    },
+    /// A field is missing, unknown, of the wrong type, or inconsistent with the others.
+    #[error("undo map {}: field `{field}` {problem}", location(.path))]
+    Invalid {
+        /// The file, or `None` for a map validated in memory.
+        path: Option<PathBuf>,
+        /// The field (dotted for nested ones).
+        field: String,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// A valid map that was fitted for something else.
+    #[error("undo map for task `{map_task}`: field `{field}` is {got}, expected {expected}")]
+    Incompatible {
+        /// The map's own `task`.
+        map_task: String,
+        /// The field that disagrees (`task`, `d_t`, `d_s`).
+        field: &'static str,
+        /// What the caller needs.
+        expected: String,
+        /// What the map holds.
+        got: String,
+    },
+}
+
+fn location(path: &Option<PathBuf>) -> String {
+    match path {
+        Some(p) => p.display().to_string(),
+        None => "(in memory)".to_string(),
+    }
+}
+
+const FIELDS: &[&str] = &[
+    "format",
+    "version",
+    "kind",
+    "task",
+    "source",
+    "d_t",
+    "d_s",
+    "affine",
+    "a",
+    "b",
+    "diagnostics",
+    "target_samples",
+    "created",
+    "metadata",
+];
+
+struct Problem {
+    field: String,
+    problem: String,
+}
+
+fn problem(field: impl Into<String>, problem: impl Into<String>) -> Problem {
+    Problem { field: field.into(), problem: problem.into() }
+}
+
+/// serde_json's errors from `from_slice::<UndoMap>` do not say which field failed, so
+/// `load` decodes the object field by field instead.
+fn take<T: DeserializeOwned>(obj: &mut Map<String, Value>, field: &'static str) -> Result<T, Problem> {
+    let value = obj.remove(field).ok_or_else(|| problem(field, "is missing"))?;
+    serde_json::from_value(value).map_err(|e| problem(field, format!("is invalid: {e}")))
+}
+
+fn decode(value: Value) -> Result<UndoMap, Problem> {
+    let Value::Object(mut obj) = value else {
+        return Err(problem("(top level)", "is not a JSON object"));
+    };
+    if let Some(unknown) = obj.keys().find(|k| !FIELDS.contains(&k.as_str())) {
+        return Err(problem(unknown.clone(), format!("is not a known field (known: {})", FIELDS.join(", "))));
+    }
+    let b: Option<Vec<f64>> = match obj.remove("b") {
+        None | Some(Value::Null) => None,
+        Some(v) => Some(serde_json::from_value(v).map_err(|e| problem("b", format!("is invalid: {e}")))?),
+    };
+    Ok(UndoMap {
+        format: take(&mut obj, "format")?,
+        version: take(&mut obj, "version")?,
+        kind: take(&mut obj, "kind")?,
+        task: take(&mut obj, "task")?,
+        source: take(&mut obj, "source")?,
+        d_t: take(&mut obj, "d_t")?,
+        d_s: take(&mut obj, "d_s")?,
+        affine: take(&mut obj, "affine")?,
+        a: take(&mut obj, "a")?,
+        b,
+        diagnostics: take(&mut obj, "diagnostics")?,
+        target_samples: take(&mut obj, "target_samples")?,
+        created: take(&mut obj, "created")?,
+        metadata: obj.remove("metadata").unwrap_or(Value::Null),
+    })
+}
+
+fn first_non_finite(v: &[f64]) -> Option<usize> {
+    v.iter().position(|x| !x.is_finite())
+}
+
+static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+impl UndoMap {
+    /// A map from a fit, stamped with the current time.
+    pub fn from_fit(
+        task: impl Into<String>,
+        source: impl Into<String>,
+        fit: &LinFit,
+        target_samples: u64,
+        metadata: Value,
+    ) -> Self {
+        let d_t = fit.d_t;
+        Self {
+            format: FORMAT.to_string(),
+            version: VERSION,
+            kind: KIND_LINEAR.to_string(),
+            task: task.into(),
+            source: source.into(),
+            d_t,
+            d_s: fit.d_s,
+            affine: fit.b.is_some(),
+            a: fit.a.chunks(d_t.max(1)).map(<[f64]>::to_vec).collect(),
+            b: fit.b.clone(),
+            diagnostics: fit.diagnostics.clone(),
+            target_samples,
+            created: now_rfc3339(),
+            metadata,
+        }
+    }
+
+    /// `a` flattened row-major (`d_s x d_t`), the layout of [`crate::fit::lift`].
+    pub fn a_row_major(&self) -> Vec<f64> {
+        self.a.concat()
+    }
+
+    fn check(&self) -> Result<(), Problem> {
+        if self.format != FORMAT {
+            return Err(problem("format", format!("is `{}`, expected `{FORMAT}`", self.format)));
+        }
+        if self.version != VERSION {
+            return Err(problem("version", format!("is {}, expected {VERSION}", self.version)));
+        }
+        if self.kind != KIND_LINEAR {
+            return Err(problem("kind", format!("is `{}`, expected `{KIND_LINEAR}`", self.kind)));
+        }
+        if self.d_t == 0 {
+            return Err(problem("d_t", "is 0, expected a positive dimension"));
+        }
+        if self.d_s == 0 {
+            return Err(problem("d_s", "is 0, expected a positive dimension"));
+        }
+        if self.a.len() != self.d_s {
+            return Err(problem("a", format!("has {} rows, expected d_s = {}", self.a.len(), self.d_s)));
+        }
+        for (i, row) in self.a.iter().enumerate() {
+            if row.len() != self.d_t {
+                return Err(problem("a", format!("row {i} has {} entries, expected d_t = {}", row.len(), self.d_t)));
+            }
+            if let Some(j) = first_non_finite(row) {
+                return Err(problem("a", format!("row {i} entry {j} is not finite")));
+            }
+        }
+        match (&self.b, self.affine) {
+            (None, true) => {
+                return Err(problem("b", format!("is missing, expected d_s = {} entries since `affine` is true", self.d_s)))
+            }
+            (Some(_), false) => return Err(problem("b", "is present but `affine` is false")),
+            (Some(b), true) if b.len() != self.d_s => {
+                return Err(problem("b", format!("has {} entries, expected d_s = {}", b.len(), self.d_s)))
+            }
+            (Some(b), true) => {
+                if let Some(j) = first_non_finite(b) {
+                    return Err(problem("b", format!("entry {j} is not finite")));
+                }
+            }
+            (None, false) => {}
+        }
+        let p = self.d_t + usize::from(self.affine);
+        if self.diagnostics.unknowns_per_row != p {
+            return Err(problem(
+                "diagnostics.unknowns_per_row",
+                format!("is {}, expected d_t + affine = {p}", self.diagnostics.unknowns_per_row),
+            ));
+        }
+        Ok(())
+    }
+
+    fn check_at(&self, path: Option<&Path>) -> Result<(), MapFileError> {
+        self.check().map_err(|Problem { field, problem }| MapFileError::Invalid {
+            path: path.map(Path::to_path_buf),
+            field,
+            problem,
+        })
+    }
+
+    /// Checks the invariants [`load`](Self::load) enforces (format, version, kind, shapes
+    /// of `a` and `b`, finiteness).
+    pub fn validate(&self) -> Result<(), MapFileError> {
+        self.check_at(None)
+    }
+
+    /// Reads and validates a map file.
+    pub fn load(path: impl AsRef<Path>) -> Result<UndoMap, MapFileError> {
+        let path = path.as_ref();
+        let bytes = fs::read(path).map_err(|source| MapFileError::Read { path: path.to_path_buf(), source })?;
+        let value: Value =
+            serde_json::from_slice(&bytes).map_err(|source| MapFileError::Parse { path: path.to_path_buf(), source })?;
+        let map = decode(value).map_err(|Problem { field, problem }| MapFileError::Invalid {
+            path: Some(path.to_path_buf()),
+            field,
+            problem,
+        })?;
+        map.check_at(Some(path))?;
+        Ok(map)
+    }
+
+    /// Validates, then writes the map to `path` atomically: a temporary file in the same
+    /// directory is written, fsynced and renamed over `path`, so readers see the old map
+    /// or the new one, never a mixture. On failure the temporary file is removed.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<(), MapFileError> {
+        let path = path.as_ref();
+        self.check_at(Some(path))?;
+        let write_err = |source| MapFileError::Write { path: path.to_path_buf(), source };
+        let mut json = serde_json::to_vec_pretty(self).map_err(|e| write_err(io::Error::other(e)))?;
+        json.push(b'\n');
+        let file_name = path
+            .file_name()
+            .ok_or_else(|| write_err(io::Error::new(io::ErrorKind::InvalidInput, "path has no file name")))?;
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        // Same directory, so the rename cannot cross filesystems; pid and counter keep
+        // concurrent writers from sharing a temporary file.
+        let tmp = dir.join(format!(
+            ".{}.tmp-{}-{}",
+            file_name.to_string_lossy(),
+            std::process::id(),
+            TEMP_COUNTER.fetch_add(1, Ordering::Relaxed)
+        ));
+        let result = (|| {
+            let mut f = OpenOptions::new().write(true).create_new(true).open(&tmp)?;
+            f.write_all(&json)?;
+            f.sync_all()?;
+            drop(f);
+            fs::rename(&tmp, path)
+        })();
+        if let Err(source) = result {
+            let _ = fs::remove_file(&tmp);
+            return Err(write_err(source));
+        }
+        // Makes the rename itself durable; some filesystems refuse to sync a directory,
+        // and the map is already in place, so a failure here is not worth reporting.
+        if let Ok(d) = fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    }
+
+    /// Checks that the map was fitted for target `task` with these dimensions.
+    pub fn check_compatible(&self, task: &str, d_t: usize, d_s: usize) -> Result<(), MapFileError> {
+        let incompatible = |field, expected: String, got: String| MapFileError::Incompatible {
+            map_task: self.task.clone(),
+            field,
+            expected,
+            got,
+        };
+        if self.task != task {
+            return Err(incompatible("task", format!("`{task}`"), format!("`{}`", self.task)));
+        }
+        if self.d_t != d_t {
+            return Err(incompatible("d_t", d_t.to_string(), self.d_t.to_string()));
+        }
+        if self.d_s != d_s {
+            return Err(incompatible("d_s", d_s.to_string(), self.d_s.to_string()));
+        }
+        Ok(())
+    }
+}
+
+/// Current UTC time as `YYYY-MM-DDTHH:MM:SSZ`, without a date-time dependency.
+fn now_rfc3339() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    format_rfc3339(secs)
+}
+
+pub(crate) fn format_rfc3339(secs: u64) -> String {
+    let days = (secs / 86_400) as i64;
+    let rem = secs % 86_400;
+    // Howard Hinnant's days-to-civil conversion.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}

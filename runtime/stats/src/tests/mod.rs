@@ -1,0 +1,4 @@
+mod accumulate;
+mod fit;
+mod map_file;
+mod util;

@@ -1,0 +1,1 @@
+"""Example user targets (used by the tests)."""
