@@ -596,7 +596,7 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
                     chunk.steps_seen[sb..sb + ns].iter_mut().for_each(|s| *s = true);
                     let a = acc.get_mut(&(chunk.job, role)).expect("accumulator per job and role");
                     match a.add_batch(sb, ns, h.num_worlds as usize, payload) {
-                        Ok(BatchOutcome::Accepted) => acct.accumulated += samples,
+                        Ok(BatchOutcome::Accepted { .. }) => acct.accumulated += samples,
                         Ok(BatchOutcome::Rejected { .. }) => acct.rejected.nonfinite += samples,
                         Err(e) => return Err(CalibrateError::Fit(e.to_string())),
                     }
@@ -669,7 +669,8 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
     // --- verify against the ground truth, only now that the fit is done.
     let (err_id, err_raw) = match task.spec.as_ref().and_then(|s| s.ground_truth_undo.as_ref()) {
         Some(gt) => {
-            let e = undo_error_max(&fit.a, fit.b.as_deref(), &gt.dense_a(), Some(&gt.bias), &fit);
+            let e = undo_error_max(&fit.a, fit.b.as_deref(), &gt.dense_a(), Some(&gt.bias), &fit)
+                .map_err(|e| CalibrateError::Fit(format!("verification against the ground truth: {e}")))?;
             (Some(e.max_abs_identifiable), Some(e.max_abs))
         }
         None => (None, None),
@@ -710,7 +711,7 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
         source_accounting: source,
         out: cfg.out.display().to_string(),
     };
-    let map = UndoMap::linear(&task.label, &task.source, d_t, d_s, &fit, report.target_samples, serde_json::to_value(&report).unwrap_or_default());
+    let map = UndoMap::from_fit(&task.label, &task.source, &fit, report.target_samples, serde_json::to_value(&report).unwrap_or_default());
     map.save(&cfg.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;
     Ok(report)
 }

@@ -118,8 +118,13 @@ pub enum AccumulateError {
 
 /// Per-step count, sum and sum of squares of the observations of one job.
 ///
-/// Serializes (serde) to its raw sums, so a checkpoint restores it bit for bit; the
-/// deserializer checks that the vector lengths agree with `horizon` and `dim`.
+/// Batches may arrive in any order and cut into any step slices: the statistics are sums,
+/// so the result is the same up to f64 rounding (bit-identical whenever the partial sums
+/// are exactly representable, e.g. for f32 inputs of moderate dynamic range).
+///
+/// Serializes (serde) to its raw sums, so a checkpoint restores it bit for bit (with
+/// serde_json, whose `float_roundtrip` feature this crate enables); the deserializer
+/// checks that the vector lengths agree with `horizon` and `dim`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "StepAccumulatorRepr")]
 pub struct StepAccumulator {
@@ -158,7 +163,11 @@ impl TryFrom<StepAccumulatorRepr> for StepAccumulator {
         ];
         for (field, expected, got) in expected {
             if got != expected {
-                return Err(AccumulateError::Mismatch { field, expected, got });
+                return Err(AccumulateError::Mismatch {
+                    field,
+                    expected,
+                    got,
+                });
             }
         }
         Ok(Self {
@@ -180,10 +189,55 @@ fn first_non_finite(data: &[f32]) -> Option<usize> {
     for (ci, chunk) in data.chunks(CHUNK).enumerate() {
         let bad = chunk.iter().fold(false, |acc, x| acc | !x.is_finite());
         if bad {
-            return chunk.iter().position(|x| !x.is_finite()).map(|i| ci * CHUNK + i);
+            return chunk
+                .iter()
+                .position(|x| !x.is_finite())
+                .map(|i| ci * CHUNK + i);
         }
     }
     None
+}
+
+/// Lanes of one register-resident block of partial sums.
+const LANES: usize = 8;
+
+/// Adds the sums and sums of squares of the rows of `block` (`[worlds][dim]`) to `sum`
+/// and `sq`.
+///
+/// Summing straight into `sum` would store and reload every element once per world
+/// (the compiler cannot keep a runtime-length slice in registers); instead each block of
+/// `LANES` components is summed over all worlds in fixed-size locals, which stay in
+/// vector registers, and written back once.
+fn accumulate_step(block: &[f32], dim: usize, sum: &mut [f64], sq: &mut [f64]) {
+    let mut k0 = 0;
+    while k0 < dim {
+        let width = (dim - k0).min(LANES);
+        let mut s = [0.0f64; LANES];
+        let mut q = [0.0f64; LANES];
+        if width == LANES {
+            for row in block.chunks_exact(dim) {
+                let x = &row[k0..k0 + LANES];
+                for i in 0..LANES {
+                    let v = f64::from(x[i]);
+                    s[i] += v;
+                    q[i] += v * v;
+                }
+            }
+        } else {
+            for row in block.chunks_exact(dim) {
+                for (i, &x) in row[k0..k0 + width].iter().enumerate() {
+                    let v = f64::from(x);
+                    s[i] += v;
+                    q[i] += v * v;
+                }
+            }
+        }
+        for i in 0..width {
+            sum[k0 + i] += s[i];
+            sq[k0 + i] += q[i];
+        }
+        k0 += width;
+    }
 }
 
 impl StepAccumulator {
@@ -224,16 +278,30 @@ impl StepAccumulator {
         data: &[f32],
     ) -> Result<BatchOutcome, AccumulateError> {
         let dim = self.dim;
-        let overflow = AccumulateError::ShapeOverflow { num_steps, num_worlds, dim };
+        let overflow = AccumulateError::ShapeOverflow {
+            num_steps,
+            num_worlds,
+            dim,
+        };
         let per_step = num_worlds.checked_mul(dim).ok_or(overflow.clone())?;
         let expected = num_steps.checked_mul(per_step).ok_or(overflow)?;
         if data.len() != expected {
-            return Err(AccumulateError::DataLength { got: data.len(), expected, num_steps, num_worlds, dim });
+            return Err(AccumulateError::DataLength {
+                got: data.len(),
+                expected,
+                num_steps,
+                num_worlds,
+                dim,
+            });
         }
         let step_end = step_begin
             .checked_add(num_steps)
             .filter(|&end| end <= self.horizon)
-            .ok_or(AccumulateError::StepRange { step_begin, num_steps, horizon: self.horizon })?;
+            .ok_or(AccumulateError::StepRange {
+                step_begin,
+                num_steps,
+                horizon: self.horizon,
+            })?;
         let worlds = num_worlds as u64;
         // Checked before any write so that an overflow cannot leave a half-added batch.
         for step in step_begin..step_end {
@@ -242,27 +310,28 @@ impl StepAccumulator {
             }
         }
         if let Some(first_index) = first_non_finite(data) {
-            return Ok(BatchOutcome::Rejected { reason: RejectReason::NonFinite { first_index } });
+            return Ok(BatchOutcome::Rejected {
+                reason: RejectReason::NonFinite { first_index },
+            });
         }
 
-        if dim > 0 {
-            for (s, block) in data.chunks_exact(per_step.max(1)).enumerate() {
+        if per_step > 0 {
+            for (s, block) in data.chunks_exact(per_step).enumerate() {
                 let t = step_begin + s;
-                let sum = &mut self.sums[t * dim..(t + 1) * dim];
-                let sq = &mut self.sumsq[t * dim..(t + 1) * dim];
-                for row in block.chunks_exact(dim) {
-                    for ((acc, acc2), &x) in sum.iter_mut().zip(sq.iter_mut()).zip(row) {
-                        let x = f64::from(x);
-                        *acc += x;
-                        *acc2 += x * x;
-                    }
-                }
+                accumulate_step(
+                    block,
+                    dim,
+                    &mut self.sums[t * dim..(t + 1) * dim],
+                    &mut self.sumsq[t * dim..(t + 1) * dim],
+                );
             }
         }
         for count in &mut self.counts[step_begin..step_end] {
             *count += worlds;
         }
-        Ok(BatchOutcome::Accepted { samples: worlds.saturating_mul(num_steps as u64) })
+        Ok(BatchOutcome::Accepted {
+            samples: worlds.saturating_mul(num_steps as u64),
+        })
     }
 
     /// Accepted observations per step (length `horizon`).
@@ -272,12 +341,17 @@ impl StepAccumulator {
 
     /// Total accepted observations (the sum of [`counts`](Self::counts)).
     pub fn samples(&self) -> u64 {
-        self.counts.iter().fold(0u64, |acc, &c| acc.saturating_add(c))
+        self.counts
+            .iter()
+            .fold(0u64, |acc, &c| acc.saturating_add(c))
     }
 
     fn check_step(&self, step: usize) -> Result<u64, AccumulateError> {
         if step >= self.horizon {
-            return Err(AccumulateError::StepOutOfRange { step, horizon: self.horizon });
+            return Err(AccumulateError::StepOutOfRange {
+                step,
+                horizon: self.horizon,
+            });
         }
         match self.counts[step] {
             0 => Err(AccumulateError::EmptyStep { step }),
@@ -288,7 +362,10 @@ impl StepAccumulator {
     /// Elementwise mean of the observations of step `t`.
     pub fn mean(&self, t: usize) -> Result<Vec<f64>, AccumulateError> {
         let n = self.check_step(t)? as f64;
-        Ok(self.sums[t * self.dim..(t + 1) * self.dim].iter().map(|s| s / n).collect())
+        Ok(self.sums[t * self.dim..(t + 1) * self.dim]
+            .iter()
+            .map(|s| s / n)
+            .collect())
     }
 
     /// Elementwise unbiased sample variance of the observations of step `t`; infinite
@@ -333,7 +410,8 @@ impl StepAccumulator {
     pub fn feature_sum_variance(&self) -> Result<Vec<f64>, AccumulateError> {
         self.prefix_sums(|t| {
             let n = self.counts.get(t).copied().unwrap_or(0) as f64;
-            self.variance(t).map(|v| v.into_iter().map(|x| x / n).collect())
+            self.variance(t)
+                .map(|v| v.into_iter().map(|x| x / n).collect())
         })
     }
 
@@ -357,10 +435,18 @@ impl StepAccumulator {
     /// checkpoint) into `self`. On error `self` is unchanged.
     pub fn merge(&mut self, other: &StepAccumulator) -> Result<(), AccumulateError> {
         if other.horizon != self.horizon {
-            return Err(AccumulateError::Mismatch { field: "horizon", expected: self.horizon, got: other.horizon });
+            return Err(AccumulateError::Mismatch {
+                field: "horizon",
+                expected: self.horizon,
+                got: other.horizon,
+            });
         }
         if other.dim != self.dim {
-            return Err(AccumulateError::Mismatch { field: "dim", expected: self.dim, got: other.dim });
+            return Err(AccumulateError::Mismatch {
+                field: "dim",
+                expected: self.dim,
+                got: other.dim,
+            });
         }
         for (step, (a, b)) in self.counts.iter().zip(&other.counts).enumerate() {
             if a.checked_add(*b).is_none() {

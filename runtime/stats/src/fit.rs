@@ -29,7 +29,11 @@ pub struct LinFitOptions {
 
 impl Default for LinFitOptions {
     fn default() -> Self {
-        Self { affine: false, ridge: 0.0, rcond: 1e-10 }
+        Self {
+            affine: false,
+            ridge: 0.0,
+            rcond: 1e-10,
+        }
     }
 }
 
@@ -78,7 +82,9 @@ pub enum FitError {
     #[error("no equations to fit")]
     NoEquations,
     /// `LinFitOptions::affine` disagrees with how the equations were built.
-    #[error("options say affine = {options} but the equations were built with affine = {equations}")]
+    #[error(
+        "options say affine = {options} but the equations were built with affine = {equations}"
+    )]
     AffineMismatch {
         /// `LinFitOptions::affine`.
         options: bool,
@@ -128,7 +134,11 @@ fn check_len(what: &'static str, v: &[f64], expected: usize) -> Result<(), FitEr
     if v.len() == expected {
         Ok(())
     } else {
-        Err(FitError::Length { what, expected, got: v.len() })
+        Err(FitError::Length {
+            what,
+            expected,
+            got: v.len(),
+        })
     }
 }
 
@@ -149,7 +159,14 @@ impl Equations {
     /// No equations yet, for source features of `d_s` and target features of `d_t`
     /// components.
     pub fn new(d_s: usize, d_t: usize, affine: bool) -> Self {
-        Self { d_s, d_t, affine, jobs: 0, x: Vec::new(), y: Vec::new() }
+        Self {
+            d_s,
+            d_t,
+            affine,
+            jobs: 0,
+            x: Vec::new(),
+            y: Vec::new(),
+        }
     }
 
     /// Appends the `H` equations of one job: `source_psi` is the row-major `H x d_s`
@@ -160,14 +177,24 @@ impl Equations {
         if d_s == 0 || d_t == 0 {
             return Err(FitError::ZeroDimension { d_s, d_t });
         }
-        for (what, v, row_len) in [("source_psi", source_psi, d_s), ("target_psi", target_psi, d_t)] {
+        for (what, v, row_len) in [
+            ("source_psi", source_psi, d_s),
+            ("target_psi", target_psi, d_t),
+        ] {
             if v.len() % row_len != 0 {
-                return Err(FitError::RaggedRows { what, len: v.len(), row_len });
+                return Err(FitError::RaggedRows {
+                    what,
+                    len: v.len(),
+                    row_len,
+                });
             }
         }
         let (source_rows, target_rows) = (source_psi.len() / d_s, target_psi.len() / d_t);
         if source_rows != target_rows {
-            return Err(FitError::HorizonMismatch { source_rows, target_rows });
+            return Err(FitError::HorizonMismatch {
+                source_rows,
+                target_rows,
+            });
         }
         if source_rows == 0 {
             return Err(FitError::EmptyJob);
@@ -317,6 +344,11 @@ mod extended_f64 {
 /// Orthonormal basis of the row space of the design matrix `X`: the directions of
 /// `(A | b)` that the equations identify. Directions orthogonal to it can be changed
 /// without changing any fitted value.
+///
+/// For a linear fit this is the row space of the target feature sums. For an affine fit
+/// the bias is one more coordinate, so a target direction `u` that the data confounds
+/// with the bias (`X_T u` proportional to the column `h`) does not count as identified,
+/// even though it lies in the row space of `X_T` alone.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RowSpace {
     dim: usize,
@@ -347,7 +379,9 @@ impl RowSpace {
         let mut out = vec![0.0; p * p];
         for i in 0..p {
             for j in 0..p {
-                out[i * p + j] = (0..r).map(|k| self.basis[i * r + k] * self.basis[j * r + k]).sum();
+                out[i * p + j] = (0..r)
+                    .map(|k| self.basis[i * r + k] * self.basis[j * r + k])
+                    .sum();
             }
         }
         out
@@ -357,9 +391,12 @@ impl RowSpace {
     pub fn project(&self, v: &[f64]) -> Result<Vec<f64>, FitError> {
         check_len("v", v, self.dim)?;
         let (p, r) = (self.dim, self.rank);
-        let coef: Vec<f64> =
-            (0..r).map(|k| (0..p).map(|i| self.basis[i * r + k] * v[i]).sum()).collect();
-        Ok((0..p).map(|i| (0..r).map(|k| self.basis[i * r + k] * coef[k]).sum()).collect())
+        let coef: Vec<f64> = (0..r)
+            .map(|k| (0..p).map(|i| self.basis[i * r + k] * v[i]).sum())
+            .collect();
+        Ok((0..p)
+            .map(|i| (0..r).map(|k| self.basis[i * r + k] * coef[k]).sum())
+            .collect())
     }
 }
 
@@ -392,7 +429,10 @@ impl LinFit {
 /// Solves the stacked equations; see the [module docs](self) for the method.
 pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError> {
     if opts.affine != eq.affine {
-        return Err(FitError::AffineMismatch { options: opts.affine, equations: eq.affine });
+        return Err(FitError::AffineMismatch {
+            options: opts.affine,
+            equations: eq.affine,
+        });
     }
     if !(opts.ridge.is_finite() && opts.ridge >= 0.0) {
         return Err(FitError::InvalidRidge { ridge: opts.ridge });
@@ -408,7 +448,9 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
 
     let x = Mat::<f64>::from_fn(n, p, |i, j| eq.x[i * p + j]);
     let y = Mat::<f64>::from_fn(n, d_s, |i, j| eq.y[i * d_s + j]);
-    let svd = x.thin_svd().map_err(|_| FitError::SvdNoConvergence { rows: n, cols: p })?;
+    let svd = x
+        .thin_svd()
+        .map_err(|_| FitError::SvdNoConvergence { rows: n, cols: p })?;
     let s: Vec<f64> = svd.S().column_vector().iter().copied().collect();
     let s_max = s.first().copied().unwrap_or(0.0);
     let cutoff = opts.rcond * s_max;
@@ -440,11 +482,21 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
     let nf = n as f64;
     let lambda_max = s_max * s_max / nf;
     let lambda_min = if n < p { 0.0 } else { s[p - 1] * s[p - 1] / nf };
-    let condition_number = if rank < p { f64::INFINITY } else { lambda_max / lambda_min };
+    let condition_number = if rank < p {
+        f64::INFINITY
+    } else {
+        lambda_max / lambda_min
+    };
 
-    let a: Vec<f64> = (0..d_s).flat_map(|i| (0..d_t).map(move |j| (i, j))).map(|(i, j)| w[(j, i)]).collect();
+    let a: Vec<f64> = (0..d_s)
+        .flat_map(|i| (0..d_t).map(move |j| (i, j)))
+        .map(|(i, j)| w[(j, i)])
+        .collect();
     let b = eq.affine.then(|| (0..d_s).map(|i| w[(d_t, i)]).collect());
-    let basis = (0..p).flat_map(|i| (0..rank).map(move |k| (i, k))).map(|(i, k)| v_r[(i, k)]).collect();
+    let basis = (0..p)
+        .flat_map(|i| (0..rank).map(move |k| (i, k)))
+        .map(|(i, k)| v_r[(i, k)])
+        .collect();
 
     Ok(LinFit {
         d_s,
@@ -466,7 +518,11 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
             rcond: opts.rcond,
             singular_values: s,
         },
-        row_space: RowSpace { dim: p, rank, basis },
+        row_space: RowSpace {
+            dim: p,
+            rank,
+            basis,
+        },
     })
 }
 
@@ -510,7 +566,11 @@ pub fn undo_error_max(
 
     let p = fit.row_space.dim;
     if p != d_t && p != d_t + 1 {
-        return Err(FitError::Length { what: "fit.row_space", expected: d_t, got: p });
+        return Err(FitError::Length {
+            what: "fit.row_space",
+            expected: d_t,
+            got: p,
+        });
     }
     let affine = p == d_t + 1;
     let mut max_abs = 0.0f64;
@@ -532,32 +592,52 @@ pub fn undo_error_max(
         }
         max_abs = row[..d_t].iter().fold(max_abs, |m, v| m.max(v.abs()));
         let projected = fit.row_space.project(&row)?;
-        max_abs_identifiable = projected.iter().fold(max_abs_identifiable, |m, v| m.max(v.abs()));
+        max_abs_identifiable = projected
+            .iter()
+            .fold(max_abs_identifiable, |m, v| m.max(v.abs()));
     }
-    Ok(UndoError { max_abs, max_abs_identifiable })
+    Ok(UndoError {
+        max_abs,
+        max_abs_identifiable,
+    })
 }
 
 /// `A phi_t (+ b)` for one vector; `a` is row-major with `phi_t.len()` columns.
 pub fn lift(a: &[f64], b: Option<&[f64]>, phi_t: &[f64]) -> Result<Vec<f64>, FitError> {
     let d_t = phi_t.len();
-    if d_t == 0 || a.len() % d_t != 0 {
-        return Err(FitError::RaggedRows { what: "a", len: a.len(), row_len: d_t });
-    }
-    let mut out = vec![0.0; a.len() / d_t];
+    let d_s = a
+        .len()
+        .checked_div(d_t)
+        .filter(|d_s| d_s * d_t == a.len())
+        .ok_or(FitError::RaggedRows {
+            what: "a",
+            len: a.len(),
+            row_len: d_t,
+        })?;
+    let mut out = vec![0.0; d_s];
     lift_into(a, b, phi_t, &mut out)?;
     Ok(out)
 }
 
 /// Allocation-free [`lift`]: writes `A phi_t (+ b)` into `out` (length `d_s`), with `a`
 /// row-major `out.len() x phi_t.len()`.
-pub fn lift_into(a: &[f64], b: Option<&[f64]>, phi_t: &[f64], out: &mut [f64]) -> Result<(), FitError> {
+pub fn lift_into(
+    a: &[f64],
+    b: Option<&[f64]>,
+    phi_t: &[f64],
+    out: &mut [f64],
+) -> Result<(), FitError> {
     let (d_s, d_t) = (out.len(), phi_t.len());
     check_len("a", a, d_s * d_t)?;
     if let Some(b) = b {
         check_len("b", b, d_s)?;
     }
     for (i, o) in out.iter_mut().enumerate() {
-        let dot: f64 = a[i * d_t..(i + 1) * d_t].iter().zip(phi_t).map(|(x, y)| x * y).sum();
+        let dot: f64 = a[i * d_t..(i + 1) * d_t]
+            .iter()
+            .zip(phi_t)
+            .map(|(x, y)| x * y)
+            .sum();
         *o = dot + b.map_or(0.0, |b| b[i]);
     }
     Ok(())

@@ -19,8 +19,8 @@ pub mod map_file;
 
 pub use accumulate::{AccumulateError, BatchOutcome, RejectReason, StepAccumulator};
 pub use fit::{
-    fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit, LinFitOptions, RowSpace,
-    UndoError,
+    fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit,
+    LinFitOptions, RowSpace, UndoError,
 };
 pub use map_file::{MapFileError, UndoMap};
 

@@ -139,13 +139,21 @@ struct Problem {
 }
 
 fn problem(field: impl Into<String>, problem: impl Into<String>) -> Problem {
-    Problem { field: field.into(), problem: problem.into() }
+    Problem {
+        field: field.into(),
+        problem: problem.into(),
+    }
 }
 
 /// serde_json's errors from `from_slice::<UndoMap>` do not say which field failed, so
 /// `load` decodes the object field by field instead.
-fn take<T: DeserializeOwned>(obj: &mut Map<String, Value>, field: &'static str) -> Result<T, Problem> {
-    let value = obj.remove(field).ok_or_else(|| problem(field, "is missing"))?;
+fn take<T: DeserializeOwned>(
+    obj: &mut Map<String, Value>,
+    field: &'static str,
+) -> Result<T, Problem> {
+    let value = obj
+        .remove(field)
+        .ok_or_else(|| problem(field, "is missing"))?;
     serde_json::from_value(value).map_err(|e| problem(field, format!("is invalid: {e}")))
 }
 
@@ -154,11 +162,16 @@ fn decode(value: Value) -> Result<UndoMap, Problem> {
         return Err(problem("(top level)", "is not a JSON object"));
     };
     if let Some(unknown) = obj.keys().find(|k| !FIELDS.contains(&k.as_str())) {
-        return Err(problem(unknown.clone(), format!("is not a known field (known: {})", FIELDS.join(", "))));
+        return Err(problem(
+            unknown.clone(),
+            format!("is not a known field (known: {})", FIELDS.join(", ")),
+        ));
     }
     let b: Option<Vec<f64>> = match obj.remove("b") {
         None | Some(Value::Null) => None,
-        Some(v) => Some(serde_json::from_value(v).map_err(|e| problem("b", format!("is invalid: {e}")))?),
+        Some(v) => {
+            Some(serde_json::from_value(v).map_err(|e| problem("b", format!("is invalid: {e}")))?)
+        }
     };
     Ok(UndoMap {
         format: take(&mut obj, "format")?,
@@ -219,13 +232,22 @@ impl UndoMap {
 
     fn check(&self) -> Result<(), Problem> {
         if self.format != FORMAT {
-            return Err(problem("format", format!("is `{}`, expected `{FORMAT}`", self.format)));
+            return Err(problem(
+                "format",
+                format!("is `{}`, expected `{FORMAT}`", self.format),
+            ));
         }
         if self.version != VERSION {
-            return Err(problem("version", format!("is {}, expected {VERSION}", self.version)));
+            return Err(problem(
+                "version",
+                format!("is {}, expected {VERSION}", self.version),
+            ));
         }
         if self.kind != KIND_LINEAR {
-            return Err(problem("kind", format!("is `{}`, expected `{KIND_LINEAR}`", self.kind)));
+            return Err(problem(
+                "kind",
+                format!("is `{}`, expected `{KIND_LINEAR}`", self.kind),
+            ));
         }
         if self.d_t == 0 {
             return Err(problem("d_t", "is 0, expected a positive dimension"));
@@ -234,11 +256,21 @@ impl UndoMap {
             return Err(problem("d_s", "is 0, expected a positive dimension"));
         }
         if self.a.len() != self.d_s {
-            return Err(problem("a", format!("has {} rows, expected d_s = {}", self.a.len(), self.d_s)));
+            return Err(problem(
+                "a",
+                format!("has {} rows, expected d_s = {}", self.a.len(), self.d_s),
+            ));
         }
         for (i, row) in self.a.iter().enumerate() {
             if row.len() != self.d_t {
-                return Err(problem("a", format!("row {i} has {} entries, expected d_t = {}", row.len(), self.d_t)));
+                return Err(problem(
+                    "a",
+                    format!(
+                        "row {i} has {} entries, expected d_t = {}",
+                        row.len(),
+                        self.d_t
+                    ),
+                ));
             }
             if let Some(j) = first_non_finite(row) {
                 return Err(problem("a", format!("row {i} entry {j} is not finite")));
@@ -246,11 +278,20 @@ impl UndoMap {
         }
         match (&self.b, self.affine) {
             (None, true) => {
-                return Err(problem("b", format!("is missing, expected d_s = {} entries since `affine` is true", self.d_s)))
+                return Err(problem(
+                    "b",
+                    format!(
+                        "is missing, expected d_s = {} entries since `affine` is true",
+                        self.d_s
+                    ),
+                ))
             }
             (Some(_), false) => return Err(problem("b", "is present but `affine` is false")),
             (Some(b), true) if b.len() != self.d_s => {
-                return Err(problem("b", format!("has {} entries, expected d_s = {}", b.len(), self.d_s)))
+                return Err(problem(
+                    "b",
+                    format!("has {} entries, expected d_s = {}", b.len(), self.d_s),
+                ))
             }
             (Some(b), true) => {
                 if let Some(j) = first_non_finite(b) {
@@ -263,18 +304,22 @@ impl UndoMap {
         if self.diagnostics.unknowns_per_row != p {
             return Err(problem(
                 "diagnostics.unknowns_per_row",
-                format!("is {}, expected d_t + affine = {p}", self.diagnostics.unknowns_per_row),
+                format!(
+                    "is {}, expected d_t + affine = {p}",
+                    self.diagnostics.unknowns_per_row
+                ),
             ));
         }
         Ok(())
     }
 
     fn check_at(&self, path: Option<&Path>) -> Result<(), MapFileError> {
-        self.check().map_err(|Problem { field, problem }| MapFileError::Invalid {
-            path: path.map(Path::to_path_buf),
-            field,
-            problem,
-        })
+        self.check()
+            .map_err(|Problem { field, problem }| MapFileError::Invalid {
+                path: path.map(Path::to_path_buf),
+                field,
+                problem,
+            })
     }
 
     /// Checks the invariants [`load`](Self::load) enforces (format, version, kind, shapes
@@ -286,9 +331,15 @@ impl UndoMap {
     /// Reads and validates a map file.
     pub fn load(path: impl AsRef<Path>) -> Result<UndoMap, MapFileError> {
         let path = path.as_ref();
-        let bytes = fs::read(path).map_err(|source| MapFileError::Read { path: path.to_path_buf(), source })?;
+        let bytes = fs::read(path).map_err(|source| MapFileError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
         let value: Value =
-            serde_json::from_slice(&bytes).map_err(|source| MapFileError::Parse { path: path.to_path_buf(), source })?;
+            serde_json::from_slice(&bytes).map_err(|source| MapFileError::Parse {
+                path: path.to_path_buf(),
+                source,
+            })?;
         let map = decode(value).map_err(|Problem { field, problem }| MapFileError::Invalid {
             path: Some(path.to_path_buf()),
             field,
@@ -304,12 +355,19 @@ impl UndoMap {
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), MapFileError> {
         let path = path.as_ref();
         self.check_at(Some(path))?;
-        let write_err = |source| MapFileError::Write { path: path.to_path_buf(), source };
-        let mut json = serde_json::to_vec_pretty(self).map_err(|e| write_err(io::Error::other(e)))?;
+        let write_err = |source| MapFileError::Write {
+            path: path.to_path_buf(),
+            source,
+        };
+        let mut json =
+            serde_json::to_vec_pretty(self).map_err(|e| write_err(io::Error::other(e)))?;
         json.push(b'\n');
-        let file_name = path
-            .file_name()
-            .ok_or_else(|| write_err(io::Error::new(io::ErrorKind::InvalidInput, "path has no file name")))?;
+        let file_name = path.file_name().ok_or_else(|| {
+            write_err(io::Error::new(
+                io::ErrorKind::InvalidInput,
+                "path has no file name",
+            ))
+        })?;
         let dir = match path.parent() {
             Some(d) if !d.as_os_str().is_empty() => d,
             _ => Path::new("."),
@@ -350,7 +408,11 @@ impl UndoMap {
             got,
         };
         if self.task != task {
-            return Err(incompatible("task", format!("`{task}`"), format!("`{}`", self.task)));
+            return Err(incompatible(
+                "task",
+                format!("`{task}`"),
+                format!("`{}`", self.task),
+            ));
         }
         if self.d_t != d_t {
             return Err(incompatible("d_t", d_t.to_string(), self.d_t.to_string()));

@@ -1,8 +1,14 @@
 use super::util::{matmul, max_abs_diff, solve, transpose, Rng};
-use crate::fit::{fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit, LinFitOptions};
+use crate::fit::{
+    fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit,
+    LinFitOptions,
+};
 
 fn opts(affine: bool) -> LinFitOptions {
-    LinFitOptions { affine, ..LinFitOptions::default() }
+    LinFitOptions {
+        affine,
+        ..LinFitOptions::default()
+    }
 }
 
 /// Source sums `psi_S = psi_T A^T (+ h b)` for target sums `psi_t` (H x d_t).
@@ -37,12 +43,16 @@ fn recovers_a_linear_map_exactly() {
     let a = rng.sym_vec(d_s * d_t);
     let psi_t = random_feature_sums(&mut rng, h_len, d_t);
     let mut eq = Equations::new(d_s, d_t, false);
-    eq.push_job(&source_sums(&psi_t, &a, None, d_s, d_t), &psi_t).unwrap();
+    eq.push_job(&source_sums(&psi_t, &a, None, d_s, d_t), &psi_t)
+        .unwrap();
     let fit = fit_lin(&eq, &opts(false)).unwrap();
     assert!(max_abs_diff(&fit.a, &a) < 1e-9, "{:?}", fit.a);
     assert!(fit.b.is_none());
     let d = &fit.diagnostics;
-    assert_eq!((d.equations, d.jobs, d.unknowns_per_row, d.rank), (12, 1, 5, 5));
+    assert_eq!(
+        (d.equations, d.jobs, d.unknowns_per_row, d.rank),
+        (12, 1, 5, 5)
+    );
     assert!(!d.underdetermined);
     assert!(d.condition_number.is_finite() && d.condition_number >= 1.0);
     assert!(d.residual_max < 1e-10 && d.residual_rms <= d.residual_max);
@@ -61,7 +71,8 @@ fn recovers_an_affine_map_from_stacked_jobs() {
     let mut eq = Equations::new(d_s, d_t, true);
     for _ in 0..jobs {
         let psi_t = random_feature_sums(&mut rng, h_len, d_t);
-        eq.push_job(&source_sums(&psi_t, &a, Some(&b), d_s, d_t), &psi_t).unwrap();
+        eq.push_job(&source_sums(&psi_t, &a, Some(&b), d_s, d_t), &psi_t)
+            .unwrap();
     }
     assert_eq!((eq.rows(), eq.jobs(), eq.unknowns_per_row()), (12, 3, 6));
     let fit = fit_lin(&eq, &opts(true)).unwrap();
@@ -75,33 +86,50 @@ fn recovers_an_affine_map_from_stacked_jobs() {
     let e = undo_error_max(&fit.a, fit.b.as_deref(), &a, None, &fit).unwrap();
     let b_max = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
     assert!((e.max_abs - b_max).abs() < 1e-9);
-    assert!((e.max_abs - e.max_abs_identifiable).abs() < 1e-9, "full rank: P = I");
+    assert!(
+        (e.max_abs - e.max_abs_identifiable).abs() < 1e-9,
+        "full rank: P = I"
+    );
 }
 
 #[test]
 fn error_shrinks_like_one_over_sqrt_n() {
-    let (d_s, d_t, h_len, sigma) = (3, 4, 10, 0.5);
+    let (d_s, d_t, h_len, sigma) = (3, 4, 30, 0.1);
     let mean_error = |n: f64| {
         let mut total = 0.0;
-        let seeds = 40;
+        let seeds = 200;
         for seed in 0..seeds {
             let mut rng = Rng::new(1000 + seed);
             let a = rng.sym_vec(d_s * d_t);
-            let psi_t = random_feature_sums(&mut rng, h_len, d_t);
+            // Independent rows keep X well conditioned, so the error stays in its linear regime.
+            let psi_t = rng.sym_vec(h_len * d_t);
             let psi_s = source_sums(&psi_t, &a, None, d_s, d_t);
             // Independent noise for each n: a different stream for the same problem.
             let mut noise = Rng::new(seed * 7919 + n as u64);
-            let noisy: Vec<f64> = psi_t.iter().map(|x| x + sigma / n.sqrt() * noise.normal()).collect();
+            let noisy: Vec<f64> = psi_t
+                .iter()
+                .map(|x| x + sigma / n.sqrt() * noise.normal())
+                .collect();
             let mut eq = Equations::new(d_s, d_t, false);
             eq.push_job(&psi_s, &noisy).unwrap();
             let fit = fit_lin(&eq, &opts(false)).unwrap();
-            total += fit.a.iter().zip(&a).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt();
+            total += fit
+                .a
+                .iter()
+                .zip(&a)
+                .map(|(x, y)| (x - y) * (x - y))
+                .sum::<f64>()
+                .sqrt();
         }
         total / seeds as f64
     };
     let (e1, e16) = (mean_error(100.0), mean_error(1600.0));
     let ratio = e1 / e16;
-    assert!((3.2..5.0).contains(&ratio), "error at n: {e1}, at 16n: {e16}, ratio {ratio}");
+    println!("mean error at n: {e1:.6e}, at 16n: {e16:.6e}, ratio {ratio:.3}");
+    assert!(
+        (3.2..5.0).contains(&ratio),
+        "error at n: {e1}, at 16n: {e16}, ratio {ratio}"
+    );
 }
 
 /// Fusion-like target: each of `d_s` source coordinates seen by 3 sensors
@@ -125,7 +153,13 @@ fn fusion(d_s: usize) -> Fusion {
             a_star[i * d_t + 3 * i + j] = 1.0;
         }
     }
-    Fusion { d_s, d_t, w, c, a_star }
+    Fusion {
+        d_s,
+        d_t,
+        w,
+        c,
+        a_star,
+    }
 }
 
 impl Fusion {
@@ -140,7 +174,13 @@ impl Fusion {
     /// (source sums, target sums) of one job of `h_len` random steps.
     fn job(&self, rng: &mut Rng, h_len: usize, with_offset: bool) -> (Vec<f64>, Vec<f64>) {
         let psi_s = random_feature_sums(rng, h_len, self.d_s);
-        let mut psi_t = matmul(&psi_s, &transpose(&self.w, self.d_t, self.d_s), h_len, self.d_s, self.d_t);
+        let mut psi_t = matmul(
+            &psi_s,
+            &transpose(&self.w, self.d_t, self.d_s),
+            h_len,
+            self.d_s,
+            self.d_t,
+        );
         if with_offset {
             for h in 0..h_len {
                 for k in 0..self.d_t {
@@ -162,7 +202,12 @@ fn check_rank_deficient(affine: bool) {
     }
     let fit = fit_lin(&eq, &opts(affine)).unwrap();
     let d = &fit.diagnostics;
-    assert_eq!(d.rank, f.d_s + usize::from(affine), "{:?}", d.singular_values);
+    assert_eq!(
+        d.rank,
+        f.d_s + usize::from(affine),
+        "{:?}",
+        d.singular_values
+    );
     assert!(d.condition_number.is_infinite());
     assert!(d.lambda_min < 1e-20 * d.lambda_max);
     assert!(d.residual_max < 1e-9);
@@ -172,7 +217,10 @@ fn check_rank_deficient(affine: bool) {
         for (h, (row_s, row_t)) in psi_s.chunks(f.d_s).zip(psi_t.chunks(f.d_t)).enumerate() {
             let mut lifted = lift(&fit.a, None, row_t).unwrap();
             if let Some(b) = &fit.b {
-                lifted.iter_mut().zip(b).for_each(|(x, b)| *x += (h + 1) as f64 * b);
+                lifted
+                    .iter_mut()
+                    .zip(b)
+                    .for_each(|(x, b)| *x += (h + 1) as f64 * b);
             }
             assert!(max_abs_diff(&lifted, row_s) < 1e-9);
         }
@@ -227,7 +275,14 @@ fn ridge_matches_regularised_normal_equations() {
     let psi_s = rng.sym_vec(h_len * d_s);
     let mut eq = Equations::new(d_s, d_t, false);
     eq.push_job(&psi_s, &psi_t).unwrap();
-    let fit = fit_lin(&eq, &LinFitOptions { ridge, ..opts(false) }).unwrap();
+    let fit = fit_lin(
+        &eq,
+        &LinFitOptions {
+            ridge,
+            ..opts(false)
+        },
+    )
+    .unwrap();
 
     let xt = transpose(&psi_t, h_len, d_t);
     let mut gram = matmul(&xt, &psi_t, d_t, h_len, d_t);
@@ -245,7 +300,14 @@ fn ridge_matches_regularised_normal_equations() {
     eq.push_job(&s, &t).unwrap();
     let norm = |fit: &LinFit| fit.a.iter().map(|x| x * x).sum::<f64>();
     let plain = fit_lin(&eq, &opts(false)).unwrap();
-    let ridged = fit_lin(&eq, &LinFitOptions { ridge: 1.0, ..opts(false) }).unwrap();
+    let ridged = fit_lin(
+        &eq,
+        &LinFitOptions {
+            ridge: 1.0,
+            ..opts(false)
+        },
+    )
+    .unwrap();
     assert!(ridged.a.iter().all(|x| x.is_finite()));
     assert!(norm(&ridged) < norm(&plain));
 }
@@ -282,7 +344,14 @@ fn diagnostics_of_a_known_design() {
     assert!(max_abs_diff(&fit.a, &[1.0 / 3.0, 2.0]) < 1e-15);
 
     // rcond above 1/3 drops the second singular value.
-    let cut = fit_lin(&eq, &LinFitOptions { rcond: 0.5, ..opts(false) }).unwrap();
+    let cut = fit_lin(
+        &eq,
+        &LinFitOptions {
+            rcond: 0.5,
+            ..opts(false)
+        },
+    )
+    .unwrap();
     assert_eq!(cut.diagnostics.rank, 1);
     assert!(max_abs_diff(&cut.a, &[1.0 / 3.0, 0.0]) < 1e-15);
 }
@@ -298,7 +367,10 @@ fn diagnostics_serde_keeps_infinite_condition_number() {
     assert!(json.contains(r#""condition_number":"inf""#), "{json}");
     let back: FitDiagnostics = serde_json::from_str(&json).unwrap();
     assert_eq!(back, d);
-    let bad = json.replace(r#""condition_number":"inf""#, r#""condition_number":"huge""#);
+    let bad = json.replace(
+        r#""condition_number":"inf""#,
+        r#""condition_number":"huge""#,
+    );
     assert!(serde_json::from_str::<FitDiagnostics>(&bad).is_err());
 }
 
@@ -326,28 +398,31 @@ fn golden_affine_fit() {
         .copied()
         .chain([d.lambda_min, d.lambda_max, d.residual_rms, d.residual_max])
         .collect();
-    println!("golden: {:?}", got.iter().map(|v| format!("{v:.17e}")).collect::<Vec<_>>());
+    println!("golden: {got:?}");
     let expected = GOLDEN;
     assert_eq!(got.len(), expected.len());
     for (i, (g, e)) in got.iter().zip(expected).enumerate() {
-        assert!((g - e).abs() <= 1e-12 * e.abs().max(1.0), "entry {i}: got {g:.17e}, expected {e:.17e}");
+        assert!(
+            (g - e).abs() <= 1e-12 * e.abs().max(1.0),
+            "entry {i}: got {g:.17e}, expected {e:.17e}"
+        );
     }
 }
 
 /// A (2 x 3, row-major), b (2), lambda_min, lambda_max, residual_rms, residual_max.
 const GOLDEN: [f64; 12] = [
-    8.39575830421257385e-1,
-    1.19243810116919178e-2,
-    6.20653101254744821e-1,
-    5.07254392798693554e-1,
-    3.50059975125334266e-1,
-    3.68972518690928453e-1,
-    -2.29660219153115963e-1,
-    7.28439900798148576e-1,
-    7.74965605194777168e-2,
-    2.12251027436360964e1,
-    8.25202771399965659e-3,
-    1.52965535547189002e-2,
+    0.8395758304212574,
+    0.011924381011691918,
+    0.6206531012547448,
+    0.5072543927986936,
+    0.35005997512533427,
+    0.36897251869092845,
+    -0.22966021915311596,
+    0.7284399007981486,
+    0.07749656051947772,
+    21.225102743636096,
+    0.008252027713999657,
+    0.0152965535547189,
 ];
 
 #[test]
@@ -356,19 +431,60 @@ fn push_job_errors_leave_equations_unchanged() {
     eq.push_job(&[1.0, 2.0], &[1.0, 0.0, 0.0]).unwrap();
     let before = eq.clone();
     let cases: Vec<(Vec<f64>, Vec<f64>, FitError)> = vec![
-        (vec![1.0; 3], vec![1.0; 3], FitError::RaggedRows { what: "source_psi", len: 3, row_len: 2 }),
-        (vec![1.0; 2], vec![1.0; 4], FitError::RaggedRows { what: "target_psi", len: 4, row_len: 3 }),
-        (vec![1.0; 4], vec![1.0; 3], FitError::HorizonMismatch { source_rows: 2, target_rows: 1 }),
+        (
+            vec![1.0; 3],
+            vec![1.0; 3],
+            FitError::RaggedRows {
+                what: "source_psi",
+                len: 3,
+                row_len: 2,
+            },
+        ),
+        (
+            vec![1.0; 2],
+            vec![1.0; 4],
+            FitError::RaggedRows {
+                what: "target_psi",
+                len: 4,
+                row_len: 3,
+            },
+        ),
+        (
+            vec![1.0; 4],
+            vec![1.0; 3],
+            FitError::HorizonMismatch {
+                source_rows: 2,
+                target_rows: 1,
+            },
+        ),
         (vec![], vec![], FitError::EmptyJob),
-        (vec![1.0, f64::NAN], vec![1.0; 3], FitError::NonFinite { what: "source_psi", index: 1 }),
-        (vec![1.0; 2], vec![1.0, 1.0, f64::INFINITY], FitError::NonFinite { what: "target_psi", index: 2 }),
+        (
+            vec![1.0, f64::NAN],
+            vec![1.0; 3],
+            FitError::NonFinite {
+                what: "source_psi",
+                index: 1,
+            },
+        ),
+        (
+            vec![1.0; 2],
+            vec![1.0, 1.0, f64::INFINITY],
+            FitError::NonFinite {
+                what: "target_psi",
+                index: 2,
+            },
+        ),
     ];
     for (s, t, expected) in cases {
         assert_eq!(eq.push_job(&s, &t).unwrap_err(), expected);
         assert_eq!(eq, before);
     }
     assert_eq!(
-        FitError::HorizonMismatch { source_rows: 2, target_rows: 1 }.to_string(),
+        FitError::HorizonMismatch {
+            source_rows: 2,
+            target_rows: 1
+        }
+        .to_string(),
         "source_psi has 2 rows but target_psi has 1"
     );
     assert_eq!(
@@ -380,19 +496,50 @@ fn push_job_errors_leave_equations_unchanged() {
 #[test]
 fn fit_option_errors() {
     let mut eq = Equations::new(1, 1, false);
-    assert_eq!(fit_lin(&eq, &opts(false)).unwrap_err(), FitError::NoEquations);
+    assert_eq!(
+        fit_lin(&eq, &opts(false)).unwrap_err(),
+        FitError::NoEquations
+    );
     eq.push_job(&[1.0], &[1.0]).unwrap();
-    assert_eq!(fit_lin(&eq, &opts(true)).unwrap_err(), FitError::AffineMismatch { options: true, equations: false });
+    assert_eq!(
+        fit_lin(&eq, &opts(true)).unwrap_err(),
+        FitError::AffineMismatch {
+            options: true,
+            equations: false
+        }
+    );
     for ridge in [-1e-3, f64::NAN, f64::INFINITY] {
-        let err = fit_lin(&eq, &LinFitOptions { ridge, ..opts(false) }).unwrap_err();
+        let err = fit_lin(
+            &eq,
+            &LinFitOptions {
+                ridge,
+                ..opts(false)
+            },
+        )
+        .unwrap_err();
         assert!(matches!(err, FitError::InvalidRidge { .. }), "{err}");
     }
     for rcond in [-0.1, 1.0, f64::NAN] {
-        let err = fit_lin(&eq, &LinFitOptions { rcond, ..opts(false) }).unwrap_err();
+        let err = fit_lin(
+            &eq,
+            &LinFitOptions {
+                rcond,
+                ..opts(false)
+            },
+        )
+        .unwrap_err();
         assert!(matches!(err, FitError::InvalidRcond { .. }), "{err}");
     }
     assert_eq!(
-        fit_lin(&eq, &LinFitOptions { ridge: -1.0, ..opts(false) }).unwrap_err().to_string(),
+        fit_lin(
+            &eq,
+            &LinFitOptions {
+                ridge: -1.0,
+                ..opts(false)
+            }
+        )
+        .unwrap_err()
+        .to_string(),
         "ridge must be finite and >= 0, got -1"
     );
 }
@@ -400,11 +547,21 @@ fn fit_option_errors() {
 #[test]
 fn lift_and_undo_error_shape_errors() {
     let a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
-    assert_eq!(lift(&a, Some(&[1.0, -1.0]), &[1.0, 0.0, 1.0]).unwrap(), vec![5.0, 9.0]);
+    assert_eq!(
+        lift(&a, Some(&[1.0, -1.0]), &[1.0, 0.0, 1.0]).unwrap(),
+        vec![5.0, 9.0]
+    );
     let mut out = [0.0; 3];
     assert_eq!(lift_into(&a, None, &[1.0, 1.0], &mut out), Ok(()));
     assert_eq!(out, [3.0, 7.0, 11.0]);
-    assert_eq!(lift(&a, None, &[1.0; 4]).unwrap_err(), FitError::RaggedRows { what: "a", len: 6, row_len: 4 });
+    assert_eq!(
+        lift(&a, None, &[1.0; 4]).unwrap_err(),
+        FitError::RaggedRows {
+            what: "a",
+            len: 6,
+            row_len: 4
+        }
+    );
     assert!(lift(&a, None, &[]).is_err());
     assert_eq!(
         lift(&a, Some(&[1.0]), &[1.0; 3]).unwrap_err().to_string(),
@@ -412,15 +569,38 @@ fn lift_and_undo_error_shape_errors() {
     );
 
     let mut eq = Equations::new(2, 3, false);
-    eq.push_job(&[1.0, 2.0, 3.0, 4.0], &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0]).unwrap();
+    eq.push_job(&[1.0, 2.0, 3.0, 4.0], &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+        .unwrap();
     let fit = fit_lin(&eq, &opts(false)).unwrap();
     assert!(fit.lift(&[1.0, 2.0]).is_err());
     assert_eq!(
         undo_error_max(&a[..5], None, &a, None, &fit).unwrap_err(),
-        FitError::Length { what: "a_hat", expected: 6, got: 5 }
+        FitError::Length {
+            what: "a_hat",
+            expected: 6,
+            got: 5
+        }
     );
     assert!(undo_error_max(&a, Some(&[0.0]), &a, None, &fit).is_err());
     // Linear fit, bias given: counted in full in both numbers.
     let e = undo_error_max(&a, None, &a, Some(&[0.5, -2.0]), &fit).unwrap();
     assert_eq!((e.max_abs, e.max_abs_identifiable), (2.0, 2.0));
+}
+
+#[test]
+fn all_zero_design_is_rank_zero_not_a_panic() {
+    let mut eq = Equations::new(2, 3, true);
+    eq.push_job(&[1.0, 2.0, 3.0, 4.0], &[0.0; 6]).unwrap();
+    // Linear: the design is all zeros, so nothing is identified.
+    let mut lin = Equations::new(2, 3, false);
+    lin.push_job(&[1.0, 2.0, 3.0, 4.0], &[0.0; 6]).unwrap();
+    let fit = fit_lin(&lin, &opts(false)).unwrap();
+    assert_eq!(fit.diagnostics.rank, 0);
+    assert_eq!(fit.a, vec![0.0; 6]);
+    assert!(fit.diagnostics.condition_number.is_infinite());
+    assert_eq!(fit.row_space.rank(), 0);
+    // Affine: only the bias is identified.
+    let fit = fit_lin(&eq, &opts(true)).unwrap();
+    assert_eq!(fit.diagnostics.rank, 1);
+    assert!(fit.b.as_ref().unwrap().iter().all(|b| b.is_finite()));
 }
