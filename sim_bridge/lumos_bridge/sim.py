@@ -75,7 +75,7 @@ class SimProcess:
         self.pid = os.getpid()
         self._make_simulator = make_simulator
         self._sims: dict[int, object] = {}
-        iox2.set_log_level_from_env_or(iox2.LogLevel.Warn)
+        iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         self.node = (
             iox2.NodeBuilder.new()
             .name(iox2.NodeName.new(f"lumos-sim-{args.sim_id}"))

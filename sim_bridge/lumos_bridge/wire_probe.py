@@ -29,6 +29,7 @@ def main() -> int:
     import iceoryx2 as iox2
 
     run_id, sim_id = sys.argv[1], int(sys.argv[2])
+    iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
     obs = (node.service_builder(iox2.ServiceName.new(wire.obs_service(run_id)))
            .publish_subscribe(iox2.Slice[ctypes.c_float]).user_header(wire.BatchHeader).open())

@@ -36,7 +36,7 @@ pub struct CalibrateConfig {
     pub source_rollouts: u64,
     /// Number of action sequences whose equations are stacked.
     pub sequences: usize,
-    /// Observations per rollout; `None` = d_T (the paper's choice).
+    /// Observations per rollout; `None` = d_T (+1 when affine), the paper's choice.
     pub horizon: Option<usize>,
     /// Simulator processes.
     pub sims: usize,
@@ -482,7 +482,9 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
     }
 
     // --- plan: sequences × roles × chunks.
-    let horizon = cfg.horizon.unwrap_or(d_t);
+    // The paper uses H = d_T, the fewest equations that identify a linear map; an affine
+    // fit has one more unknown per row, so the default grows by one.
+    let horizon = cfg.horizon.unwrap_or(d_t + usize::from(cfg.affine));
     let sequences = random_sequences(cfg.seed, cfg.sequences, horizon, &info.act_low, &info.act_high);
     let max_dim = d_t.max(d_s);
     let by_memory = (8usize << 20) / (horizon * max_dim).max(1);

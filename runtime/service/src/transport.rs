@@ -68,6 +68,8 @@ impl Transport {
     /// Creates the node and the services of run `names` for `sims` simulators. Stale
     /// resources of dead nodes (an earlier run that crashed) are removed first.
     pub fn create(names: ServiceNames, sims: usize) -> Result<Self, TransportError> {
+        // iceoryx2 warns on every start that no config file exists; defaults are intended here.
+        iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
         let node_name = NodeName::new("lumos-runtime").map_err(|e| TransportError::Node(format!("{e:?}")))?;
         let node = NodeBuilder::new()
             .name(&node_name)

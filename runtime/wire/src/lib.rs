@@ -109,7 +109,7 @@ impl Role {
 ///
 /// Field order keeps every field naturally aligned so `#[repr(C)]` and Python's
 /// `ctypes.Structure` agree without padding surprises.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("lumos_JobHeader")]
 pub struct JobHeader {
@@ -142,7 +142,7 @@ pub struct JobHeader {
 }
 
 /// Simulator → runtime observation batch header (iceoryx2 user header; payload `[f32]`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("lumos_BatchHeader")]
 pub struct BatchHeader {

@@ -28,9 +28,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
-    println!("{:<24} {:<8} {:<18} {:>5} {:>5} {:>4}  description", "task", "family", "source", "d_T", "d_S", "d_A");
+    println!("{:<24} {:<8} {:<24} {:>5} {:>5} {:>4}  description", "task", "family", "source", "d_T", "d_S", "d_A");
     for t in &tasks {
-        println!("{:<24} {:<8} {:<18} {:>5} {:>5} {:>4}  {}", t.name, t.family, t.source, t.obs_dim, t.source_obs_dim, t.act_dim, t.description);
+        println!("{:<24} {:<8} {:<24} {:>5} {:>5} {:>4}  {}", t.name, t.family, t.source, t.obs_dim, t.source_obs_dim, t.act_dim, t.description);
     }
     Ok(())
 }
