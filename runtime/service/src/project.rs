@@ -95,9 +95,13 @@ impl Project {
     pub fn models(&self) -> PathBuf {
         self.root.join("models")
     }
-    /// Directory of task description files.
+    /// Directory of task description files (`LUMOS_TASKS_DIR` overrides it, for both the
+    /// runtime and the simulators it starts).
     pub fn tasks_dir(&self) -> PathBuf {
-        self.models().join("tasks")
+        match std::env::var_os("LUMOS_TASKS_DIR") {
+            Some(d) => PathBuf::from(d),
+            None => self.models().join("tasks"),
+        }
     }
     /// Directory put on PYTHONPATH for the simulator processes.
     pub fn python_path(&self) -> PathBuf {

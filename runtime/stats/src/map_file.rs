@@ -372,6 +372,8 @@ impl UndoMap {
             Some(d) if !d.as_os_str().is_empty() => d,
             _ => Path::new("."),
         };
+        // A user naming a new directory for their maps expects it to be created.
+        fs::create_dir_all(dir).map_err(write_err)?;
         // Same directory, so the rename cannot cross filesystems; pid and counter keep
         // concurrent writers from sharing a temporary file.
         let tmp = dir.join(format!(

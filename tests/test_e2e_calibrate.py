@@ -1,0 +1,198 @@
+"""End-to-end calibration: the real `lumos` binary, real simulator processes, real iceoryx2
+shared memory, real MuJoCo physics and a real faer fit. Nothing is mocked.
+
+Run with `make test` (or `LUMOS_BIN=target/release/lumos .venv/bin/python -m pytest tests`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(os.environ.get("LUMOS_BIN", ROOT / "target/release/lumos"))
+sys.path.insert(0, str(ROOT / "sim_bridge"))
+
+
+def lumos(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
+    if not BIN.exists():
+        pytest.fail(f"{BIN} not built (run `make build`)")
+    full_env = dict(os.environ, **(env or {}))
+    return subprocess.run([str(BIN), *args], capture_output=True, text=True, timeout=timeout,
+                          env=full_env, cwd=ROOT)
+
+
+def calibrate_json(*args: str, env: dict | None = None) -> dict:
+    res = lumos("calibrate", *args, "--json", env=env)
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
+def assert_balanced(report: dict) -> None:
+    """Every sample that was sent arrived and was either accumulated or rejected."""
+    for role in ("target", "source_accounting"):
+        acc = report[role]
+        rejected = sum(acc["rejected"].values())
+        assert acc["sent"] == acc["received"] == acc["accumulated"] + rejected, (role, acc)
+
+
+def one_line_error(res: subprocess.CompletedProcess) -> str:
+    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
+    lines = [l for l in res.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1, res.stderr
+    assert "panicked" not in res.stderr and "Traceback" not in res.stderr
+    assert lines[0].startswith("lumos: error: ")
+    return lines[0]
+
+
+# --- calibration recovers the ground truth ------------------------------------------------
+
+def test_rotated_swimmer_recovers_the_rotation(tmp_path):
+    # Budget: horizon 40 (over-determined: 40 equations for 9 unknowns per row), 2000 target
+    # and 10000 (free) source rollouts. Tolerance 0.2: the rotation's off-diagonal entries
+    # are sin 45° = 0.71 and the angle offset 0.79, so the identity map or a wrong angle
+    # sign fails by > 0.5, while seeds 0-4 at this budget measured 0.03-0.10
+    # (docs/CALIBRATION.md); 2x the worst seen leaves room for noise.
+    out = tmp_path / "map.json"
+    r = calibrate_json("--task", "rotated-swimmer", "--rollouts", "2000",
+                       "--source-rollouts", "10000", "--horizon", "40", "--seed", "1",
+                       "--out", str(out))
+    assert r["task"] == "rotated-swimmer" and r["method"] == "lin"
+    assert r["target_samples"] == 2000 * 40
+    assert r["target"]["rollouts"] == 2000
+    assert r["undo_error_max"] is not None and r["undo_error_max"] < 0.2, r
+    assert r["rank"] == r["unknowns"] == 9
+    assert_balanced(r)
+    saved = json.loads(out.read_text())
+    assert saved["task"] == "rotated-swimmer" and saved["d_t"] == 8 and saved["d_s"] == 8
+    assert saved["target_samples"] == r["target_samples"]
+
+
+def test_fusion_halfcheetah_recovers_the_sensor_sum(tmp_path):
+    # 10 sensors per coordinate make the target features span only a d_S + 1 = 18
+    # dimensional affine subspace, so U* is not unique: the error that matters is on the
+    # identified directions. Tolerance 0.1 (seeds measured 0.01-0.03 in docs/CALIBRATION.md);
+    # a map that ignored the sensor offsets or weights fails by far more.
+    r = calibrate_json("--task", "fusion-halfcheetah", "--rollouts", "400",
+                       "--source-rollouts", "2000", "--seed", "2", "--sims", "2",
+                       "--out", str(tmp_path / "m.json"))
+    assert r["d_t"] == 170 and r["d_s"] == 17
+    assert r["rank"] < r["unknowns"], "fusion is rank-deficient by construction"
+    assert r["undo_error_max"] < 0.1, r
+    assert r["target_samples"] == 400 * r["horizon"]
+    assert_balanced(r)
+
+
+def test_user_target_env_is_calibrated_without_ground_truth(tmp_path):
+    out = tmp_path / "user.json"
+    r = calibrate_json("--target-env", "lumos_bridge.examples.user_target:make_env",
+                       "--source", "halfcheetah", "--rollouts", "300",
+                       "--source-rollouts", "3000", "--horizon", "60", "--out", str(out))
+    assert r["task"] == "user:lumos_bridge.examples.user_target:make_env"
+    assert r["undo_error_max"] is None  # no ground truth is known to lumos
+    assert_balanced(r)
+    # Verification only, here in the test: the example module knows its own map.
+    from lumos_bridge.examples.user_target import true_undo
+    a_star, _ = true_undo()
+    a_hat = np.asarray(json.loads(out.read_text())["a"])
+    assert np.abs(a_hat - a_star).max() < 0.5
+    # The permutation must be recovered: the largest entry of each row is the right one.
+    assert (np.abs(a_hat).argmax(axis=1) == np.abs(a_star).argmax(axis=1)).all()
+
+
+def test_nan_batches_are_rejected_and_counted(tmp_path):
+    r = calibrate_json("--target-env", "lumos_bridge.examples.nan_target:make_env",
+                       "--source", "halfcheetah", "--rollouts", "64", "--chunk-worlds", "8",
+                       "--horizon", "20", "--source-rollouts", "64",
+                       "--out", str(tmp_path / "nan.json"))
+    t = r["target"]
+    assert t["rejected"]["nonfinite"] > 0
+    assert t["accumulated"] + t["rejected"]["nonfinite"] == t["sent"] == 64 * 20
+    assert r["target_samples"] == t["accumulated"]
+    assert_balanced(r)
+
+
+def test_more_simulators_give_the_same_statistics(tmp_path):
+    # Rollout i of job j always draws its initial state from (seed, role, j, i), so the
+    # fitted map must not depend on how the work was spread over processes and chunks.
+    common = ["--task", "rotated-halfcheetah", "--rollouts", "96", "--horizon", "30", "--seed", "3"]
+    a = calibrate_json(*common, "--sims", "1", "--chunk-worlds", "96", "--out", str(tmp_path / "a.json"))
+    b = calibrate_json(*common, "--sims", "3", "--chunk-worlds", "7", "--out", str(tmp_path / "b.json"))
+    ma = np.asarray(json.loads((tmp_path / "a.json").read_text())["a"])
+    mb = np.asarray(json.loads((tmp_path / "b.json").read_text())["a"])
+    assert a["target_samples"] == b["target_samples"] == 96 * 30
+    # Summation order differs across chunkings, so agreement is to float rounding of the
+    # sums amplified by the condition number, not bit-exact.
+    np.testing.assert_allclose(ma, mb, rtol=0, atol=1e-6 * max(1.0, a["condition_number"] ** 0.5))
+
+
+def test_tasks_lists_every_builtin_task():
+    res = lumos("tasks", "--json")
+    assert res.returncode == 0, res.stderr
+    names = {t["name"] for t in json.loads(res.stdout)}
+    for fam in ("rotated", "fusion"):
+        for src in ("swimmer", "halfcheetah", "walker2d", "ant"):
+            assert f"{fam}-{src}" in names
+
+
+# --- bad input: one clear line, exit code 2, nothing half-done -----------------------------
+
+def test_unknown_task():
+    line = one_line_error(lumos("calibrate", "--task", "rotated-nope", "--rollouts", "10"))
+    assert "unknown task 'rotated-nope'" in line and "rotated-swimmer" in line
+
+
+@pytest.mark.parametrize("spec", ["nocolon", "pkg.mod:", ":make_env", "a..b:f"])
+def test_malformed_target_env(spec):
+    line = one_line_error(lumos("calibrate", "--target-env", spec, "--source", "halfcheetah"))
+    assert "--target-env must look like pkg.module:make_env" in line and spec in line
+
+
+def test_target_env_module_missing():
+    line = one_line_error(lumos("calibrate", "--target-env", "no_such_module_xyz:make_env",
+                                "--source", "halfcheetah", "--rollouts", "4"))
+    assert "simulator 0" in line and "no_such_module_xyz" in line
+
+
+def test_target_env_without_source():
+    line = one_line_error(lumos("calibrate", "--target-env", "a.b:c"))
+    assert "needs --source" in line
+
+
+def test_obs_dim_mismatch(tmp_path):
+    # A task file that claims the wrong target dimension: the simulator refuses it (or,
+    # had it accepted it, its HELLO would disagree) and the run stops before any job.
+    tasks = tmp_path / "tasks"
+    shutil.copytree(ROOT / "models/tasks", tasks)
+    spec = json.loads((tasks / "rotated-swimmer.json").read_text())
+    spec["obs_dim"] = 9
+    spec["ground_truth_undo"]["cols"] = 9
+    (tasks / "rotated-swimmer.json").write_text(json.dumps(spec))
+    res = lumos("calibrate", "--task", "rotated-swimmer", "--rollouts", "4",
+                env={"LUMOS_TASKS_DIR": str(tasks)})
+    line = one_line_error(res)
+    assert "obs_dim" in line and "(8)" in line and "rotated-swimmer.json" in line
+
+
+def test_unknown_config_key(tmp_path):
+    cfg = tmp_path / "c.json"
+    cfg.write_text('{"task": "rotated-swimmer", "rollout": 5}')
+    line = one_line_error(lumos("calibrate", "--config", str(cfg)))
+    assert "unknown field `rollout`" in line and str(cfg) in line
+
+
+@pytest.mark.parametrize("flags,needle", [
+    (["--sims", "0"], "--sims must be in 1..=64"),
+    (["--rollouts", "0"], "--rollouts must be at least 1"),
+    (["--ridge=-1"], "--ridge must be"),
+])
+def test_out_of_range_flags(flags, needle):
+    line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", *flags))
+    assert needle in line
