@@ -238,10 +238,11 @@ class SimProcess:
             idle = 0
             job = wire.JobHeader.from_buffer_copy(
                 ctypes.string_at(sample.user_header_ptr, ctypes.sizeof(wire.JobHeader)))
-            payload = sample.payload()
-            n = payload.len()
+            # The element count comes from the iceoryx2 header: iceoryx2 0.10's Python
+            # `Slice.len()` of a received sample reports bytes, not elements.
+            n = sample.header.number_of_elements
             actions = np.ctypeslib.as_array(
-                (ctypes.c_float * n).from_address(payload.as_ptr())).copy() if n else np.zeros(0, np.float32)
+                (ctypes.c_float * n).from_address(sample.payload_ptr)).copy() if n else np.zeros(0, np.float32)
             sample.delete()
             if job.magic != wire.MAGIC or job.version != wire.WIRE_VERSION:
                 self.send_error(job, f"bad job header magic/version {job.magic:#x}/{job.version}")

@@ -52,7 +52,7 @@ def main() -> int:
         time.sleep(0.001)
     job = wire.JobHeader.from_buffer_copy(
         ctypes.string_at(sample.user_header_ptr, ctypes.sizeof(wire.JobHeader)))
-    n = sample.payload().len()
+    n = sample.header.number_of_elements  # Slice.len() reports bytes in iceoryx2 0.10
     data = np.ctypeslib.as_array((ctypes.c_float * n).from_address(sample.payload_ptr)).copy()
     sample.delete()
     out = 2 * data + 1
