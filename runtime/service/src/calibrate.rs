@@ -233,7 +233,8 @@ pub struct CalibrationReport {
     pub lambda_min: f64,
     /// λ_max(Σ).
     pub lambda_max: f64,
-    /// λ_max/λ_min (infinite when rank-deficient).
+    /// λ_max/λ_min; `"inf"` in JSON when rank-deficient.
+    #[serde(serialize_with = "lumos_stats::fit::extended_f64::serialize")]
     pub condition_number: f64,
     /// Numerical rank of the design.
     pub rank: usize,

@@ -288,11 +288,13 @@ pub struct FitDiagnostics {
 
 /// JSON has no infinity, and serde_json would write `null` and then fail to read it back;
 /// a rank-deficient fit has an infinite condition number, so non-finite values are
-/// written as the strings `"inf"`, `"-inf"`, `"nan"`.
-mod extended_f64 {
+/// written as the strings `"inf"`, `"-inf"`, `"nan"`. Public so reports built on a fit
+/// (e.g. the runtime's calibration report) write these numbers the same way.
+pub mod extended_f64 {
     use serde::{de, Deserializer, Serializer};
     use std::fmt;
 
+    /// Writes a finite value as a number, a non-finite one as `"inf"`, `"-inf"` or `"nan"`.
     pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
         if v.is_finite() {
             s.serialize_f64(*v)
@@ -336,6 +338,7 @@ mod extended_f64 {
         }
     }
 
+    /// Reads what [`serialize`] writes.
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
         d.deserialize_any(Visitor)
     }
