@@ -151,6 +151,42 @@ def test_more_simulators_give_the_same_statistics(tmp_path):
     np.testing.assert_allclose(ma, mb, rtol=0, atol=1e-6 * max(1.0, a["condition_number"] ** 0.5))
 
 
+def test_source_anchored_sequences_from_the_shipped_policy(tmp_path):
+    # The action sequence is one rollout of models/swimmer's PPO policy in the source task;
+    # measured 0.136 at this budget (seed 0) with a better-conditioned design than random
+    # sequences give (lambda_min 5e-5 vs ~2e-6): tolerance 0.3, the identity map is 0.71 off.
+    r = calibrate_json("--task", "rotated-swimmer", "--actions", "source", "--rollouts", "1000",
+                       "--source-rollouts", "5000", "--horizon", "40",
+                       "--out", str(tmp_path / "s.json"))
+    assert r["actions"] == "source"
+    assert r["undo_error_max"] < 0.3, r
+    assert_balanced(r)
+
+
+def _models_copy(tmp_path: Path, policy_bytes: bytes | None) -> dict:
+    models = tmp_path / "models"
+    shutil.copytree(ROOT / "models/tasks", models / "tasks")
+    if policy_bytes is not None:
+        (models / "swimmer").mkdir()
+        shutil.copy(ROOT / "models/swimmer/obs_norm.json", models / "swimmer")
+        (models / "swimmer/policy.pt").write_bytes(policy_bytes)
+    return {"LUMOS_MODELS_DIR": str(models), "LUMOS_TASKS_DIR": str(models / "tasks")}
+
+
+def test_source_actions_without_a_policy(tmp_path):
+    res = lumos("calibrate", "--task", "rotated-swimmer", "--actions", "source", "--rollouts", "4",
+                env=_models_copy(tmp_path, None))
+    line = one_line_error(res)
+    assert "needs a trained source policy" in line and "swimmer/policy.pt" in line
+
+
+def test_source_actions_with_a_corrupt_policy(tmp_path):
+    res = lumos("calibrate", "--task", "rotated-swimmer", "--actions", "source", "--rollouts", "4",
+                env=_models_copy(tmp_path, b"not a torchscript archive"))
+    line = one_line_error(res)
+    assert "cannot load TorchScript policy" in line and "policy.pt" in line
+
+
 def test_tasks_lists_every_builtin_task():
     res = lumos("tasks", "--json")
     assert res.returncode == 0, res.stderr

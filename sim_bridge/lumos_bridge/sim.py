@@ -113,6 +113,7 @@ class SimProcess:
         if self.src.act_dim != self.tgt.act_dim:
             raise FatalError(
                 f"task {args.task}: source act_dim {self.src.act_dim} != target act_dim {self.tgt.act_dim}")
+        self._policy = None
         self.steps_done = 0
         self.t_start = time.perf_counter()
         self.t_log = self.t_start
@@ -207,6 +208,16 @@ class SimProcess:
                       file=sys.stderr, flush=True)
                 self.t_log = now
 
+    def run_policy_rollout(self, job) -> None:
+        from .policy import SourcePolicy, source_anchored_actions
+
+        if self._policy is None:
+            self._policy = SourcePolicy(self.src.source, self.src.act_low, self.src.act_high)
+        seed = (int(job.seed), int(job.role), int(job.job_id), int(job.rollout_begin))
+        actions = source_anchored_actions(self.src, self._policy, seed, int(job.horizon))
+        self._send(self._header(wire.BATCH_ACTIONS, wire.ROLE_SOURCE, job,
+                                num_steps=job.horizon), actions)
+
     def parent_alive(self) -> bool:
         if self.args.parent_pid <= 0:
             return True
@@ -250,6 +261,12 @@ class SimProcess:
             if job.kind == wire.JOB_SHUTDOWN:
                 self._send(self._header(wire.BATCH_BYE, wire.ROLE_TARGET), None)
                 return 0
+            if job.kind == wire.JOB_POLICY_ROLLOUT:
+                try:
+                    self.run_policy_rollout(job)
+                except Exception as e:  # noqa: BLE001 - reported to the runtime
+                    self.send_error(job, f"{type(e).__name__}: {e}")
+                continue
             if job.kind != wire.JOB_OPEN_LOOP:
                 self.send_error(job, f"unknown job kind {job.kind}")
                 continue

@@ -376,9 +376,6 @@ pub fn calibrate(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progre
                 policy.display()
             )));
         }
-        return Err(CalibrateError::Actions(
-            "--actions source is not available yet in this build (source policy rollouts land with the policy process); use --actions random".into(),
-        ));
     }
     let names = ServiceNames::new(unique_run_id());
     progress.phase("starting simulators");
@@ -422,6 +419,49 @@ fn job_header(task: &Resolved, kind: JobKind, role: Role, sim: usize, job: usize
 fn read_error_message(h: &BatchHeader, payload: &[f32]) -> String {
     let bytes: Vec<u8> = payload.iter().flat_map(|f| f.to_ne_bytes()).take(h.num_worlds as usize).collect();
     String::from_utf8_lossy(&bytes).into_owned()
+}
+
+/// Source-anchored sequences: sequence `j` is the actions of one rollout of the shipped
+/// source policy in the source task, run by simulator `j % sims` (free source samples).
+fn policy_sequences(cfg: &CalibrateConfig, task: &Resolved, transport: &Transport, fleet: &mut Fleet, horizon: usize) -> Result<Vec<Vec<f32>>, CalibrateError> {
+    // Rollout index u32::MAX keeps the policy's initial state apart from every open-loop rollout's.
+    const POLICY_ROLLOUT: u64 = u32::MAX as u64;
+    for job in 0..cfg.sequences {
+        let sim = job % cfg.sims;
+        let h = job_header(task, JobKind::PolicyRollout, Role::Source, sim, job, u64::MAX - job as u64, POLICY_ROLLOUT, 1, horizon as u32, cfg.seed);
+        transport.send_job(sim, h, &[])?;
+    }
+    let mut out: Vec<Option<Vec<f32>>> = vec![None; cfg.sequences];
+    let started = Instant::now();
+    while out.iter().any(Option::is_none) {
+        let Some(sample) = transport.receive()? else {
+            fleet.check_alive()?;
+            if started.elapsed() > cfg.stall_timeout {
+                return Err(CalibrateError::Stalled { seconds: cfg.stall_timeout.as_secs_f64(), done: out.iter().flatten().count(), total: cfg.sequences });
+            }
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        };
+        let h = *sample.user_header();
+        match BatchKind::from_raw(h.kind) {
+            Some(BatchKind::Actions) => {
+                let job = h.job_id as usize;
+                let p = sample.payload();
+                if job >= cfg.sequences || h.num_steps as usize != horizon || p.len() != horizon * task.act_dim {
+                    return Err(CalibrateError::Mismatch { sim: h.sim_id, task: task.label.clone(), message: format!("policy rollout answer of {} values for job {job}, expected {}", p.len(), horizon * task.act_dim) });
+                }
+                if p.iter().any(|x| !x.is_finite()) {
+                    return Err(CalibrateError::Simulator { sim: h.sim_id, message: format!("source policy produced non-finite actions for sequence {job}") });
+                }
+                out[job] = Some(p.to_vec());
+            }
+            Some(BatchKind::Error) => {
+                return Err(CalibrateError::Simulator { sim: h.sim_id, message: read_error_message(&h, sample.payload()) })
+            }
+            _ => {}
+        }
+    }
+    Ok(out.into_iter().flatten().collect())
 }
 
 fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet: &mut Fleet, progress: &dyn Progress) -> Result<CalibrationReport, CalibrateError> {
@@ -486,7 +526,13 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
     // The paper uses H = d_T, the fewest equations that identify a linear map; an affine
     // fit has one more unknown per row, so the default grows by one.
     let horizon = cfg.horizon.unwrap_or(d_t + usize::from(cfg.affine));
-    let sequences = random_sequences(cfg.seed, cfg.sequences, horizon, &info.act_low, &info.act_high);
+    let sequences = match cfg.actions {
+        ActionPlan::Random => random_sequences(cfg.seed, cfg.sequences, horizon, &info.act_low, &info.act_high),
+        ActionPlan::Source => {
+            progress.phase("source policy rollouts");
+            policy_sequences(cfg, task, transport, fleet, horizon)?
+        }
+    };
     let max_dim = d_t.max(d_s);
     let by_memory = (8usize << 20) / (horizon * max_dim).max(1);
     let by_batch = MAX_BATCH_ELEMS / max_dim.max(1);
@@ -620,7 +666,7 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
                 Some(BatchKind::Error) => {
                     return Err(CalibrateError::Simulator { sim: h.sim_id, message: read_error_message(&h, payload) });
                 }
-                Some(BatchKind::Hello) | Some(BatchKind::Bye) => {}
+                Some(BatchKind::Hello) | Some(BatchKind::Bye) | Some(BatchKind::Actions) => {}
                 None => {
                     acct.rejected.malformed += samples;
                     acct.received += samples;

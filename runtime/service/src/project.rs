@@ -91,9 +91,13 @@ impl Project {
         })
     }
 
-    /// `models/` directory.
+    /// `models/` directory (`LUMOS_MODELS_DIR` overrides it, for the runtime and the
+    /// simulators alike).
     pub fn models(&self) -> PathBuf {
-        self.root.join("models")
+        match std::env::var_os("LUMOS_MODELS_DIR") {
+            Some(d) => PathBuf::from(d),
+            None => self.root.join("models"),
+        }
     }
     /// Directory of task description files (`LUMOS_TASKS_DIR` overrides it, for both the
     /// runtime and the simulators it starts).

@@ -32,6 +32,10 @@ pub enum JobKind {
     OpenLoop = 1,
     /// Finish outstanding work and exit cleanly.
     Shutdown = 2,
+    /// Roll out the shipped source policy once in the source task (initial state from
+    /// `(seed, role, job_id, rollout_begin)`) for `horizon` steps and answer with its
+    /// actions ([`BatchKind::Actions`]): a source-anchored action sequence.
+    PolicyRollout = 3,
 }
 
 impl JobKind {
@@ -40,6 +44,7 @@ impl JobKind {
         match raw {
             1 => Some(Self::OpenLoop),
             2 => Some(Self::Shutdown),
+            3 => Some(Self::PolicyRollout),
             _ => None,
         }
     }
@@ -61,6 +66,8 @@ pub enum BatchKind {
     Error = 4,
     /// The simulator is exiting (answer to [`JobKind::Shutdown`]).
     Bye = 5,
+    /// Answer to [`JobKind::PolicyRollout`]: payload `[num_steps][act_dim]` actions.
+    Actions = 6,
 }
 
 impl BatchKind {
@@ -72,6 +79,7 @@ impl BatchKind {
             3 => Some(Self::ChunkDone),
             4 => Some(Self::Error),
             5 => Some(Self::Bye),
+            6 => Some(Self::Actions),
             _ => None,
         }
     }
@@ -191,6 +199,7 @@ impl BatchHeader {
                 self.num_steps as usize * self.num_worlds as usize * self.obs_dim as usize
             }
             Some(BatchKind::Hello) => 2 * self.act_dim as usize,
+            Some(BatchKind::Actions) => self.num_steps as usize * self.act_dim as usize,
             Some(BatchKind::Error) => (self.num_worlds as usize).div_ceil(4),
             _ => 0,
         }
