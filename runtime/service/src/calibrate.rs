@@ -574,6 +574,7 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
     let mut last_progress = Instant::now();
     let mut last_arrival = Instant::now();
     let mut last_alive_check = Instant::now();
+    let mut idle_polls = 0u32;
     while done_chunks < total_chunks {
         // Dispatch: keep every simulator busy with up to MAX_INFLIGHT chunks, least loaded first.
         while let Some(&(job, role, rb, n)) = pending.front() {
@@ -686,9 +687,17 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
                     return Err(CalibrateError::Stalled { seconds: cfg.stall_timeout.as_secs_f64(), done: done_chunks, total: total_chunks });
                 }
             }
-            // Batches come every few hundred µs at full speed; yielding keeps the core free
-            // for the simulators on a 2-core machine without adding a sleep's latency.
-            std::thread::yield_now();
+            // Spin briefly (a batch often follows at once), then sleep: a spinning runtime
+            // would take a core from the simulators' MuJoCo threads on a 2-core machine,
+            // and 200 µs is nothing against a chunk's ~100 ms of physics.
+            idle_polls += 1;
+            if idle_polls < 64 {
+                std::thread::yield_now();
+            } else {
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        } else {
+            idle_polls = 0;
         }
     }
     let sampling_s = t0.elapsed().as_secs_f64();
