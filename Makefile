@@ -22,9 +22,10 @@ $(VENV)/.installed: requirements.txt
 build: $(VENV)/.installed
 	cargo build --release --workspace --bins
 
-## The main job: calibrate the default task (RotatedHalfCheetah) with LUMOS-LIN.
+## The main job: calibrate the default task (RotatedHalfCheetah) with LUMOS-LIN, spending
+## the paper's target budget (90k samples) on 1000 rollouts of 90 steps (docs/CALIBRATION.md).
 run: setup
-	$(BIN) calibrate --task rotated-halfcheetah
+	$(BIN) calibrate --task rotated-halfcheetah --rollouts 1000 --horizon 90 --source-rollouts 10000
 
 ## All tests: Rust unit + integration tests, Python tests, end-to-end tests.
 test: setup test-rust test-python
