@@ -139,7 +139,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         sequences: args.sequences.or(file.sequences).unwrap_or(1),
         horizon: args.horizon.or(file.horizon),
         sims,
-        threads_per_sim: args.threads.or(file.threads).unwrap_or((cores / sims).max(1)),
+        threads_per_sim: args.threads.or(file.threads).unwrap_or((cores / sims.max(1)).max(1)),
         seed: args.seed.or(file.seed).unwrap_or(0),
         actions,
         affine: if args.no_affine { false } else { file.affine.unwrap_or(true) },
