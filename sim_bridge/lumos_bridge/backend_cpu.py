@@ -72,7 +72,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from .sources import (MAX_EPISODE_STEPS, Simulator, SourceSpec, autoreset_seed,
-                      check_seeds, seed_rng, source_spec)
+                      check_seeds, seed_rng, source_spec, SeedStreams)
 
 FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
 CTRL_SPEC = mujoco.mjtState.mjSTATE_CTRL.value
@@ -122,6 +122,7 @@ class CpuSimulator(Simulator):
         fresh = mujoco.MjData(m)
         self.init_qpos = fresh.qpos.ravel().copy()  # as MujocoEnv.init_qpos
         self.init_qvel = fresh.qvel.ravel().copy()
+        self._streams = SeedStreams()
         self.nstate = mujoco.mj_stateSize(m, FULLPHYSICS)
         self._state0 = np.empty(self.nstate)
         mujoco.mj_getState(m, fresh, self._state0, FULLPHYSICS)
@@ -154,8 +155,9 @@ class CpuSimulator(Simulator):
         seeds = check_seeds(seeds)
         qpos = np.empty((len(seeds), self.model.nq))
         qvel = np.empty((len(seeds), self.model.nv))
+        streams = self._streams
         for i, s in enumerate(seeds):
-            qpos[i], qvel[i] = self.spec.draw_initial(seed_rng(s), self.init_qpos, self.init_qvel)
+            qpos[i], qvel[i] = self.spec.draw_initial(streams.rng(s), self.init_qpos, self.init_qvel)
         return qpos, qvel
 
     def initial_states(self, seeds: Sequence[tuple[int, ...]]) -> np.ndarray:

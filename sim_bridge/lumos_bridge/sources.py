@@ -66,9 +66,52 @@ def check_seeds(seeds: Sequence[Sequence[int]]) -> list[tuple[int, ...]]:
     return out
 
 
+_M64 = (1 << 64) - 1
+
+
+def _splitmix64(x: int) -> int:
+    x = (x + 0x9E3779B97F4A7C15) & _M64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _M64
+    return x ^ (x >> 31)
+
+
+def _pcg_state(seed: tuple[int, ...]) -> dict:
+    """PCG64 state of a seed tuple: two chained splitmix64 hashes of its words.
+
+    numpy's SeedSequence costs ~35 us per tuple, which was 15 % of a HalfCheetah chunk's
+    time (256 rollouts); this costs ~3 us and every tuple still gets its own stream
+    (a 128-bit state; the increment is odd as PCG requires).
+    """
+    h1, h2 = 0x6C756D6F73000001, 0x6C756D6F73000002
+    for w in seed:
+        h1 = _splitmix64(h1 ^ (int(w) & _M64))
+        h2 = _splitmix64(h2 ^ h1)
+    return {"bit_generator": "PCG64",
+            "state": {"state": (h1 << 64) | h2, "inc": (_splitmix64(h1 ^ h2) << 1) | 1},
+            "has_uint32": 0, "uinteger": 0}
+
+
 def seed_rng(seed: tuple[int, ...]) -> np.random.Generator:
-    """The Generator that draws the initial state of the rollout with this seed tuple."""
-    return np.random.default_rng(list(seed))
+    """A fresh Generator that draws the initial state of the rollout with this seed tuple."""
+    bg = np.random.PCG64()
+    bg.state = _pcg_state(tuple(seed))
+    return np.random.Generator(bg)
+
+
+class SeedStreams:
+    """The same streams as `seed_rng`, through one reused Generator (batched resets).
+
+    `rng(seed)` re-seeds and returns the shared Generator: use it before the next call.
+    """
+
+    def __init__(self) -> None:
+        self._bg = np.random.PCG64()
+        self._gen = np.random.Generator(self._bg)
+
+    def rng(self, seed: tuple[int, ...]) -> np.random.Generator:
+        self._bg.state = _pcg_state(seed)
+        return self._gen
 
 
 def autoreset_seed(seed: tuple[int, ...], episode: int) -> tuple[int, ...]:

@@ -434,15 +434,23 @@ class TransformedSimulator(Simulator):
 
 
 def make_simulator(task: str, role: str, nthreads: int, target_env: str | None = None,
-                   source: str | None = None) -> Simulator:
+                   source: str | None = None, *, backend: str = "cpu") -> Simulator:
     """A simulator of `task` in `role` ("source" or "target") on `nthreads` threads.
 
     With target_env="pkg.module:make_env" and source=<registered source>: a user's own
     target; role "target" is the Gymnasium adapter around the user's env, role "source" the
     registered source's CPU backend; `task` is then only a label.
+
+    backend="warp" (built-in tasks only): the source runs on mujoco-warp
+    (`backend_warp.WarpSimulator` on the warp device named by $LUMOS_WARP_DEVICE, default
+    warp's default: CUDA if present) and a target is the same transformation applied to the
+    warp source's observations. `nthreads` is then unused. backend="cpu" (default): the
+    CPU backend, as before.
     """
     if role not in ("source", "target"):
         raise TaskError(f"unknown role '{role}' (known: source, target)")
+    if backend not in ("cpu", "warp"):
+        raise TaskError(f"unknown backend '{backend}' (known: cpu, warp)")
     try:
         ok = not isinstance(nthreads, bool) and int(nthreads) == nthreads and int(nthreads) >= 1
     except (TypeError, ValueError):
@@ -453,6 +461,9 @@ def make_simulator(task: str, role: str, nthreads: int, target_env: str | None =
     from .backend_cpu import CpuSimulator
 
     if target_env is not None:
+        if backend != "cpu":
+            raise TaskError(f"backend '{backend}' supports the built-in tasks only, "
+                            f"not target_env '{target_env}'")
         if source is None:
             raise TaskError(f"target_env '{target_env}' needs source=<registered source> "
                             f"(one of {', '.join(SOURCES)})")
@@ -466,7 +477,15 @@ def make_simulator(task: str, role: str, nthreads: int, target_env: str | None =
     info = task_info(task)
     if source is not None and source != info["source"]:
         raise TaskError(f"task '{task}' has source '{info['source']}', not '{source}'")
-    base = CpuSimulator(info["source"], nthreads, task=task, role=role)
+    if backend == "warp":
+        try:
+            from .backend_warp import WarpSimulator
+        except ImportError as e:
+            raise TaskError(f"backend 'warp' needs mujoco-warp and warp-lang "
+                            f"(pip install -r requirements.txt): {e}") from None
+        base = WarpSimulator(info["source"], task=task, role=role)
+    else:
+        base = CpuSimulator(info["source"], nthreads, task=task, role=role)
     if role == "source" or info["family"] == "source":
         return base
     return TransformedSimulator(base, make_transform(info), task)

@@ -1,7 +1,7 @@
 """Parity of the CPU backend with Gymnasium v5 for every source task.
 
 The backend and a `gymnasium.make(gym_id)` env are started from the same seed tuple (the
-env's np_random replaced by np.random.default_rng(list(seed)), then env.reset()) and driven
+env's np_random replaced by lumos_bridge.sources.seed_rng(seed), then env.reset()) and driven
 with the same random actions. Both run the same MuJoCo C code on the same states, so the
 results are in fact bitwise equal; the comparisons allow rtol 1e-9 / atol 1e-12 only so
 that a harmless change in the order of a float reduction (numpy's batched vs. per-env sum
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from lumos_bridge.backend_cpu import CpuSimulator
-from lumos_bridge.sources import SOURCES, autoreset_seed
+from lumos_bridge.sources import SOURCES, autoreset_seed, seed_rng
 
 RTOL, ATOL = 1e-9, 1e-12
 SEEDS = [(7,), (1, 2, 3), (2026, 0, 5)]
@@ -25,7 +25,7 @@ STEPS = 50
 
 def gym_env(spec, seed):
     env = gym.make(spec.gym_id)
-    env.unwrapped.np_random = np.random.default_rng(list(seed))
+    env.unwrapped.np_random = seed_rng(seed)
     obs, _ = env.reset()
     return env, obs
 
@@ -101,8 +101,7 @@ def test_closed_loop_step_equals_gymnasium(sim):
             if te or tr:
                 n_done += 1
                 episodes[i] += 1
-                env.unwrapped.np_random = np.random.default_rng(
-                    list(autoreset_seed(SEEDS[i], episodes[i])))
+                env.unwrapped.np_random = seed_rng(autoreset_seed(SEEDS[i], episodes[i]))
                 o, _ = env.reset()
             np.testing.assert_allclose(obs[i], view(spec, o), rtol=RTOL, atol=ATOL)
     for env in envs:
