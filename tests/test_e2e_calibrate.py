@@ -36,11 +36,13 @@ def calibrate_json(*args: str, env: dict | None = None) -> dict:
 
 
 def assert_balanced(report: dict) -> None:
-    """Every sample that was sent arrived and was either accumulated or rejected."""
+    """Every sample that arrived was accumulated, rejected, or discarded with a dead
+    simulator's chunk (which was then re-issued); completed chunks lost nothing."""
     for role in ("target", "source_accounting"):
         acc = report[role]
         rejected = sum(acc["rejected"].values())
-        assert acc["sent"] == acc["received"] == acc["accumulated"] + rejected, (role, acc)
+        assert acc["received"] == acc["accumulated"] + rejected + acc["discarded"], (role, acc)
+        assert acc["sent"] == acc["accumulated"] + acc["rejected"]["nonfinite"], (role, acc)
 
 
 def one_line_error(res: subprocess.CompletedProcess) -> str:
@@ -132,7 +134,7 @@ def test_nan_batches_are_rejected_and_counted(tmp_path):
                        "--out", str(tmp_path / "nan.json"))
     t = r["target"]
     assert t["rejected"]["nonfinite"] > 0
-    assert t["accumulated"] + t["rejected"]["nonfinite"] == t["sent"] == 64 * 20
+    assert t["accumulated"] + t["rejected"]["nonfinite"] == t["sent"] == t["received"] == 64 * 20
     assert r["target_samples"] == t["accumulated"]
     assert_balanced(r)
 
@@ -185,6 +187,42 @@ def test_source_actions_with_a_corrupt_policy(tmp_path):
                 env=_models_copy(tmp_path, b"not a torchscript archive"))
     line = one_line_error(res)
     assert "cannot load TorchScript policy" in line and "policy.pt" in line
+
+
+def test_killed_simulator_is_replaced_without_losing_or_double_counting(tmp_path):
+    # kill -9 one of three simulators mid-run: its unfinished chunks are re-issued to the
+    # others with the same seeds, so the run ends with exactly the samples and (to float
+    # summation order) the map of a fault-free run.
+    import signal
+    import time
+    common = ["--task", "rotated-halfcheetah", "--rollouts", "1200", "--source-rollouts", "1200",
+              "--horizon", "40", "--chunk-worlds", "40", "--seed", "4", "--json"]
+    ref = calibrate_json(*common[:-1], "--sims", "3", "--threads", "1", "--out", str(tmp_path / "ref.json"))
+    proc = subprocess.Popen([str(BIN), "calibrate", *common, "--sims", "3", "--threads", "1",
+                             "--out", str(tmp_path / "hurt.json")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    victim = None
+    deadline = time.monotonic() + 60
+    while victim is None and time.monotonic() < deadline:
+        out = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "lumos_bridge.sim"],
+                             capture_output=True, text=True).stdout.split()
+        if len(out) == 3:
+            victim = int(sorted(out)[1])
+        time.sleep(0.05)
+    assert victim is not None, "simulators did not start"
+    time.sleep(1.5)  # let it take chunks and send part of them
+    os.kill(victim, signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr
+    hurt = json.loads(stdout)
+    assert len(hurt["dead_simulators"]) == 1, hurt["dead_simulators"]
+    assert hurt["target"]["reissued_chunks"] + hurt["source_accounting"]["reissued_chunks"] >= 1
+    assert hurt["target_samples"] == ref["target_samples"] == 1200 * 40
+    assert hurt["source_samples"] == ref["source_samples"]
+    assert_balanced(hurt)
+    a = np.asarray(json.loads((tmp_path / "ref.json").read_text())["a"])
+    b = np.asarray(json.loads((tmp_path / "hurt.json").read_text())["a"])
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * max(1.0, ref["condition_number"] ** 0.5))
 
 
 def test_tasks_lists_every_builtin_task():

@@ -8,7 +8,10 @@ use std::process::Command;
 fn from_python() -> Option<PathBuf> {
     let py = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
     let out = Command::new(py)
-        .args(["-c", "import torch, os; print(os.path.dirname(torch.__file__))"])
+        .args([
+            "-c",
+            "import torch, os; print(os.path.dirname(torch.__file__))",
+        ])
         .output()
         .ok()?;
     if !out.status.success() {

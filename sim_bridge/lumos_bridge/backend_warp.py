@@ -380,8 +380,16 @@ class WarpSimulator(Simulator):
         attr = "_graph_open" if which == "open" else "_graph_closed"
         g = getattr(self, attr)
         if g is None:
-            with wp.ScopedCapture(device=self.device) as cap:
+            try:
+                with wp.ScopedCapture(device=self.device) as cap:
+                    body()
+            except Exception as e:  # noqa: BLE001 (e.g. an allocation warp cannot capture)
+                import warnings
+
+                warnings.warn(f"CUDA graph capture failed ({e!r}); stepping without graphs")
+                self.use_graph = False  # the captured launches did not run: run them now
                 body()
+                return
             g = cap.graph
             setattr(self, attr, g)
         wp.capture_launch(g)

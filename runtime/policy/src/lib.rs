@@ -225,16 +225,23 @@ impl std::fmt::Debug for Policy {
 }
 
 fn first_line(s: &str) -> String {
-    s.lines().find(|l| !l.trim().is_empty()).unwrap_or("").trim().to_string()
+    s.lines()
+        .find(|l| !l.trim().is_empty())
+        .unwrap_or("")
+        .trim()
+        .to_string()
 }
 
 fn read_file(path: &Path) -> Result<Vec<u8>, PolicyLoadError> {
     match fs::read(path) {
         Ok(b) => Ok(b),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            Err(PolicyLoadError::MissingFile { path: path.to_path_buf() })
-        }
-        Err(source) => Err(PolicyLoadError::Io { path: path.to_path_buf(), source }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(PolicyLoadError::MissingFile {
+            path: path.to_path_buf(),
+        }),
+        Err(source) => Err(PolicyLoadError::Io {
+            path: path.to_path_buf(),
+            source,
+        }),
     }
 }
 
@@ -251,7 +258,9 @@ impl Policy {
     /// the module's output shape.
     pub fn load(dir: &Path) -> Result<Policy, PolicyLoadError> {
         if !dir.is_dir() {
-            return Err(PolicyLoadError::MissingDir { path: dir.to_path_buf() });
+            return Err(PolicyLoadError::MissingDir {
+                path: dir.to_path_buf(),
+            });
         }
         let norm_path = dir.join(OBS_NORM_FILE);
         let meta_path = dir.join(METADATA_FILE);
@@ -263,9 +272,12 @@ impl Policy {
         }
 
         // obs_norm.json
-        let bad_norm = |reason: String| PolicyLoadError::BadObsNorm { path: norm_path.clone(), reason };
-        let norm: ObsNormFile = serde_json::from_slice(&read_file(&norm_path)?)
-            .map_err(|e| bad_norm(e.to_string()))?;
+        let bad_norm = |reason: String| PolicyLoadError::BadObsNorm {
+            path: norm_path.clone(),
+            reason,
+        };
+        let norm: ObsNormFile =
+            serde_json::from_slice(&read_file(&norm_path)?).map_err(|e| bad_norm(e.to_string()))?;
         if norm.mean.is_empty() {
             return Err(bad_norm("field `mean` is empty".into()));
         }
@@ -279,35 +291,54 @@ impl Policy {
         check_finite("mean", &norm.mean).map_err(bad_norm)?;
         check_finite("var", &norm.var).map_err(bad_norm)?;
         if let Some(i) = norm.var.iter().position(|&v| v < 0.0) {
-            return Err(bad_norm(format!("field `var`[{i}] is negative ({})", norm.var[i])));
+            return Err(bad_norm(format!(
+                "field `var`[{i}] is negative ({})",
+                norm.var[i]
+            )));
         }
         if !(norm.epsilon.is_finite() && norm.epsilon >= 0.0) {
-            return Err(bad_norm(format!("field `epsilon` must be finite and >= 0, got {}", norm.epsilon)));
+            return Err(bad_norm(format!(
+                "field `epsilon` must be finite and >= 0, got {}",
+                norm.epsilon
+            )));
         }
         if !(norm.clip_obs > 0.0) {
-            return Err(bad_norm(format!("field `clip_obs` must be > 0, got {}", norm.clip_obs)));
+            return Err(bad_norm(format!(
+                "field `clip_obs` must be > 0, got {}",
+                norm.clip_obs
+            )));
         }
         let std: Vec<f64> = norm.var.iter().map(|v| (v + norm.epsilon).sqrt()).collect();
         if let Some(i) = std.iter().position(|&s| s == 0.0) {
-            return Err(bad_norm(format!("field `var`[{i}] + `epsilon` is 0: division by zero")));
+            return Err(bad_norm(format!(
+                "field `var`[{i}] + `epsilon` is 0: division by zero"
+            )));
         }
         let obs_dim = norm.mean.len();
 
         // metadata.json
-        let bad_meta = |reason: String| PolicyLoadError::BadMetadata { path: meta_path.clone(), reason };
-        let meta: MetadataFile = serde_json::from_slice(&read_file(&meta_path)?)
-            .map_err(|e| bad_meta(e.to_string()))?;
+        let bad_meta = |reason: String| PolicyLoadError::BadMetadata {
+            path: meta_path.clone(),
+            reason,
+        };
+        let meta: MetadataFile =
+            serde_json::from_slice(&read_file(&meta_path)?).map_err(|e| bad_meta(e.to_string()))?;
         check_finite("action_low", &meta.action_low).map_err(bad_meta)?;
         check_finite("action_high", &meta.action_high).map_err(bad_meta)?;
-        let mismatch = |what: &str, expected: usize, got: usize| PolicyLoadError::DimensionMismatch {
-            dir: dir.to_path_buf(),
-            what: what.to_string(),
-            expected: expected.to_string(),
-            got: got.to_string(),
-        };
+        let mismatch =
+            |what: &str, expected: usize, got: usize| PolicyLoadError::DimensionMismatch {
+                dir: dir.to_path_buf(),
+                what: what.to_string(),
+                expected: expected.to_string(),
+                got: got.to_string(),
+            };
         if let Some(d) = meta.obs_dim {
             if d != obs_dim {
-                return Err(mismatch("metadata.json `obs_dim` vs obs_norm.json `mean` length", d, obs_dim));
+                return Err(mismatch(
+                    "metadata.json `obs_dim` vs obs_norm.json `mean` length",
+                    d,
+                    obs_dim,
+                ));
             }
         }
         let act_dim = meta.action_low.len();
@@ -323,7 +354,11 @@ impl Policy {
         }
         if let Some(a) = meta.action_dim {
             if a != act_dim {
-                return Err(mismatch("metadata.json `action_dim` vs `action_low` length", a, act_dim));
+                return Err(mismatch(
+                    "metadata.json `action_dim` vs `action_low` length",
+                    a,
+                    act_dim,
+                ));
             }
         }
         if let Some(i) = (0..act_dim).find(|&i| meta.action_low[i] > meta.action_high[i]) {
@@ -334,8 +369,12 @@ impl Policy {
         }
 
         // policy.pt
-        let corrupt = |reason: String| PolicyLoadError::CorruptTorchScript { path: pt_path.clone(), reason };
-        let mut module = CModule::load_on_device(&pt_path, Device::Cpu).map_err(|e| corrupt(first_line(&e.to_string())))?;
+        let corrupt = |reason: String| PolicyLoadError::CorruptTorchScript {
+            path: pt_path.clone(),
+            reason,
+        };
+        let mut module = CModule::load_on_device(&pt_path, Device::Cpu)
+            .map_err(|e| corrupt(first_line(&e.to_string())))?;
         module.set_eval();
 
         let policy = Policy {
@@ -350,13 +389,19 @@ impl Policy {
 
         // Probe: one zero observation must give [1, act_dim].
         let probe = Tensor::zeros([1, obs_dim as i64], (Kind::Float, Device::Cpu));
-        let out = tch::no_grad(|| policy.module.forward_ts(&[probe]))
-            .map_err(|e| corrupt(format!("probe forward on a [1, {obs_dim}] input failed: {}", first_line(&e.to_string()))))?;
+        let out = tch::no_grad(|| policy.module.forward_ts(&[probe])).map_err(|e| {
+            corrupt(format!(
+                "probe forward on a [1, {obs_dim}] input failed: {}",
+                first_line(&e.to_string())
+            ))
+        })?;
         let size = out.size();
         if size != [1, act_dim as i64] {
             return Err(PolicyLoadError::DimensionMismatch {
                 dir: dir.to_path_buf(),
-                what: "policy.pt output shape for a [1, obs_dim] input vs metadata.json action bounds".into(),
+                what:
+                    "policy.pt output shape for a [1, obs_dim] input vs metadata.json action bounds"
+                        .into(),
                 expected: format!("[1, {act_dim}]"),
                 got: format!("{size:?}"),
             });
@@ -407,10 +452,20 @@ impl Policy {
     pub fn act_batch(&self, obs: &[f32], n: usize, out: &mut [f32]) -> Result<(), PolicyError> {
         let (d, a) = (self.obs_dim(), self.act_dim());
         if obs.len() != n * d {
-            return Err(PolicyError::ObsLength { expected: n * d, got: obs.len(), n, obs_dim: d });
+            return Err(PolicyError::ObsLength {
+                expected: n * d,
+                got: obs.len(),
+                n,
+                obs_dim: d,
+            });
         }
         if out.len() != n * a {
-            return Err(PolicyError::OutLength { expected: n * a, got: out.len(), n, act_dim: a });
+            return Err(PolicyError::OutLength {
+                expected: n * a,
+                got: out.len(),
+                n,
+                act_dim: a,
+            });
         }
         if n == 0 {
             return Ok(());
@@ -418,7 +473,9 @@ impl Policy {
         let mut norm = vec![0f32; n * d];
         self.normalise_into(obs, &mut norm);
         let fwd = |e: tch::TchError| PolicyError::Forward(first_line(&e.to_string()));
-        let input = Tensor::f_from_slice(&norm).and_then(|t| t.f_view([n as i64, d as i64])).map_err(fwd)?;
+        let input = Tensor::f_from_slice(&norm)
+            .and_then(|t| t.f_view([n as i64, d as i64]))
+            .map_err(fwd)?;
         let raw = tch::no_grad(|| self.module.forward_ts(&[input])).map_err(fwd)?;
         let size = raw.size();
         if size != [n as i64, a as i64] {
@@ -426,7 +483,11 @@ impl Policy {
                 "output shape: expected [{n}, {a}], got {size:?}"
             )));
         }
-        let raw = if raw.kind() == Kind::Float { raw } else { raw.f_to_kind(Kind::Float).map_err(fwd)? };
+        let raw = if raw.kind() == Kind::Float {
+            raw
+        } else {
+            raw.f_to_kind(Kind::Float).map_err(fwd)?
+        };
         raw.f_copy_data(out, n * a).map_err(fwd)?;
         for row in out.chunks_exact_mut(a) {
             for j in 0..a {
@@ -462,6 +523,9 @@ mod tests {
 
     #[test]
     fn libtorch_dir_is_known() {
-        assert!(Path::new(LIBTORCH_LIB_DIR).join("libtorch_cpu.so").exists(), "{LIBTORCH_LIB_DIR}");
+        assert!(
+            Path::new(LIBTORCH_LIB_DIR).join("libtorch_cpu.so").exists(),
+            "{LIBTORCH_LIB_DIR}"
+        );
     }
 }

@@ -13,7 +13,9 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 }
 
 fn bench(task: &str) {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models").join(task);
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models")
+        .join(task);
     if !dir.join("policy.pt").exists() {
         eprintln!("{task}: no {}, skipped", dir.display());
         return;
@@ -33,7 +35,11 @@ fn bench(task: &str) {
         t.push(s.elapsed().as_secs_f64() * 1e6);
     }
     t.sort_by(|x, y| x.partial_cmp(y).unwrap());
-    let (p50, p99, p999) = (percentile(&t, 0.5), percentile(&t, 0.99), percentile(&t, 0.999));
+    let (p50, p99, p999) = (
+        percentile(&t, 0.5),
+        percentile(&t, 0.99),
+        percentile(&t, 0.999),
+    );
     let n = 256;
     let bobs: Vec<f32> = (0..n * d).map(|i| (i as f32 * 0.11).cos()).collect();
     let mut bout = vec![0f32; n * a];

@@ -196,6 +196,10 @@ pub struct Accounting {
     pub accumulated: u64,
     /// Samples rejected, by reason.
     pub rejected: Rejected,
+    /// Samples of chunks lost with a simulator that died; those chunks were re-issued.
+    pub discarded: u64,
+    /// Chunks re-issued after their simulator died.
+    pub reissued_chunks: u64,
     /// Rollouts completed.
     pub rollouts: u64,
 }
@@ -262,6 +266,8 @@ pub struct CalibrationReport {
     pub sims: usize,
     /// Run seed.
     pub seed: u64,
+    /// Simulators that died during sampling (their work was re-issued to the others).
+    pub dead_simulators: Vec<String>,
     /// Target accounting.
     pub target: Accounting,
     /// Source accounting.
@@ -298,6 +304,9 @@ impl Progress for NoProgress {
     fn phase(&self, _: &str) {}
 }
 
+/// A chunk in flight. Its batches go into its own accumulator, merged into the job's only
+/// when the simulator reports the chunk complete: a chunk lost with a dead simulator can
+/// then be re-issued without counting any sample twice.
 struct Chunk {
     sim: usize,
     job: usize,
@@ -305,6 +314,9 @@ struct Chunk {
     rollout_begin: u64,
     worlds: u32,
     steps_seen: Vec<bool>,
+    acc: StepAccumulator,
+    accepted: u64,
+    nonfinite: u64,
 }
 
 struct SimInfo {
@@ -575,10 +587,15 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
     let mut last_arrival = Instant::now();
     let mut last_alive_check = Instant::now();
     let mut idle_polls = 0u32;
+    let mut alive = vec![true; cfg.sims];
+    let mut dead: Vec<String> = Vec::new();
+    let mut discarded_chunks: std::collections::HashSet<u64> = std::collections::HashSet::new();
     while done_chunks < total_chunks {
         // Dispatch: keep every simulator busy with up to MAX_INFLIGHT chunks, least loaded first.
         while let Some(&(job, role, rb, n)) = pending.front() {
-            let (sim, load) = inflight.iter().enumerate().min_by_key(|(_, l)| **l).map(|(s, l)| (s, *l)).expect("sims >= 1");
+            let Some((sim, load)) = inflight.iter().enumerate().filter(|(s, _)| alive[*s]).min_by_key(|(_, l)| **l).map(|(s, l)| (s, *l)) else {
+                break;
+            };
             if load >= MAX_INFLIGHT {
                 break;
             }
@@ -587,7 +604,8 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
             next_chunk_id += 1;
             let h = job_header(task, JobKind::OpenLoop, role, sim, job, id, rb, n, horizon as u32, cfg.seed);
             transport.send_job(sim, h, &sequences[job])?;
-            chunks.insert(id, Chunk { sim, job, role, rollout_begin: rb, worlds: n, steps_seen: vec![false; horizon] });
+            let dim = if role == Role::Target { d_t } else { d_s };
+            chunks.insert(id, Chunk { sim, job, role, rollout_begin: rb, worlds: n, steps_seen: vec![false; horizon], acc: StepAccumulator::new(horizon, dim), accepted: 0, nonfinite: 0 });
             inflight[sim] += 1;
         }
 
@@ -631,7 +649,11 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
                         continue;
                     }
                     let Some(chunk) = chunks.get_mut(&h.chunk_id) else {
-                        acct.rejected.unknown_chunk += samples;
+                        if discarded_chunks.contains(&h.chunk_id) {
+                            acct.discarded += samples; // still in flight when its simulator died
+                        } else {
+                            acct.rejected.unknown_chunk += samples;
+                        }
                         continue;
                     };
                     let (sb, ns) = (h.step_begin as usize, h.num_steps as usize);
@@ -644,10 +666,12 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
                         continue;
                     }
                     chunk.steps_seen[sb..sb + ns].iter_mut().for_each(|s| *s = true);
-                    let a = acc.get_mut(&(chunk.job, role)).expect("accumulator per job and role");
-                    match a.add_batch(sb, ns, h.num_worlds as usize, payload) {
-                        Ok(BatchOutcome::Accepted { .. }) => acct.accumulated += samples,
-                        Ok(BatchOutcome::Rejected { .. }) => acct.rejected.nonfinite += samples,
+                    match chunk.acc.add_batch(sb, ns, h.num_worlds as usize, payload) {
+                        Ok(BatchOutcome::Accepted { .. }) => chunk.accepted += samples,
+                        Ok(BatchOutcome::Rejected { .. }) => {
+                            chunk.nonfinite += samples;
+                            acct.rejected.nonfinite += samples;
+                        }
                         Err(e) => return Err(CalibrateError::Fit(e.to_string())),
                     }
                 }
@@ -659,6 +683,11 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
                     if seen != horizon {
                         return Err(CalibrateError::Accounting(format!("chunk {} finished with {seen} of {horizon} steps delivered", h.chunk_id)));
                     }
+                    acc.get_mut(&(chunk.job, role))
+                        .expect("accumulator per job and role")
+                        .merge(&chunk.acc)
+                        .map_err(|e| CalibrateError::Fit(e.to_string()))?;
+                    acct.accumulated += chunk.accepted;
                     acct.sent += chunk.worlds as u64 * horizon as u64;
                     acct.rollouts += chunk.worlds as u64;
                     inflight[chunk.sim] -= 1;
@@ -682,7 +711,27 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
         if !got_any {
             if last_alive_check.elapsed() > Duration::from_millis(200) {
                 last_alive_check = Instant::now();
-                fleet.check_alive()?;
+                for (sim, why) in fleet.reap() {
+                    alive[sim] = false;
+                    dead.push(format!("simulator {sim} ({why})"));
+                    // Its chunks go back to the front of the queue with the same seeds, so
+                    // the run ends with exactly the samples of a fault-free run.
+                    let lost: Vec<u64> = chunks.iter().filter(|(_, c)| c.sim == sim).map(|(id, _)| *id).collect();
+                    for id in lost {
+                        let c = chunks.remove(&id).expect("listed above");
+                        let acct = if c.role == Role::Source { &mut source } else { &mut target };
+                        acct.rejected.nonfinite -= c.nonfinite;
+                        acct.discarded += c.accepted + c.nonfinite;
+                        acct.reissued_chunks += 1;
+                        discarded_chunks.insert(id);
+                        pending.push_front((c.job, c.role, c.rollout_begin, c.worlds));
+                    }
+                    inflight[sim] = 0;
+                    let _ = transport.node().try_cleanup_dead_nodes();
+                    if !alive.iter().any(|a| *a) {
+                        return Err(CalibrateError::Fleet(FleetError::Exited { sim, status: "all simulators died".into(), message: why }));
+                    }
+                }
                 if last_arrival.elapsed() > cfg.stall_timeout {
                     return Err(CalibrateError::Stalled { seconds: cfg.stall_timeout.as_secs_f64(), done: done_chunks, total: total_chunks });
                 }
@@ -703,10 +752,12 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
     let sampling_s = t0.elapsed().as_secs_f64();
     progress.update(ProgressState { target_done: target.accumulated, target_total, source_done: source.accumulated, source_total });
     for (name, a) in [("target", &target), ("source", &source)] {
-        if a.sent != a.received || a.received != a.accumulated + a.rejected.total() {
+        // Every sample of a completed chunk is accumulated or quarantined; everything that
+        // arrived is accumulated, rejected, or discarded with a dead simulator's chunk.
+        if a.sent != a.accumulated + a.rejected.nonfinite || a.received != a.accumulated + a.rejected.total() + a.discarded {
             return Err(CalibrateError::Accounting(format!(
-                "{name}: sent {}, received {}, accumulated {} + rejected {}",
-                a.sent, a.received, a.accumulated, a.rejected.total()
+                "{name}: sent {}, received {}, accumulated {}, rejected {} ({} non-finite), discarded {}",
+                a.sent, a.received, a.accumulated, a.rejected.total(), a.rejected.nonfinite, a.discarded
             )));
         }
     }
@@ -765,6 +816,7 @@ fn run(cfg: &CalibrateConfig, task: &mut Resolved, transport: &Transport, fleet:
         fit_s,
         sims: cfg.sims,
         seed: cfg.seed,
+        dead_simulators: dead,
         target,
         source_accounting: source,
         out: cfg.out.display().to_string(),

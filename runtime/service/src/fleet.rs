@@ -47,6 +47,7 @@ pub struct SimLaunch {
 struct SimProc {
     child: Child,
     stderr: Arc<Mutex<Vec<String>>>,
+    reaped: bool,
 }
 
 /// The running simulators of one run. Dropping the fleet kills whatever is still running.
@@ -105,7 +106,7 @@ impl Fleet {
                     }
                 });
             }
-            procs.push(SimProc { child, stderr });
+            procs.push(SimProc { child, stderr, reaped: false });
         }
         Ok(Self { procs })
     }
@@ -149,6 +150,22 @@ impl Fleet {
             }
         }
         Ok(())
+    }
+
+    /// Simulators that exited since the last call, with their last words. Unlike
+    /// [`Fleet::check_alive`] this lets a run go on without them.
+    pub fn reap(&mut self) -> Vec<(usize, String)> {
+        let mut out = Vec::new();
+        for sim in 0..self.procs.len() {
+            if self.procs[sim].reaped {
+                continue;
+            }
+            if let Ok(Some(status)) = self.procs[sim].child.try_wait() {
+                self.procs[sim].reaped = true;
+                out.push((sim, format!("{status}: {}", self.last_words(sim))));
+            }
+        }
+        out
     }
 
     /// Waits up to `timeout` for every simulator to exit; kills the rest.
