@@ -40,6 +40,7 @@ class Args:
     source: str | None = None
     parent_pid: int = 0
     log_every: float = 0.0
+    backend: str = "cpu"
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -52,6 +53,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     p.add_argument("--source", default=None)
     p.add_argument("--parent-pid", type=int, default=0,
                    help="exit when this process is gone (the runtime)")
+    p.add_argument("--backend", default="cpu", choices=["cpu", "warp"],
+                   help="simulator backend: MuJoCo C (cpu) or mujoco-warp (warp)")
     p.add_argument("--log-every", type=float, default=0.0,
                    help="print env steps/s to stderr every N seconds (0: never)")
     ns = p.parse_args(argv)
@@ -107,7 +110,8 @@ class SimProcess:
         for role in (wire.ROLE_SOURCE, wire.ROLE_TARGET):
             self._sims[role] = self._make_simulator(
                 args.task, "source" if role == wire.ROLE_SOURCE else "target",
-                args.threads, target_env=args.target_env, source=args.source)
+                args.threads, target_env=args.target_env, source=args.source,
+                backend=args.backend)
         self.src = self._sims[wire.ROLE_SOURCE]
         self.tgt = self._sims[wire.ROLE_TARGET]
         if self.src.act_dim != self.tgt.act_dim:

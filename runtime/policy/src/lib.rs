@@ -302,7 +302,7 @@ impl Policy {
                 norm.epsilon
             )));
         }
-        if !(norm.clip_obs > 0.0) {
+        if norm.clip_obs.is_nan() || norm.clip_obs <= 0.0 {
             return Err(bad_norm(format!(
                 "field `clip_obs` must be > 0, got {}",
                 norm.clip_obs
@@ -490,16 +490,14 @@ impl Policy {
         };
         raw.f_copy_data(out, n * a).map_err(fwd)?;
         for row in out.chunks_exact_mut(a) {
-            for j in 0..a {
+            let bounds = self.action_low.iter().zip(&self.action_high);
+            for (x, (&lo, &hi)) in row.iter_mut().zip(bounds) {
                 // Comparisons, as np.clip does: a NaN action stays NaN.
-                let x = row[j];
-                row[j] = if x < self.action_low[j] {
-                    self.action_low[j]
-                } else if x > self.action_high[j] {
-                    self.action_high[j]
-                } else {
-                    x
-                };
+                if *x < lo {
+                    *x = lo;
+                } else if *x > hi {
+                    *x = hi;
+                }
             }
         }
         Ok(())

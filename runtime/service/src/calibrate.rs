@@ -42,6 +42,8 @@ pub struct CalibrateConfig {
     pub sims: usize,
     /// MuJoCo threads per simulator.
     pub threads_per_sim: usize,
+    /// Simulator backend: `cpu` or `warp`.
+    pub backend: String,
     /// Run seed (action sequences and initial states).
     pub seed: u64,
     /// How action sequences are chosen.
@@ -141,6 +143,9 @@ impl CalibrateConfig {
         }
         if !(self.ridge >= 0.0 && self.ridge.is_finite()) {
             return bad(format!("--ridge must be a finite number >= 0, got {}", self.ridge));
+        }
+        if !matches!(self.backend.as_str(), "cpu" | "warp") {
+            return bad(format!("--backend must be cpu or warp, got '{}'", self.backend));
         }
         if let Some(c) = self.chunk_worlds {
             if c == 0 {
@@ -397,6 +402,7 @@ pub fn calibrate(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progre
         target_env: cfg.target_env.clone(),
         source: cfg.source.clone(),
         threads: cfg.threads_per_sim,
+        backend: cfg.backend.clone(),
     };
     let mut fleet = Fleet::spawn(project, names.run_id(), cfg.sims, &launch)?;
     let result = run(cfg, &mut task, &transport, &mut fleet, progress);

@@ -42,6 +42,8 @@ pub struct SimLaunch {
     pub source: Option<String>,
     /// MuJoCo threads per simulator.
     pub threads: usize,
+    /// Simulator backend: `cpu` (MuJoCo C) or `warp` (mujoco-warp).
+    pub backend: String,
 }
 
 struct SimProc {
@@ -71,6 +73,7 @@ impl Fleet {
                 .args(["--sim-id", &sim.to_string()])
                 .args(["--task", &launch.task])
                 .args(["--threads", &launch.threads.to_string()])
+                .args(["--backend", &launch.backend])
                 .args(["--parent-pid", &std::process::id().to_string()])
                 .env("PYTHONPATH", &pythonpath)
                 // One BLAS thread per simulator: MuJoCo's own threads are what should use the cores.

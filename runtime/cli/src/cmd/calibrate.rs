@@ -46,6 +46,9 @@ pub struct Args {
     /// Run seed.
     #[arg(long)]
     seed: Option<u64>,
+    /// Simulator backend: `cpu` (MuJoCo C, mujoco.rollout) or `warp` (mujoco-warp).
+    #[arg(long, value_parser = ["cpu", "warp"])]
+    backend: Option<String>,
     /// Action sequences: `random` (seeded uniform) or `source` (a rollout of the source policy).
     #[arg(long, value_parser = ["random", "source"])]
     actions: Option<String>,
@@ -86,6 +89,7 @@ struct FileConfig {
     sims: Option<usize>,
     threads: Option<usize>,
     seed: Option<u64>,
+    backend: Option<String>,
     actions: Option<String>,
     affine: Option<bool>,
     ridge: Option<f64>,
@@ -141,6 +145,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         sims,
         threads_per_sim: args.threads.or(file.threads).unwrap_or((cores / sims.max(1)).max(1)),
         seed: args.seed.or(file.seed).unwrap_or(0),
+        backend: args.backend.clone().or(file.backend).unwrap_or_else(|| "cpu".to_string()),
         actions,
         affine: if args.no_affine { false } else { file.affine.unwrap_or(true) },
         ridge: args.ridge.or(file.ridge).unwrap_or(0.0),
