@@ -16,6 +16,7 @@ struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
+#[allow(clippy::large_enum_variant)] // parsed once per process; boxing buys nothing
 enum Command {
     /// Fit an undo map for a target task from matched open-loop feature sums.
     Calibrate(cmd::calibrate::Args),
