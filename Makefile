@@ -20,7 +20,7 @@ $(VENV)/.installed: requirements.txt
 	touch $@
 
 build: $(VENV)/.installed
-	cargo build --release --workspace --bins
+	cargo build --release --workspace --all-targets
 
 ## The main job: calibrate the default task (RotatedHalfCheetah) with LUMOS-LIN, spending
 ## the paper's target budget (90k samples) on 1000 rollouts of 90 steps (docs/CALIBRATION.md).
