@@ -70,6 +70,8 @@ class Args:
     """env steps between progress lines on stdout"""
     resume: str | None = None
     """continue from a checkpoint zip (its *_vecnormalize_*.pkl is found next to it)"""
+    note: str | None = None
+    """free text stored in metadata.json (e.g. why this checkpoint was exported)"""
     smoke: bool = False
     """tiny end-to-end run: 1024 steps, 1 eval episode, no checkpoints"""
 
@@ -384,8 +386,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "deterministic": True,
             "env": f"{cfg['env_id']} un-normalised, frozen obs statistics from obs_norm.json, reset seeds 10000..",
         },
-        "train_wall_s": wall,
-        "steps_per_s": sps,
+        "note": args.note,
+        "train_wall_s": wall if remaining > 0 else None,
+        "steps_per_s": sps if remaining > 0 else None,  # None: export of a checkpoint only
         "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "versions": {
             "stable_baselines3": stable_baselines3.__version__,
