@@ -59,8 +59,8 @@ def one_line_error(res: subprocess.CompletedProcess) -> str:
 def test_rotated_swimmer_recovers_the_rotation(tmp_path):
     # Budget: horizon 40 (40 equations for 9 unknowns per row), 2000 target and 10000
     # (free) source rollouts, seed 1. The run is deterministic (seeded actions and initial
-    # states), measured 0.073; seeds 0-3 gave 0.056, 0.073, 0.118, 0.555 — a single random
-    # sequence is sometimes badly conditioned, see docs/CALIBRATION.md. Tolerance 0.2
+    # states), measured 0.092; seeds 0-4 gave 0.181, 0.092, 0.059, 0.227, 0.093 — a single
+    # random sequence is sometimes badly conditioned, see docs/CALIBRATION.md. Tolerance 0.2
     # leaves room for float differences across machines while still failing the identity
     # map or a wrong rotation sign by > 0.5 (the rotation's off-diagonal is sin 45° = 0.71).
     out = tmp_path / "map.json"
@@ -81,8 +81,8 @@ def test_rotated_swimmer_recovers_the_rotation(tmp_path):
 def test_fusion_halfcheetah_recovers_the_sensor_sum(tmp_path):
     # 10 sensors per coordinate make the target features span only an 18-dimensional
     # affine subspace, so U* is not unique and only its identified part can be compared:
-    # seeds 0-3 at this budget measured 0.22, 0.35, 0.34, 0.16 (this one: seed 3), so the
-    # bound is 0.6. Because that part alone is a weak check, the map is also judged where
+    # seeds 0-4 at this budget measured 0.49, 0.24, 0.30, 0.20, 0.47 (this one: seed 3), so
+    # the bound is 0.6. Because that part alone is a weak check, the map is also judged where
     # it matters: lifted fresh target observations against the true source observations
     # (measured per-dimension rms error <= 0.17 of that dimension's spread; a zero or
     # unrelated map scores >= 1).

@@ -132,6 +132,39 @@ def check_parity(source: str, device: str, n: int = 64, steps: int = 3) -> dict:
             "max_abs_err_per_step": err.max(axis=(1, 2)).tolist()}
 
 
+def check_closed_loop(source: str, device: str, n: int = 256, steps: int = 1005) -> dict:
+    """Closed loop on the device: first steps against the CPU backend, then `steps` env steps
+    (past the 1000-step truncation, so every world auto-resets once) with random actions."""
+    from lumos_bridge.backend_warp import WarpSimulator
+
+    w = WarpSimulator(source, device=device)
+    c = CpuSimulator(source, 1)
+    seeds = [(5, i) for i in range(n)]
+    rng = np.random.default_rng(2)
+    obs_err = [float(np.abs(w.reset(seeds) - c.reset(seeds)).max())]
+    rew_err = []
+    for _ in range(2):
+        a = rng.uniform(c.act_low, c.act_high, (n, c.act_dim))
+        ow, rw, _, _ = w.step(a)
+        oc, rc, _, _ = c.step(a)
+        obs_err.append(float(np.abs(ow - oc).max()))
+        rew_err.append(float(np.abs(rw - rc).max()))
+    c.close()
+    w.reset(seeds)
+    done = 0
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        o, r, term, trunc = w.step(rng.uniform(c.act_low, c.act_high, (n, c.act_dim)))
+        done += int(np.count_nonzero(term | trunc))
+    dt = time.perf_counter() - t0
+    res = {"check": "closed_loop", "source": source, "device": device, "nworld": n,
+           "obs_max_abs_err_first_steps": obs_err, "reward_max_abs_err_first_steps": rew_err,
+           "steps": steps, "episodes_done": done, "obs_finite": bool(np.isfinite(o).all()),
+           "closed_loop_steps_per_s": n * steps / dt}
+    w.close()
+    return res
+
+
 def bench_cpu(source: str, n: int, threads: int, seconds: float) -> dict:
     sim = CpuSimulator(source, threads)
     m, fs = sim.model, sim.frame_skip
@@ -171,6 +204,8 @@ def main(argv=None) -> int:
     p.add_argument("--cpu-worlds", type=int, default=1024)
     p.add_argument("--seconds", type=float, default=2.0, help="target length of a timed run")
     p.add_argument("--skip-cpu", action="store_true")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="only the closed-loop check (reset/step with auto-reset) per source")
     p.add_argument("--out", default="gpu_bench.json")
     ns = p.parse_args(argv)
     import warp as wp
@@ -192,7 +227,17 @@ def main(argv=None) -> int:
 
     log(f"# {report['gpu']} | {report['cpu_count']} CPUs | mujoco {report['mujoco']} "
         f"warp {report['warp']}")
-    for src in ns.sources:
+    for src in ns.sources if ns.closed_loop else []:
+        try:
+            r = check_closed_loop(src, ns.device)
+            report["results"].append(r)
+            log(f"{src:12s} closed loop on {ns.device}: {r}")
+        except Exception as e:  # noqa: BLE001
+            report["errors"].append({"source": src, "check": "closed_loop", "error": repr(e),
+                                     "trace": traceback.format_exc()})
+            log(f"{src} closed loop FAILED: {e!r}")
+        save()
+    for src in ns.sources if not ns.closed_loop else []:
         if not ns.skip_cpu:
             try:
                 r = bench_cpu(src, ns.cpu_worlds, ns.cpu_threads, ns.seconds)
