@@ -84,7 +84,7 @@ def test_fusion_halfcheetah_recovers_the_sensor_sum(tmp_path):
     # seeds 0-4 at this budget measured 0.49, 0.24, 0.30, 0.20, 0.47 (this one: seed 3), so
     # the bound is 0.6. Because that part alone is a weak check, the map is also judged where
     # it matters: lifted fresh target observations against the true source observations
-    # (measured per-dimension rms error <= 0.17 of that dimension's spread; a zero or
+    # (measured per-dimension rms error <= 0.08 of that dimension's spread; a zero or
     # unrelated map scores >= 1).
     out = tmp_path / "m.json"
     r = calibrate_json("--task", "fusion-halfcheetah", "--rollouts", "400",
