@@ -72,7 +72,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from .sources import (MAX_EPISODE_STEPS, Simulator, SourceSpec, autoreset_seed,
-                      check_seeds, seed_rng, source_spec, SeedStreams)
+                      check_seeds, load_model, seed_rng, source_spec, SeedStreams)
 
 FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
 CTRL_SPEC = mujoco.mjtState.mjSTATE_CTRL.value
@@ -110,19 +110,13 @@ class CpuSimulator(Simulator):
         self.frame_skip = spec.frame_skip
         self.max_episode_steps = int(max_episode_steps)
         self.memory_budget = int(memory_budget)
-        self.model = mujoco.MjModel.from_xml_path(spec.xml_path)
+        self.model, self.act_low, self.act_high, self.init_qpos, self.init_qvel = load_model(spec)
         m = self.model
-        if m.nu != spec.act_dim:
-            raise RuntimeError(f"{spec.xml_file}: nu={m.nu}, expected {spec.act_dim}")
         self.obs_dim = spec.obs_dim
         self.act_dim = spec.act_dim
-        low, high = m.actuator_ctrlrange.copy().astype(np.float32).T
-        self.act_low, self.act_high = low.copy(), high.copy()
         self.dt = m.opt.timestep * self.frame_skip  # as MujocoEnv.dt
-        fresh = mujoco.MjData(m)
-        self.init_qpos = fresh.qpos.ravel().copy()  # as MujocoEnv.init_qpos
-        self.init_qvel = fresh.qvel.ravel().copy()
         self._streams = SeedStreams()
+        fresh = mujoco.MjData(m)
         self.nstate = mujoco.mj_stateSize(m, FULLPHYSICS)
         self._state0 = np.empty(self.nstate)
         mujoco.mj_getState(m, fresh, self._state0, FULLPHYSICS)

@@ -59,7 +59,7 @@ import mujoco_warp as mjw
 from mujoco_warp._src.types import OverflowType
 
 from .sources import (MAX_EPISODE_STEPS, Simulator, SourceSpec, autoreset_seed,
-                      check_seeds, seed_rng, source_spec)
+                      check_seeds, load_model, seed_rng, source_spec)
 
 #: capacity overflows: results of a world with one of these set are wrong
 FATAL_OVERFLOW = int(OverflowType.ALL) & ~int(OverflowType.ITERATIONS) & ~int(
@@ -230,18 +230,11 @@ class WarpSimulator(Simulator):
             wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
         wp.init()
         self.device = wp.get_device(device or os.environ.get("LUMOS_WARP_DEVICE") or None)
-        self.model = mujoco.MjModel.from_xml_path(spec.xml_path)
+        self.model, self.act_low, self.act_high, self.init_qpos, self.init_qvel = load_model(spec)
         m = self.model
-        if m.nu != spec.act_dim:
-            raise RuntimeError(f"{spec.xml_file}: nu={m.nu}, expected {spec.act_dim}")
         self.obs_dim = spec.obs_dim
         self.act_dim = spec.act_dim
-        low, high = m.actuator_ctrlrange.copy().astype(np.float32).T
-        self.act_low, self.act_high = low.copy(), high.copy()
         self.dt = m.opt.timestep * self.frame_skip
-        fresh = mujoco.MjData(m)
-        self.init_qpos = fresh.qpos.ravel().copy()
-        self.init_qvel = fresh.qvel.ravel().copy()
         self.contact_sizing: dict = {}
         if nconmax is None or njmax is None:
             measured = measure_contacts(spec)

@@ -24,6 +24,7 @@ This module also holds the two types every backend shares: `TaskError` (re-expor
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import os
 from collections.abc import Callable, Sequence
@@ -303,7 +304,7 @@ def source_spec(name: str) -> SourceSpec:
 # The simulator interface
 # ----------------------------------------------------------------------------------------
 
-class Simulator:
+class Simulator(abc.ABC):
     """What `lumos_bridge.tasks.make_simulator` returns, for any task and role.
 
     Attributes: task, role ("source" | "target"), obs_dim, act_dim, act_low, act_high
@@ -328,15 +329,18 @@ class Simulator:
     max_episode_steps: int = MAX_EPISODE_STEPS
     final_obs: np.ndarray | None = None
 
+    @abc.abstractmethod
     def open_loop(self, actions: np.ndarray, seeds: Sequence[tuple[int, ...]],
                   horizon: int) -> np.ndarray:
-        raise NotImplementedError
+        """(horizon, n, obs_dim) observations of n open-loop rollouts."""
 
+    @abc.abstractmethod
     def reset(self, seeds: Sequence[tuple[int, ...]]) -> np.ndarray:
-        raise NotImplementedError
+        """Closed loop: (n, obs_dim) first observations."""
 
+    @abc.abstractmethod
     def step(self, actions: np.ndarray):
-        raise NotImplementedError
+        """Closed loop: (obs, reward, terminated, truncated), same-step auto-reset."""
 
     def close(self) -> None:
         pass
@@ -371,3 +375,16 @@ class Simulator:
         if a.shape != (n, self.act_dim):
             raise ValueError(f"actions must have shape ({n}, {self.act_dim}), got {a.shape}")
         return a
+
+
+def load_model(spec: SourceSpec):
+    """The task's MjModel with what both backends derive from it, as MujocoEnv does:
+    (model, act_low, act_high, init_qpos, init_qvel), action bounds in float32."""
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_path(spec.xml_path)
+    if model.nu != spec.act_dim:
+        raise RuntimeError(f"{spec.xml_file}: nu={model.nu}, expected {spec.act_dim}")
+    low, high = model.actuator_ctrlrange.copy().astype(np.float32).T
+    fresh = mujoco.MjData(model)
+    return model, low.copy(), high.copy(), fresh.qpos.ravel().copy(), fresh.qvel.ravel().copy()
