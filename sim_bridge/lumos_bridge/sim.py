@@ -146,6 +146,7 @@ class SimProcess:
         return h
 
     def _send(self, header: wire.BatchHeader, payload: np.ndarray | None) -> None:
+        """Loans a sample, writes header and payload (cast to f32) straight into it, sends."""
         n = 0 if payload is None else int(payload.size)
         sample = self.publisher.loan_slice_uninit(n)
         ctypes.memmove(sample.user_header_ptr, ctypes.byref(header), ctypes.sizeof(header))
@@ -159,21 +160,12 @@ class SimProcess:
     def _send_obs(self, job, obs: np.ndarray) -> None:
         """Publishes obs (horizon, n, d) in step slices, written straight into shared memory."""
         horizon, n, d = obs.shape
-        per_step = n * d
-        steps_per_batch = max(1, wire.MAX_BATCH_ELEMS // max(per_step, 1))
+        steps_per_batch = max(1, wire.MAX_BATCH_ELEMS // max(n * d, 1))
         for s in range(0, horizon, steps_per_batch):
             k = min(steps_per_batch, horizon - s)
-            count = k * per_step
             header = self._header(wire.BATCH_OBS, job.role, job,
                                   step_begin=s, num_steps=k)
-            sample = self.publisher.loan_slice_uninit(count)
-            ctypes.memmove(sample.user_header_ptr, ctypes.byref(header),
-                           ctypes.sizeof(header))
-            view = np.ctypeslib.as_array(
-                (ctypes.c_float * count).from_address(sample.payload_ptr)).reshape(k, n, d)
-            np.copyto(view, obs[s:s + k], casting="same_kind")
-            sample.assume_init().send()
-            self.seq += 1
+            self._send(header, obs[s:s + k])
 
     def hello(self) -> None:
         bounds = np.concatenate([self.src.act_low, self.src.act_high]).astype(np.float32)
