@@ -9,11 +9,19 @@ How it works
 ------------
 * One `mujoco_warp` Data holds one world per rollout (nworld = len(seeds) of the call; it
   is allocated on the first call of that size and kept until a call of another size).
-* Initial states are drawn on the host with the SAME code as the CPU backend
-  (`SourceSpec.draw_initial(seed_rng(seed), init_qpos, init_qvel)`), then `reset_data` +
-  qpos/qvel uploaded: same seeds -> same initial states (rounded to float32 on the device).
-  obs[0] is computed on the host from the exact float64 initial state (it is the CPU
-  backend's obs[0] bit for bit; Ant's cfrc_ext is zero after a reset, as in Gymnasium).
+* Initial states (`reset_draw="counter"`, the default): a counter-based generator, one
+  SplitMix64 stream per rollout keyed by a hash of its seed tuple (`counter_words`,
+  `counter_draw`): the k-th number of rollout i is a pure function of (seed tuple i, k), so
+  all worlds are drawn at once by one device kernel (`_draw_reset`), in any batch
+  composition or order, and the same tuple gives the same state on every call (a re-issued
+  chunk reproduces its samples exactly). Same distribution as Gymnasium's reset_model
+  (uniform qpos noise, uniform or normal qvel noise, scale per task), not the same numbers
+  as the CPU backend's per-world PCG64 streams (`seed_rng`): source and target of one run
+  use one backend. The draw is float64, rounded once to the device's float32 state; obs[0]
+  is gathered on the device from that state. The closed loop draws the same numbers with
+  the numpy reference (`counter_draw`) on the host. `reset_draw="pcg64"`: the CPU
+  backend's draws (`SourceSpec.draw_initial(seed_rng(seed))`, one Python call per world,
+  ~28 us each; obs[0] from the exact float64 state), for parity tests against the CPU backend.
 * One env step on the device = a `set ctrl` kernel (open loop: row t of the action
   sequence, uploaded once per call; the step index lives on the device) + frame_skip
   `mujoco_warp.step` + (Ant) `rne_postconstraint`, exactly Gymnasium's mj_step(frame_skip)
@@ -22,8 +30,10 @@ How it works
   needs, into one (nworld, k) float32 device buffer. On CUDA that whole env step is one CUDA
   graph. Then ONE device->host copy per env step (into a pinned buffer).
   `iter_open_loop` yields those float32 host rows step by step (for a publisher that writes
-  them straight into a loaned shared-memory sample); `open_loop` collects them into the
-  API's (horizon, n, obs_dim) float64 array.
+  them straight into a loaned shared-memory sample); on CUDA it is double-buffered (two
+  output buffers, two pinned host buffers, two graphs): env step t+1 is queued on the GPU
+  before the host is handed the rows of env step t. `open_loop` collects them into the API's
+  (horizon, n, obs_dim) float64 array.
 * Precision: mujoco-warp computes in float32, the CPU backend (and Gymnasium) in float64.
   Trajectories agree to float32 rounding at first and then drift apart like any two
   floating-point simulations of a chaotic system (see tests/test_warp_parity.py).
@@ -130,6 +140,127 @@ def _set_rows(mask: wp.array(dtype=wp.int32), qpos_new: wp.array2d(dtype=wp.floa
             qvel[w, i] = qvel_new[w, i]
 
 
+# Counter-based initial-state generator (see the module docstring). Constants: SplitMix64's.
+_GOLDEN = 0x9E3779B97F4A7C15
+_KEY0 = 0x6C756D6F73574152  # "lumosWAR"
+_INV53 = 1.0 / 9007199254740992.0  # 2**-53
+
+
+@wp.func
+def _mix64(x: wp.uint64) -> wp.uint64:
+    x = (x ^ (x >> wp.uint64(30))) * wp.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> wp.uint64(27))) * wp.uint64(0x94D049BB133111EB)
+    return x ^ (x >> wp.uint64(31))
+
+
+@wp.func
+def _uniform01(key: wp.uint64, k: int) -> wp.float64:
+    x = _mix64(key + wp.uint64(0x9E3779B97F4A7C15) * wp.uint64(k + 1))
+    return wp.float64(x >> wp.uint64(11)) * wp.float64(1.0 / 9007199254740992.0)
+
+
+@wp.kernel
+def _draw_reset(words: wp.array2d(dtype=wp.uint64), nwords: wp.array(dtype=wp.int32),
+                mask: wp.array(dtype=wp.int32), use_mask: int,
+                init_qpos: wp.array(dtype=wp.float64), init_qvel: wp.array(dtype=wp.float64),
+                scale: wp.float64, normal: int, nbody: int,
+                qpos: wp.array2d(dtype=wp.float32), qvel: wp.array2d(dtype=wp.float32),
+                cfrc: wp.array2d(dtype=wp.spatial_vector)):
+    w = wp.tid()
+    if use_mask != 0:
+        if mask[w] == 0:
+            return
+    key = wp.uint64(0x6C756D6F73574152)
+    for j in range(nwords[w]):
+        key = _mix64((key ^ words[w, j]) + wp.uint64(0x9E3779B97F4A7C15))
+    nq = init_qpos.shape[0]
+    nv = init_qvel.shape[0]
+    lo = -scale
+    span = scale + scale
+    for i in range(nq):
+        qpos[w, i] = wp.float32(init_qpos[i] + (lo + span * _uniform01(key, i)))
+    if normal == 0:
+        for i in range(nv):
+            qvel[w, i] = wp.float32(init_qvel[i] + (lo + span * _uniform01(key, nq + i)))
+    else:
+        for p in range((nv + 1) // 2):
+            u1 = _uniform01(key, nq + 2 * p)
+            u2 = _uniform01(key, nq + 2 * p + 1)
+            r = wp.sqrt(wp.float64(-2.0) * wp.log(wp.float64(1.0) - u1))
+            th = wp.float64(6.283185307179586) * u2
+            qvel[w, 2 * p] = wp.float32(init_qvel[2 * p] + scale * (r * wp.cos(th)))
+            if 2 * p + 1 < nv:
+                qvel[w, 2 * p + 1] = wp.float32(init_qvel[2 * p + 1] + scale * (r * wp.sin(th)))
+    for b in range(nbody):  # Gymnasium's cfrc_ext after a reset: zero
+        cfrc[w, b] = wp.spatial_vector()
+
+
+def counter_words(seeds) -> tuple[np.ndarray, np.ndarray]:
+    """Seed tuples as ((n, L) uint64 words, (n,) int32 lengths) for the counter generator.
+
+    `seeds`: a sequence of tuples of non-negative ints (validated like `check_seeds`), or an
+    (n, L) integer ndarray, one tuple per row (validated vectorised: no per-world Python).
+    """
+    if isinstance(seeds, np.ndarray):
+        a = seeds
+        if a.ndim != 2 or a.shape[1] < 1 or a.dtype.kind not in "iu":
+            raise ValueError(f"seed array must be (n, L >= 1) integers, got shape {a.shape} "
+                             f"dtype {a.dtype}")
+        if a.dtype.kind == "i" and a.size and int(a.min()) < 0:
+            raise ValueError("seed array has negative entries; need non-negative ints")
+        words = np.ascontiguousarray(a, dtype=np.uint64)
+        return words, np.full(a.shape[0], a.shape[1], np.int32)
+    seeds = check_seeds(seeds)
+    n = len(seeds)
+    width = max((len(t) for t in seeds), default=1)
+    words = np.zeros((n, width), np.uint64)
+    lens = np.empty(n, np.int32)
+    for i, t in enumerate(seeds):
+        words[i, :len(t)] = [int(x) & ((1 << 64) - 1) for x in t]
+        lens[i] = len(t)
+    return words, lens
+
+
+def _mix64_np(x: np.ndarray) -> np.ndarray:
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def counter_draw(spec: SourceSpec, words: np.ndarray, lens: np.ndarray,
+                 init_qpos: np.ndarray, init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Host (numpy) reference of `_draw_reset`: (n, nq), (n, nv) float64 initial states.
+
+    Integer hashing and the uniform draws are bitwise the device's; normal draws go through
+    libm's log/cos/sin here and the device's there (agreement ~1e-16, then both are rounded
+    to float32 for the simulation).
+    """
+    n, nq, nv = words.shape[0], init_qpos.size, init_qvel.size
+    g = np.uint64(_GOLDEN)
+    with np.errstate(over="ignore"):
+        key = np.full(n, _KEY0, np.uint64)
+        for j in range(words.shape[1]):
+            new = _mix64_np((key ^ words[:, j]) + g)
+            key = np.where(j < lens, new, key)
+        count = nq + (nv if spec.qvel_noise == "uniform" else 2 * ((nv + 1) // 2))
+        ctr = np.arange(1, count + 1, dtype=np.uint64) * g
+        x = _mix64_np(key[:, None] + ctr[None, :])
+    u = (x >> np.uint64(11)).astype(np.float64) * _INV53
+    s = float(spec.noise_scale)
+    lo, span = -s, s + s
+    qpos = init_qpos + (lo + span * u[:, :nq])
+    if spec.qvel_noise == "uniform":
+        qvel = init_qvel + (lo + span * u[:, nq:nq + nv])
+    else:
+        u1, u2 = u[:, nq::2], u[:, nq + 1::2]
+        r = np.sqrt(-2.0 * np.log(1.0 - u1))
+        th = 6.283185307179586 * u2
+        z = np.empty((n, 2 * u1.shape[1]))
+        z[:, 0::2], z[:, 1::2] = r * np.cos(th), r * np.sin(th)
+        qvel = init_qvel + s * z[:, :nv]
+    return qpos, qvel
+
+
 # ----------------------------------------------------------------------------------------
 # Contact sizing
 # ----------------------------------------------------------------------------------------
@@ -160,10 +291,22 @@ def collision_pairs(m: mujoco.MjModel) -> int:
     return n + int(m.npair)
 
 
+_MEASURED: dict[tuple, dict] = {}
+
+
 def measure_contacts(spec: SourceSpec, worlds: int = 16, steps: int = 200,
                      seed: int = 0) -> dict:
     """Max / mean per-world ncon and nefc over every substep of `worlds` open-loop rollouts
-    with uniform-random actions from seeded reset states (MuJoCo C, float64)."""
+    with uniform-random actions from seeded reset states (MuJoCo C, float64). Deterministic,
+    so it is measured once per process and arguments (a simulator process builds one
+    WarpSimulator per role)."""
+    key = (spec.name, worlds, steps, seed)
+    if key not in _MEASURED:
+        _MEASURED[key] = _measure_contacts(spec, worlds, steps, seed)
+    return dict(_MEASURED[key])
+
+
+def _measure_contacts(spec: SourceSpec, worlds: int, steps: int, seed: int) -> dict:
     m = mujoco.MjModel.from_xml_path(spec.xml_path)
     d = mujoco.MjData(m)
     init_qpos, init_qvel = d.qpos.copy(), d.qvel.copy()
@@ -210,6 +353,8 @@ class WarpSimulator(Simulator):
     nconmax / njmax: per-world contact and constraint capacity; None: sized from a CPU
     measurement (`measure_contacts`, `size_contacts`, stored in `self.contact_sizing`).
     graph: capture each env step in a CUDA graph (None: on CUDA devices only).
+    reset_draw: "counter" (default; one device kernel for all worlds) or "pcg64" (the CPU
+    backend's per-world draws, for parity tests); see the module docstring.
     The closed-loop API (`reset`, `step`, `final_obs`) is CpuSimulator's.
     """
 
@@ -217,7 +362,10 @@ class WarpSimulator(Simulator):
                  task: str | None = None, role: str = "source",
                  max_episode_steps: int = MAX_EPISODE_STEPS, nconmax: int | None = None,
                  njmax: int | None = None, contact_margin: float = 1.5,
-                 graph: bool | None = None, quiet: bool = True):
+                 graph: bool | None = None, quiet: bool = True, reset_draw: str = "counter"):
+        if reset_draw not in ("counter", "pcg64"):
+            raise ValueError(f"reset_draw must be 'counter' or 'pcg64', got {reset_draw!r}")
+        self.reset_draw = reset_draw
         spec = source_spec(source) if isinstance(source, str) else source
         self.spec = spec
         self.source = spec.name
@@ -320,7 +468,8 @@ class WarpSimulator(Simulator):
         if n == self._n:
             return
         self._n = -1
-        self._graph_open = self._graph_closed = None
+        self._graph_open = [None, None]
+        self._graph_closed = None
         m = self.model
         with wp.ScopedDevice(self.device):
             self.d = mjw.make_data(m, nworld=n, nconmax=self.nconmax, njmax=self.njmax)
@@ -334,10 +483,17 @@ class WarpSimulator(Simulator):
             self._mask = wp.empty(n, dtype=wp.int32)
             self._t = wp.zeros(1, dtype=wp.int32)
             self._actions = wp.zeros((1, m.nu), dtype=wp.float32)
-            self._out_obs = wp.empty((n, self._layout_obs["width"]), dtype=wp.float32)
+            width = self._layout_obs["width"]
+            # two of each: env step t+1 runs on the GPU while the host reads env step t
+            self._out_obs_pair = [wp.empty((n, width), dtype=wp.float32) for _ in range(2)]
+            self._host_obs_pair = [wp.empty((n, width), dtype=wp.float32, device="cpu",
+                                            pinned=pinned) for _ in range(2)]
+            self._events = [wp.Event(self.device) for _ in range(2)] if self.device.is_cuda else None
+            self._out_obs, self._host_obs = self._out_obs_pair[0], self._host_obs_pair[0]
+            self._init_qpos_dev = wp.array(self.init_qpos, dtype=wp.float64)
+            self._init_qvel_dev = wp.array(self.init_qvel, dtype=wp.float64)
+            self._words_cap = 0
             self._out_closed = wp.empty((n, self._layout_closed["width"]), dtype=wp.float32)
-            self._host_obs = wp.empty((n, self._layout_obs["width"]), dtype=wp.float32,
-                                      device="cpu", pinned=pinned)
             self._host_closed = wp.empty((n, self._layout_closed["width"]), dtype=wp.float32,
                                          device="cpu", pinned=pinned)
         self._n = n
@@ -354,24 +510,28 @@ class WarpSimulator(Simulator):
                   inputs=[d.qpos, d.qvel, d.cfrc_ext, d.xpos, d.overflow, *lay["dev"]],
                   outputs=[out])
 
-    def _open_body(self) -> None:
+    def _open_body(self, buf: int = 0) -> None:
         wp.launch(_set_ctrl_row, dim=(self._n, self.model.nu),
                   inputs=[self._actions, self._t], outputs=[self.d.ctrl])
         self._physics()
-        self._launch_gather(self._layout_obs, self._out_obs)
+        self._launch_gather(self._layout_obs, self._out_obs_pair[buf])
         wp.launch(_advance, dim=1, inputs=[self._t])
 
     def _closed_body(self) -> None:
         self._physics()
         self._launch_gather(self._layout_closed, self._out_closed)
 
-    def _run(self, which: str) -> None:
-        body = self._open_body if which == "open" else self._closed_body
+    def _run(self, which: str, buf: int = 0) -> None:
+        """One env step: open loop into output buffer `buf` (0/1), or closed loop."""
+        if which == "open":
+            def body():
+                self._open_body(buf)
+        else:
+            body = self._closed_body
         if not self.use_graph:
             body()
             return
-        attr = "_graph_open" if which == "open" else "_graph_closed"
-        g = getattr(self, attr)
+        g = self._graph_open[buf] if which == "open" else self._graph_closed
         if g is None:
             try:
                 with wp.ScopedCapture(device=self.device) as cap:
@@ -384,7 +544,10 @@ class WarpSimulator(Simulator):
                 body()
                 return
             g = cap.graph
-            setattr(self, attr, g)
+            if which == "open":
+                self._graph_open[buf] = g
+            else:
+                self._graph_closed = g
         wp.capture_launch(g)
 
     def _download(self, dev, host) -> np.ndarray:
@@ -426,8 +589,13 @@ class WarpSimulator(Simulator):
                       outputs=[self.d.qpos, self.d.qvel])
 
     # -- initial states ------------------------------------------------------------------
-    def initial_qpos_qvel(self, seeds: Sequence[tuple[int, ...]]) -> tuple[np.ndarray, np.ndarray]:
-        """(n, nq), (n, nv) float64: CpuSimulator.initial_qpos_qvel, same draws."""
+    def initial_qpos_qvel(self, seeds) -> tuple[np.ndarray, np.ndarray]:
+        """(n, nq), (n, nv) float64 initial states of these seed tuples (host draw):
+        "pcg64": CpuSimulator.initial_qpos_qvel's, same numbers; "counter": `counter_draw`
+        (what the device kernel draws, see its docstring)."""
+        if self.reset_draw == "counter":
+            words, lens = counter_words(seeds)
+            return counter_draw(self.spec, words, lens, self.init_qpos, self.init_qvel)
         seeds = check_seeds(seeds)
         qpos = np.empty((len(seeds), self.model.nq))
         qvel = np.empty((len(seeds), self.model.nv))
@@ -435,45 +603,114 @@ class WarpSimulator(Simulator):
             qpos[i], qvel[i] = self.spec.draw_initial(seed_rng(s), self.init_qpos, self.init_qvel)
         return qpos, qvel
 
+    def _draw_on_device(self, words: np.ndarray, lens: np.ndarray) -> None:
+        """reset_data + the counter draw of every world's qpos/qvel (and zero cfrc_ext),
+        all on the device: one upload of the seed words, no per-world host work."""
+        n, width = words.shape
+        with wp.ScopedDevice(self.device):
+            if self._words_cap < width:
+                pinned = self.device.is_cuda
+                self._words_stage = wp.empty((n, width), dtype=wp.uint64, device="cpu", pinned=pinned)
+                self._lens_stage = wp.empty(n, dtype=wp.int32, device="cpu", pinned=pinned)
+                self._words = wp.empty((n, width), dtype=wp.uint64)
+                self._lens = wp.empty(n, dtype=wp.int32)
+                self._words_cap = width
+            ws = self._words_stage.numpy()
+            ws[:, :width] = words
+            self._lens_stage.numpy()[:] = lens
+            wp.copy(self._words, self._words_stage)
+            wp.copy(self._lens, self._lens_stage)
+            mjw.reset_data(self.wm, self.d)
+            wp.launch(_draw_reset, dim=n,
+                      inputs=[self._words, self._lens, self._lens, 0, self._init_qpos_dev,
+                              self._init_qvel_dev, float(self.spec.noise_scale),
+                              int(self.spec.qvel_noise != "uniform"), self.model.nbody],
+                      outputs=[self.d.qpos, self.d.qvel, self.d.cfrc_ext])
+
     def _zero_cfrc(self, lead: tuple[int, ...]) -> np.ndarray | None:
         return np.zeros((*lead, self.model.nbody, 6)) if self.spec.needs_cfrc else None
 
     # -- open loop -----------------------------------------------------------------------
-    def iter_open_loop(self, actions: np.ndarray, seeds: Sequence[tuple[int, ...]],
-                       horizon: int) -> Iterator[tuple[int, np.ndarray]]:
-        """Yields (t, obs_t) for t = 0..horizon-1; obs_t is (n, obs_dim): float64 for t = 0
-        (host, exact), else a float32 view of the pinned host buffer of this env step, valid
-        until the next iteration. Raises WarpOverflowError on any capacity overflow."""
-        a, seeds, horizon = self._check_open_loop_args(actions, seeds, horizon)
-        n = len(seeds)
-        qpos0, qvel0 = self.initial_qpos_qvel(seeds)
-        yield 0, self.spec.observe(qpos0, qvel0, self._zero_cfrc((n,)))
-        if horizon == 1 or n == 0:
+    def _open_args(self, actions, seeds, horizon):
+        """_check_open_loop_args, but seeds may be an (n, L) int array (checked vectorised)."""
+        if isinstance(seeds, np.ndarray):
+            a, _, horizon = self._check_open_loop_args(actions, [], horizon)
+            return a, seeds, horizon
+        return self._check_open_loop_args(actions, seeds, horizon)
+
+    def iter_open_loop(self, actions: np.ndarray, seeds, horizon: int
+                       ) -> Iterator[tuple[int, np.ndarray]]:
+        """Yields (t, obs_t) for t = 0..horizon-1, obs_t (n, obs_dim), a view valid until the
+        next iteration: float32 rows of a pinned host buffer ("counter" draw; "pcg64":
+        obs_0 is float64, exact, from the host). `seeds`: tuples, or an (n, L) int array
+        (one tuple per row; the fast form for large n). On CUDA, env step t+1 is already
+        queued when obs_t is yielded. Raises WarpOverflowError on any capacity overflow,
+        before the rows of the overflowed env step are yielded."""
+        a, seeds, horizon = self._open_args(actions, seeds, horizon)
+        counter = self.reset_draw == "counter"
+        if counter:
+            words, lens = counter_words(seeds)
+            n = words.shape[0]
+        else:
+            n = len(seeds)
+            qpos0, qvel0 = self.initial_qpos_qvel(seeds)
+            yield 0, self.spec.observe(qpos0, qvel0, self._zero_cfrc((n,)))
+            if horizon == 1:
+                return
+        if n == 0:
+            for t in range(0 if counter else 1, horizon):
+                yield t, np.zeros((0, self.obs_dim), np.float32)
             return
         self._ensure(n)
         self._seeds = None  # the closed-loop worlds are overwritten
+        lay = self._layout_obs
+        ov, cols = lay["overflow"], lay["obs"]
         with wp.ScopedDevice(self.device):
             steps = a.shape[0]
-            if self._actions.shape[0] < steps:
+            if self._actions.shape[0] < max(steps, 1):
                 self._actions = wp.zeros((max(steps, 2 * self._actions.shape[0]), self.model.nu),
                                          dtype=wp.float32)
-                self._graph_open = None  # the graph holds the old buffer's address
-            a32 = np.zeros((self._actions.shape[0], self.model.nu), np.float32)
-            a32[:steps] = a
-            self._actions.assign(a32)
-            self._upload_states(qpos0, qvel0, None)
+                self._graph_open = [None, None]  # the graphs hold the old buffer's address
+            if steps:
+                a32 = np.zeros((self._actions.shape[0], self.model.nu), np.float32)
+                a32[:steps] = a
+                self._actions.assign(a32)
+            if counter:
+                self._draw_on_device(words, lens)
+            else:
+                self._upload_states(qpos0, qvel0, None)
             self._t.zero_()
-            ov = self._layout_obs["overflow"]
-            for t in range(1, horizon):
-                self._run("open")
-                host = self._download(self._out_obs, self._host_obs)
-                self._check_overflow(host[:, ov], f"open loop, env step {t}")
-                yield t, host[:, self._layout_obs["obs"]]
+            cuda = self.device.is_cuda
 
-    def open_loop(self, actions: np.ndarray, seeds: Sequence[tuple[int, ...]],
-                  horizon: int) -> np.ndarray:
-        a, seeds, horizon = self._check_open_loop_args(actions, seeds, horizon)
-        out = np.empty((horizon, len(seeds), self.obs_dim))
+            def launch(t: int) -> None:
+                buf = t & 1
+                if t == 0:  # obs_0 of the counter draw: the gather of the reset state
+                    self._launch_gather(lay, self._out_obs_pair[0])
+                else:
+                    self._run("open", buf)
+                wp.copy(self._host_obs_pair[buf], self._out_obs_pair[buf])
+                if cuda:
+                    wp.record_event(self._events[buf])
+
+            def collect(t: int) -> np.ndarray:
+                buf = t & 1
+                if cuda:
+                    wp.synchronize_event(self._events[buf])
+                host = self._host_obs_pair[buf].numpy()
+                self._check_overflow(host[:, ov], f"open loop, env step {t}")
+                return host[:, cols]
+
+            first = 0 if counter else 1
+            launch(first)
+            for t in range(first, horizon):
+                if t + 1 < horizon:
+                    launch(t + 1)  # queued behind env step t (other buffer): the GPU keeps working
+                yield t, collect(t)
+
+    def open_loop(self, actions: np.ndarray, seeds, horizon: int) -> np.ndarray:
+        a, seeds, horizon = self._open_args(actions, seeds, horizon)
+        n = seeds.shape[0] if isinstance(seeds, np.ndarray) else len(seeds)
+        out = np.empty((horizon, n, self.obs_dim))
         for t, obs in self.iter_open_loop(a, seeds, horizon):
             out[t] = obs
         return out
@@ -531,19 +768,18 @@ class WarpSimulator(Simulator):
             mask = np.zeros(n, np.int32)
             qn = np.zeros((n, self.model.nq))
             vn = np.zeros((n, self.model.nv))
-            for i in done:
-                self._episode[i] += 1
-                self._elapsed[i] = 0
-                qn[i], vn[i] = spec.draw_initial(
-                    seed_rng(autoreset_seed(self._seeds[i], int(self._episode[i]))),
-                    self.init_qpos, self.init_qvel)
-                mask[i] = 1
+            self._episode[done] += 1
+            self._elapsed[done] = 0
+            mask[done] = 1
+            again = [autoreset_seed(self._seeds[i], int(self._episode[i])) for i in done]
+            qn[done], vn[done] = self.initial_qpos_qvel(again)
             self._upload_states(qn, vn, mask)
             obs[done] = spec.observe(qn[done], vn[done], self._zero_cfrc((done.size,)))
             self._track_prev[done] = self._track_of(qn[done])
         return obs, np.asarray(reward, np.float64), terminated, truncated
 
     def close(self) -> None:
-        self._graph_open = self._graph_closed = None
+        self._graph_open = [None, None]
+        self._graph_closed = None
         self.d = None
         self._n = -1

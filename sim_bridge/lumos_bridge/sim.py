@@ -167,6 +167,64 @@ class SimProcess:
                                   step_begin=s, num_steps=k)
             self._send(header, obs[s:s + k])
 
+    def _send_obs_streamed(self, job, base, linear, actions: np.ndarray) -> None:
+        """Publishes a chunk from a backend with `iter_open_loop` (the warp backend): each env
+        step's float32 rows go straight into the loaned sample (after the target's linear
+        map, in float32, when `linear` = (R^T, c)), up to MAX_BATCH_ELEMS floats per sample;
+        no (horizon, n, d) array is assembled. If the simulator raises (e.g. a contact
+        overflow), the partly written sample is dropped unsent and the error propagates."""
+        n, horizon = int(job.num_worlds), int(job.horizon)
+        d = linear[0].shape[1] if linear is not None else base.obs_dim
+        seeds = np.empty((n, 4), np.uint64)
+        seeds[:, 0], seeds[:, 1], seeds[:, 2] = job.seed, job.role, job.job_id
+        seeds[:, 3] = np.arange(job.rollout_begin, job.rollout_begin + n, dtype=np.uint64)
+        steps_per_batch = max(1, wire.MAX_BATCH_ELEMS // max(n * d, 1))
+        sample = view = None
+        s0 = 0
+        for t, rows in base.iter_open_loop(actions, seeds, horizon):
+            if rows.shape != (n, base.obs_dim):
+                raise ValueError(f"simulator returned rows of shape {rows.shape} at step {t}, "
+                                 f"expected {(n, base.obs_dim)}")
+            if sample is None:
+                s0, k = t, min(steps_per_batch, horizon - t)
+                sample = self.publisher.loan_slice_uninit(k * n * d)
+                view = np.ctypeslib.as_array(
+                    (ctypes.c_float * (k * n * d)).from_address(sample.payload_ptr)).reshape(k, n, d)
+            dst = view[t - s0]
+            if linear is None:
+                np.copyto(dst, rows, casting="same_kind")
+            else:
+                np.matmul(rows, linear[0], out=dst, casting="same_kind")
+                dst += linear[1]
+            if t - s0 + 1 == view.shape[0]:
+                header = self._header(wire.BATCH_OBS, job.role, job, step_begin=s0,
+                                      num_steps=view.shape[0])
+                ctypes.memmove(sample.user_header_ptr, ctypes.byref(header), ctypes.sizeof(header))
+                sample.assume_init().send()
+                self.seq += 1
+                sample = view = None
+        if sample is not None:
+            raise ValueError(f"simulator stopped after step {s0 + view.shape[0] - 1}, "
+                             f"horizon {horizon}")
+
+    @staticmethod
+    def _streaming(sim):
+        """(base simulator with iter_open_loop, None | (R^T, c) float32) or None.
+
+        A target is a TransformedSimulator around the backend; its linear transformations
+        (source, rotated, fusion: T(x) = R x + c) are applied here per env step, in float32,
+        as a matmul straight into the sample; any other family keeps the array path."""
+        base = getattr(sim, "base", sim)
+        if not hasattr(base, "iter_open_loop"):
+            return None
+        transform = getattr(sim, "transform", None) if base is not sim else None
+        if transform is None:
+            return base, None
+        if transform.family not in ("source", "rotated", "fusion"):
+            return None
+        r, c = transform.matrix()
+        return base, (np.ascontiguousarray(r.T, np.float32), c.astype(np.float32))
+
     def hello(self) -> None:
         bounds = np.concatenate([self.src.act_low, self.src.act_high]).astype(np.float32)
         self._send(self._header(wire.BATCH_HELLO, wire.ROLE_TARGET), bounds)
@@ -186,13 +244,17 @@ class SimProcess:
             raise ValueError(f"unknown role {job.role}")
         if job.act_dim != sim.act_dim:
             raise ValueError(f"job act_dim {job.act_dim} != simulator act_dim {sim.act_dim}")
-        seeds = [(int(job.seed), int(job.role), int(job.job_id), int(r))
-                 for r in range(job.rollout_begin, job.rollout_begin + job.num_worlds)]
-        obs = sim.open_loop(actions, seeds, int(job.horizon))
-        expected = (job.horizon, job.num_worlds, sim.obs_dim)
-        if obs.shape != expected:
-            raise ValueError(f"simulator returned obs of shape {obs.shape}, expected {expected}")
-        self._send_obs(job, obs)
+        stream = self._streaming(sim)
+        if stream is not None:
+            self._send_obs_streamed(job, stream[0], stream[1], actions)
+        else:
+            seeds = [(int(job.seed), int(job.role), int(job.job_id), int(r))
+                     for r in range(job.rollout_begin, job.rollout_begin + job.num_worlds)]
+            obs = sim.open_loop(actions, seeds, int(job.horizon))
+            expected = (job.horizon, job.num_worlds, sim.obs_dim)
+            if obs.shape != expected:
+                raise ValueError(f"simulator returned obs of shape {obs.shape}, expected {expected}")
+            self._send_obs(job, obs)
         self._send(self._header(wire.BATCH_CHUNK_DONE, job.role, job,
                                 num_steps=job.horizon), None)
         self.steps_done += job.num_worlds * job.horizon

@@ -1,8 +1,10 @@
 """Parity of the warp backend (mujoco-warp on warp's CPU device) with the CPU backend.
 
-Same seeds -> the same initial states (drawn by the same host code, checked bitwise, and on
-the device equal to their float32 rounding); same actions -> the same observations within a
-float32 tolerance:
+The warp backend draws initial states with its own counter-based generator (one device
+kernel for all worlds, see test_warp_reset.py); here it is built with reset_draw="pcg64",
+which draws them with the CPU backend's own host code, so both backends start from the
+same states (checked bitwise, and on the device equal to their float32 rounding), auto-resets
+included. Same actions -> the same observations within a float32 tolerance:
 
 * Swimmer (no contacts), 20 env steps: atol 2e-5 + rtol 1e-5. mujoco-warp computes in
   float32 (eps 6e-8); measured max |warp - cpu| 4.4e-6 on observations of magnitude <= 4.4
@@ -43,7 +45,7 @@ CASES = {  # source: (env steps, atol, rtol)
 
 @pytest.fixture(scope="module", params=list(CASES))
 def pair(request):
-    w = WarpSimulator(request.param, device="cpu")
+    w = WarpSimulator(request.param, device="cpu", reset_draw="pcg64")
     c = CpuSimulator(request.param, nthreads=1)
     yield request.param, w, c
     w.close()
