@@ -37,7 +37,12 @@ def test_task_file_on_disk_equals_generated(name):
     assert tasks.task_info(name) == json.loads(path.read_text())
 
 
-@pytest.mark.parametrize("name", tasks.task_names())
+# the non-linear targets (polar, pixel) have no matrix: sim_bridge/tests/test_tasks_nonlinear.py
+LINEAR = [n for n in tasks.task_names()
+          if tasks.generate_task_info(n)["family"] not in tasks.NONLINEAR_FAMILIES]
+
+
+@pytest.mark.parametrize("name", LINEAR)
 def test_transform_then_ground_truth_undo_is_identity(name):
     info = tasks.task_info(name)
     t = tasks.make_transform(info)
