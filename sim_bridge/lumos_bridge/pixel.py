@@ -60,7 +60,9 @@ zero whatever the angle).
 
 from __future__ import annotations
 
+import atexit
 import os
+import weakref
 from collections.abc import Sequence
 
 import numpy as np
@@ -84,6 +86,17 @@ DEFAULT_RENDER = {
     "gray_weights": list(GRAY_WEIGHTS),
     "gray_scale": "gray = (w . rgb) / 255, in [0, 1]",
 }
+
+
+# Renderers still open at exit are closed by atexit, before module teardown: the OSMesa
+# context's own __del__ raises once PyOpenGL is half torn down (FACTS.md).
+_OPEN: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_renderers() -> None:
+    for r in list(_OPEN):
+        r.close()
 
 
 def gl_platform() -> str:
@@ -195,6 +208,7 @@ class PixelRenderer:
         self._rgb = np.empty((0, self.height, self.width, 3), np.uint8)
         self._one = np.empty((self.height, self.width, 3), np.uint8)
         self.frames_rendered = 0
+        _OPEN.add(self)
 
     def _rgb_buffer(self, n: int) -> np.ndarray:
         if self._rgb.shape[0] < n:
