@@ -50,6 +50,7 @@ struct SimProc {
     child: Child,
     stderr: Arc<Mutex<Vec<String>>>,
     reaped: bool,
+    signalled: bool,
 }
 
 /// The running simulators of one run. Dropping the fleet kills whatever is still running.
@@ -109,7 +110,7 @@ impl Fleet {
                     }
                 });
             }
-            procs.push(SimProc { child, stderr, reaped: false });
+            procs.push(SimProc { child, stderr, reaped: false, signalled: false });
         }
         Ok(Self { procs })
     }
@@ -146,6 +147,9 @@ impl Fleet {
     /// Fails with [`FleetError::Exited`] if any simulator has exited.
     pub fn check_alive(&mut self) -> Result<(), FleetError> {
         for sim in 0..self.procs.len() {
+            if self.procs[sim].reaped {
+                continue; // already known dead and accounted for by the caller
+            }
             if let Ok(Some(status)) = self.procs[sim].child.try_wait() {
                 // The stderr thread may still hold the final line; wait for it.
                 std::thread::sleep(std::time::Duration::from_millis(100));
@@ -165,10 +169,21 @@ impl Fleet {
             }
             if let Ok(Some(status)) = self.procs[sim].child.try_wait() {
                 self.procs[sim].reaped = true;
+                #[cfg(unix)]
+                {
+                    use std::os::unix::process::ExitStatusExt;
+                    self.procs[sim].signalled = status.signal().is_some();
+                }
                 out.push((sim, format!("{status}: {}", self.last_words(sim))));
             }
         }
         out
+    }
+
+    /// Whether simulator `sim` was reaped after being killed by a signal (a crash or
+    /// `kill -9`, as opposed to exiting with its own error message).
+    pub fn was_killed(&self, sim: usize) -> bool {
+        self.procs.get(sim).is_some_and(|p| p.reaped && p.signalled)
     }
 
     /// Waits up to `timeout` for every simulator to exit; kills the rest.

@@ -10,6 +10,8 @@
 //! - [`transport::Transport`]: the iceoryx2 node and services of one run (observation
 //!   subscriber, one job publisher per simulator).
 //! - [`fleet::Fleet`]: the simulator processes (spawn, handshake, exit, stderr).
+//! - [`sampler::Session`]: a sampling session shared by every method — simulators up,
+//!   open-loop chunks out, batches into a [`sampler::ChunkSink`], every sample accounted for.
 //! - [`calibrate::calibrate`]: a whole LUMOS-LIN calibration — jobs out, batches in, every
 //!   sample accounted for, fit, verification, map file.
 #![deny(missing_docs)]
@@ -18,5 +20,6 @@ pub mod actions;
 pub mod calibrate;
 pub mod fleet;
 pub mod project;
+pub mod sampler;
 pub mod task;
 pub mod transport;
