@@ -8,9 +8,15 @@ BIN   := target/release/lumos
 export LIBTORCH_USE_PYTORCH := 1
 export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
 
-.PHONY: setup build run test test-rust test-python bench clean-shm
+.PHONY: setup gl-deps build run test test-rust test-python bench clean-shm
 
-setup: $(VENV)/.installed build
+setup: gl-deps $(VENV)/.installed build
+
+# Offscreen rendering on the CPU (pixelcartpole): OSMesa, Debian package libosmesa6.
+gl-deps:
+	@command -v dpkg >/dev/null || { echo "no dpkg here: install OSMesa (libOSMesa.so.8) yourself"; exit 0; }; \
+	dpkg -s libosmesa6 >/dev/null 2>&1 || { S=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+	  $$S apt-get update -qq && $$S apt-get install -y -qq libosmesa6; }
 
 $(VENV)/.installed: requirements.txt
 	python3 -m venv $(VENV)
