@@ -1,7 +1,29 @@
-"""Simulator-alone throughput of the warp backend on a GPU, and the CPU backend as baseline,
-measured in the same run (one device call). Prints a table and writes JSON.
+"""Warp backend throughput on a GPU: the simulator alone, end to end through the Rust runtime
+(`lumos calibrate --backend warp`), and the CPU backend as baseline, all measured in the same
+run (one device call). Prints a table and writes JSON.
 
     PYTHONPATH=sim_bridge python sim_bridge/scripts/gpu_bench.py --out $OUT/gpu_bench.json
+    # end to end (needs the lumos binary and iceoryx2):
+    LUMOS_BIN=target/release/lumos PYTHONPATH=sim_bridge python sim_bridge/scripts/gpu_bench.py \
+        --e2e --out $OUT/gpu_e2e.json
+
+--e2e measures, per source (halfcheetah -> task rotated-halfcheetah, ant -> rotated-ant) and
+nworld (= --chunk-worlds, one chunk = nworld rollouts of one GPU batch), --repeats times,
+medians reported:
+
+* sim_chunks: the simulator alone doing the calibration's work: `WarpSimulator.iter_open_loop`
+  chunks of nworld rollouts and the calibration's horizon, seeds as the simulator process
+  builds them (one counter-based reset draw per chunk on the device), each env step's
+  float32 rows copied once into a host buffer (what the publisher copies into shared
+  memory). Warm (graphs captured), timed over ~--seconds.
+* e2e: `lumos calibrate --task T --backend warp --sims 1 --chunk-worlds nworld --json`:
+  warp simulator process -> iceoryx2 -> Rust accumulators -> LUMOS-LIN fit; the runtime's
+  own env_steps_per_s (source + target samples accumulated / sampling seconds, which include
+  the first chunk's device allocation and graph capture). ratio = e2e / sim_chunks.
+* cpu_e2e: the same calibration on the CPU backend, --cpu-sims simulator processes of
+  --cpu-threads-per-sim MuJoCo threads (16 cores: 16 x 1), default chunks.
+Horizons (flags): HalfCheetah 15 steps x 2 sequences (30 equations for 18 unknowns per row),
+Ant 8 x 14 (112 for 106); see docs/WARP.md for why (the runtime's chunk caps).
 
 Measured per model (default halfcheetah, ant) and nworld (default 1024 4096 8192 16384
 32768), open loop, one uniform-random action sequence for all worlds, seeded reset states:
@@ -42,6 +64,18 @@ import mujoco  # noqa: E402
 from mujoco import rollout as mj_rollout  # noqa: E402
 
 from lumos_bridge.backend_cpu import CTRL_SPEC, CpuSimulator  # noqa: E402
+
+#: end-to-end presets per source: (task, horizon, sequences, obs dim)
+E2E_TASKS = {"halfcheetah": ("rotated-halfcheetah", 15, 2, 17), "ant": ("rotated-ant", 8, 14, 105),
+             "swimmer": ("rotated-swimmer", 9, 1, 8)}
+
+
+def runtime_chunk_cap(horizon: int, dim: int) -> int:
+    """The largest chunk `lumos calibrate` accepts today (runtime/service/src/calibrate.rs:
+    8 Mi floats per chunk, one env step of a chunk within one MAX_BATCH_ELEMS sample)."""
+    from lumos_bridge import wire
+
+    return min((8 << 20) // (horizon * dim), wire.MAX_BATCH_ELEMS // dim)
 
 
 def log(*a):
@@ -115,6 +149,91 @@ def bench_warp(source: str, n: int, seconds: float, device: str) -> dict:
            "iteration_limit_hits": sim.iteration_limit_hits}
     sim.close()
     return res
+
+
+def chunk_seeds(seed: int, role: int, job: int, begin: int, n: int) -> np.ndarray:
+    """The simulator process's seed rows (seed, role, job, rollout) of one chunk."""
+    s = np.empty((n, 4), np.uint64)
+    s[:, 0], s[:, 1], s[:, 2] = seed, role, job
+    s[:, 3] = np.arange(begin, begin + n, dtype=np.uint64)
+    return s
+
+
+def bench_sim_chunks(source: str, n: int, horizon: int, seconds: float, repeats: int,
+                     device: str) -> dict:
+    """The simulator alone doing a calibration's chunks (see the module docstring)."""
+    from lumos_bridge.backend_warp import WarpSimulator
+
+    sim = WarpSimulator(source, device=device)
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(sim.act_low, sim.act_high, (horizon - 1, sim.act_dim))
+    sink = np.empty((n, sim.obs_dim), np.float32)
+    chunk = [0]
+
+    def one_chunk():
+        for _, rows in sim.iter_open_loop(acts, chunk_seeds(1, chunk[0] & 1, 0, n * chunk[0], n),
+                                          horizon):
+            np.copyto(sink, rows, casting="same_kind")
+        chunk[0] += 1
+
+    t0 = time.perf_counter()
+    one_chunk()
+    t_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    one_chunk()
+    per = time.perf_counter() - t0
+    k = max(2, int(seconds / max(per, 1e-6)))
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(k):
+            one_chunk()
+        rates.append(n * horizon * k / (time.perf_counter() - t0))
+    finite = bool(np.isfinite(sink).all())
+    res = {"kind": "sim_chunks", "source": source, "nworld": n, "horizon": horizon,
+           "chunks_per_repeat": k, "first_chunk_s": t_first, "rates": rates,
+           "sim_chunks_steps_per_s": float(np.median(rates)), "obs_finite": finite,
+           "nconmax": sim.nconmax, "njmax": sim.njmax,
+           "iteration_limit_hits": sim.iteration_limit_hits}
+    sim.close()
+    return res
+
+
+def run_calibrate(lumos: str, args: list[str], timeout: float) -> dict:
+    t0 = time.perf_counter()
+    res = subprocess.run([lumos, "calibrate", *args, "--json"], capture_output=True, text=True,
+                         timeout=timeout)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise RuntimeError(f"lumos calibrate {' '.join(args)} failed ({res.returncode}): "
+                           f"{res.stderr.strip()[-2000:]}")
+    r = json.loads(res.stdout)
+    r["wall_s"] = wall
+    return r
+
+
+def bench_e2e(lumos: str, source: str, backend: str, n: int | None, rollouts: int,
+              repeats: int, out_dir: Path, sims: int = 1, threads: int = 1,
+              timeout: float = 300) -> dict:
+    task, horizon, sequences, _ = E2E_TASKS[source]
+    args = ["--task", task, "--backend", backend, "--sims", str(sims), "--threads", str(threads),
+            "--rollouts", str(rollouts), "--horizon", str(horizon), "--sequences", str(sequences),
+            "--seed", "7"]
+    if n is not None:
+        args += ["--chunk-worlds", str(n)]
+    runs = []
+    for i in range(repeats):
+        out = out_dir / f"{task}-{backend}-{n}-{i}.json"
+        r = run_calibrate(lumos, args + ["--out", str(out)], timeout)
+        keep = ("env_steps_per_s", "target_steps_per_s", "sampling_s", "fit_s", "wall_s",
+                "target_samples", "source_samples", "undo_error_max", "condition_number",
+                "rank", "horizon", "sequences", "target", "source_accounting")
+        runs.append({k: r.get(k) for k in keep})
+    rates = [r["env_steps_per_s"] for r in runs]
+    return {"kind": f"{backend}_e2e", "source": source, "task": task, "backend": backend,
+            "nworld": n, "rollouts": rollouts, "sims": sims, "threads": threads,
+            "horizon": horizon, "sequences": sequences, "args": args, "runs": runs,
+            "rates": rates, "e2e_steps_per_s": float(np.median(rates))}
 
 
 def check_parity(source: str, device: str, n: int = 64, steps: int = 3) -> dict:
@@ -195,6 +314,61 @@ def bench_cpu(source: str, n: int, threads: int, seconds: float) -> dict:
             "cpu_rollout_steps_per_s": n * h / t_raw, "cpu_sim_steps_per_s": n * h / t_sim}
 
 
+def run_e2e(ns, report: dict, save) -> None:
+    out_dir = Path(ns.out).parent / "maps"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cpu_rollouts = dict((k, int(v)) for k, v in (x.split(":") for x in ns.cpu_rollouts.split(",")))
+
+    def attempt(what: dict, fn):
+        try:
+            r = fn()
+            report["results"].append(r)
+            return r
+        except Exception as e:  # noqa: BLE001 - recorded, the other numbers are kept
+            report["errors"].append({**what, "error": repr(e), "trace": traceback.format_exc()})
+            log(f"{what} FAILED: {e!r}")
+            return None
+        finally:
+            save()
+
+    for src in ns.sources:
+        task, horizon, sequences, dim = E2E_TASKS[src]
+        cap = runtime_chunk_cap(horizon, dim)
+        if not ns.skip_cpu and src in cpu_rollouts:
+            r = attempt({"source": src, "kind": "cpu_e2e"}, lambda: bench_e2e(
+                ns.lumos_bin, src, "cpu", None, cpu_rollouts[src], ns.repeats,
+                out_dir, sims=ns.cpu_sims, threads=ns.cpu_threads_per_sim))
+            if r:
+                log(f"{src:12s} cpu e2e  {ns.cpu_sims}x{ns.cpu_threads_per_sim}: "
+                    f"{r['e2e_steps_per_s']:12,.0f} env-steps/s {np.round(r['rates'], -3)}")
+        for n in ns.nworld:
+            sim = attempt({"source": src, "kind": "sim_chunks", "nworld": n}, lambda: bench_sim_chunks(
+                src, n, horizon, ns.seconds, ns.repeats, ns.device))
+            if sim is None:
+                continue
+            rate = sim["sim_chunks_steps_per_s"]
+            per_run = 2 * sequences * horizon  # samples per rollout index over roles x sequences
+            rollouts = max(n, int(round(rate * ns.e2e_seconds / per_run / n)) * n)
+            if n > cap:
+                report["errors"].append({"source": src, "kind": "warp_e2e", "nworld": n,
+                                         "error": f"skipped: the runtime caps chunks at {cap} "
+                                                  f"worlds for horizon {horizon}, dim {dim}"})
+                log(f"{src:12s} warp {n:6d}: sim alone {rate:12,.0f}  e2e skipped (runtime "
+                    f"chunk cap {cap})")
+                save()
+                continue
+            e2e = attempt({"source": src, "kind": "warp_e2e", "nworld": n}, lambda: bench_e2e(
+                ns.lumos_bin, src, "warp", n, rollouts, ns.repeats, out_dir))
+            msg = f"{src:12s} warp {n:6d}: sim alone {rate:12,.0f}"
+            if e2e:
+                e2e["sim_chunks_steps_per_s"] = rate
+                e2e["ratio_to_sim"] = e2e["e2e_steps_per_s"] / rate
+                msg += (f"  e2e {e2e['e2e_steps_per_s']:12,.0f} ({e2e['ratio_to_sim']:.2f}x) "
+                        f"{np.round(e2e['rates'], -3)}")
+                save()
+            log(msg)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sources", nargs="+", default=["halfcheetah", "ant"])
@@ -206,6 +380,16 @@ def main(argv=None) -> int:
     p.add_argument("--skip-cpu", action="store_true")
     p.add_argument("--closed-loop", action="store_true",
                    help="only the closed-loop check (reset/step with auto-reset) per source")
+    p.add_argument("--e2e", action="store_true",
+                   help="simulator alone vs end to end vs CPU end to end (see the docstring)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--e2e-seconds", type=float, default=4.0,
+                   help="target sampling time of one end-to-end run")
+    p.add_argument("--lumos-bin", default=os.environ.get("LUMOS_BIN", "target/release/lumos"))
+    p.add_argument("--cpu-sims", type=int, default=16)
+    p.add_argument("--cpu-threads-per-sim", type=int, default=1)
+    p.add_argument("--cpu-rollouts", default="halfcheetah:20000,ant:512",
+                   help="rollouts per sequence of the CPU end-to-end runs, per source")
     p.add_argument("--out", default="gpu_bench.json")
     ns = p.parse_args(argv)
     import warp as wp
@@ -227,6 +411,11 @@ def main(argv=None) -> int:
 
     log(f"# {report['gpu']} | {report['cpu_count']} CPUs | mujoco {report['mujoco']} "
         f"warp {report['warp']}")
+    if ns.e2e:
+        run_e2e(ns, report, save)
+        save()
+        log(f"wrote {out}")
+        return 0
     for src in ns.sources if ns.closed_loop else []:
         try:
             r = check_closed_loop(src, ns.device)
