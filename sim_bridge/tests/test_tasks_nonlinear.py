@@ -270,3 +270,45 @@ def test_user_polar_env_through_the_gym_adapter():
         np.testing.assert_allclose(true_undo("polar-halfcheetah", obs[:, k]), ref, atol=1e-12)
         env.close()
     tgt.close()
+
+
+def test_polar_on_the_warp_backend(monkeypatch):
+    # a pure observation transform: the warp source's observations, transformed on the host
+    pytest.importorskip("mujoco_warp")
+    monkeypatch.setenv("LUMOS_WARP_DEVICE", "cpu")
+    name = "polar-halfcheetah"
+    tgt = make_simulator(name, "target", 1, backend="warp")
+    assert type(tgt.base).__name__ == "WarpSimulator"  # its source: one warp model, not two
+    acts = np.random.default_rng(4).uniform(-1, 1, (3, 6))
+    seeds = [(9, i) for i in range(2)]
+    phi_t, phi_s = tgt.open_loop(acts, seeds, 4), tgt.base.open_loop(acts, seeds, 4)
+    assert phi_t.shape == (4, 2, 17)
+    np.testing.assert_allclose(true_undo(name, phi_t), phi_s, rtol=1e-12, atol=1e-12)
+    tgt.close()
+
+
+# -- through the real runtime ---------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["polar-halfcheetah", "pixelcartpole"])
+def test_lumos_calibrate_drives_the_new_targets(name, tmp_path):
+    # the real binary, simulator processes and iceoryx2: the runtime needs no change to
+    # sample these targets (the linear fit itself is meaningless here: only the samples count)
+    import os
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    binary = Path(os.environ.get("LUMOS_BIN", root / "target/release/lumos"))
+    if not binary.exists():
+        pytest.skip(f"{binary} not built (make build)")
+    res = subprocess.run([str(binary), "calibrate", "--task", name, "--rollouts", "16",
+                          "--horizon", "6", "--sims", "1", "--json",
+                          "--out", str(tmp_path / "map.json")],
+                         capture_output=True, text=True, timeout=300, cwd=root)
+    assert res.returncode == 0, res.stderr
+    rep = json.loads(res.stdout)
+    assert (rep["d_t"], rep["d_s"]) == (tasks.task_info(name)["obs_dim"],
+                                        tasks.task_info(name)["source_obs_dim"])
+    for role in ("target", "source_accounting"):
+        acc = rep[role]
+        assert acc["sent"] == acc["received"] == acc["accumulated"] == 16 * 6, (role, acc)
