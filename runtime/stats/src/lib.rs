@@ -10,7 +10,9 @@
 //!   ridge-regularised) SVD, returning a [`LinFit`] with [`FitDiagnostics`]
 //!   (conditioning, rank, residuals) and the identified [`RowSpace`].
 //! * [`UndoMap`] ([`map_file`]): the versioned JSON file a fitted map is saved to
-//!   atomically and loaded from with field-level validation.
+//!   atomically and loaded from with field-level validation; [`MlpUndoMap`] is the
+//!   non-linear (LUMOS) kind, [`AnyUndoMap`] loads either, and [`Undo`] is the trait
+//!   both are used through.
 #![deny(missing_docs)]
 
 pub mod accumulate;
@@ -22,7 +24,7 @@ pub use fit::{
     fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit,
     LinFitOptions, RowSpace, UndoError,
 };
-pub use map_file::{MapFileError, UndoMap};
+pub use map_file::{AnyUndoMap, MapFileError, MlpLayer, MlpTraining, MlpUndoMap, Normalisation, Undo, UndoMap};
 
 #[cfg(test)]
 mod tests;

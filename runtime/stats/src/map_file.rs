@@ -1,6 +1,10 @@
 //! The undo-map file: a fitted map plus what is needed to judge and reuse it.
 //!
-//! JSON, one object, `format = "lumos-undo-map"`, `version = 1`, `kind = "linear"`.
+//! JSON, one object, `format = "lumos-undo-map"`, `version = 1`, and `kind` either
+//! `"linear"` ([`UndoMap`], LUMOS-LIN: `phi_S = A phi_T (+ b)`) or `"mlp"` ([`MlpUndoMap`],
+//! LUMOS: an MLP `U_theta`, layers as plain JSON arrays; its docs give the exact layout and
+//! evaluation). [`AnyUndoMap::load`] reads either kind; both implement [`Undo`], the one
+//! trait a consumer (`lumos deploy`) needs: dimensions, identity and a native f64 `lift`.
 //! [`UndoMap::save`] writes atomically (temporary file in the same directory, fsync,
 //! rename), so a reader never sees a half-written map. [`UndoMap::load`] checks every
 //! field and names the file and the field in its errors.
@@ -453,4 +457,528 @@ pub(crate) fn format_rfc3339(secs: u64) -> String {
         rem % 3600 / 60,
         rem % 60
     )
+}
+
+// ---------------------------------------------------------------------------------------
+// Non-linear maps (`kind = "mlp"`) and the one trait both kinds are used through.
+// ---------------------------------------------------------------------------------------
+
+/// Value of the `kind` field for a multilayer-perceptron map (LUMOS, Algorithm 2).
+pub const KIND_MLP: &str = "mlp";
+
+/// Elementwise affine normalisation of an MLP map's input or output.
+///
+/// As input normalisation it maps `x' = (x - mean) / std`; as output normalisation it
+/// maps the network's raw output `z` to `y = mean + std * z`. Both vectors have the
+/// dimension of the side they normalise, and every `std` entry is finite and `> 0`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Normalisation {
+    /// Per-component offset.
+    pub mean: Vec<f64>,
+    /// Per-component scale, `> 0`.
+    pub std: Vec<f64>,
+}
+
+/// One fully connected layer `z = W x + b` of an [`MlpUndoMap`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MlpLayer {
+    /// `out` rows of `in` entries (PyTorch's `nn.Linear.weight` layout).
+    pub w: Vec<Vec<f64>>,
+    /// `out` entries.
+    pub b: Vec<f64>,
+}
+
+/// How the training that produced an [`MlpUndoMap`] went.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MlpTraining {
+    /// Epochs (passes over the ready sequences) trained.
+    pub epochs: f64,
+    /// Gradient steps taken.
+    pub steps: u64,
+    /// Action sequences whose equations the loss covered at the end.
+    pub sequences: usize,
+    /// The eq. 9 objective (mean over sequences of `sum_h ||psi^S_h - undone_h||^2`) at
+    /// the returned weights, over all sequences.
+    #[serde(with = "crate::fit::extended_f64")]
+    pub final_loss: f64,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Adam (L2) weight decay.
+    pub weight_decay: f64,
+}
+
+/// A stored non-linear undo map `phi_S = U_theta(phi_T)`: an MLP with `layers.len() - 1`
+/// hidden layers.
+///
+/// JSON, one object: `format = "lumos-undo-map"`, `version = 1`, `kind = "mlp"`, and
+///
+/// * `d_t`, `d_s`: input and output dimensions;
+/// * `activation`: `"relu"` or `"tanh"`, applied after every layer but the last;
+/// * `layers`: `[{ "w": [[...], ...], "b": [...] }, ...]`, `w` of layer `l` has one row per
+///   output (`out_l` rows of `in_l` entries, `in_0 = d_t`, `in_{l+1} = out_l`,
+///   `out_last = d_s`); the values are the f32 weights the network was trained with,
+///   written as JSON numbers (exact as f64, so casting back to f32 is lossless);
+/// * `input_norm`, `output_norm`: a [`Normalisation`] or `null`;
+/// * `training`, `target_samples`, `created`, `metadata`: provenance.
+///
+/// Evaluation, for one target observation `x` (what [`Undo::lift_into`] computes in f64):
+///
+/// ```text
+/// h_0 = (x - input_norm.mean) / input_norm.std        (h_0 = x without input_norm)
+/// h_{l+1} = act(W_l h_l + b_l)   for l < last,   z = W_last h_last + b_last
+/// y = output_norm.mean + output_norm.std * z          (y = z without output_norm)
+/// ```
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MlpUndoMap {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Always [`VERSION`].
+    pub version: u32,
+    /// Always [`KIND_MLP`].
+    pub kind: String,
+    /// Target task the map was trained on.
+    pub task: String,
+    /// Source task whose policy the lifted observations feed.
+    pub source: String,
+    /// Target feature dimension (the input).
+    pub d_t: usize,
+    /// Source feature dimension (the output).
+    pub d_s: usize,
+    /// Hidden activation, `relu` or `tanh`.
+    pub activation: String,
+    /// Input normalisation, if any.
+    pub input_norm: Option<Normalisation>,
+    /// Output normalisation, if any.
+    pub output_norm: Option<Normalisation>,
+    /// The layers, input first.
+    pub layers: Vec<MlpLayer>,
+    /// Training summary.
+    pub training: MlpTraining,
+    /// Accepted target observations the training used.
+    pub target_samples: u64,
+    /// Creation time, RFC 3339 UTC.
+    pub created: String,
+    /// Free-form provenance (run configuration, report, ...).
+    #[serde(default)]
+    pub metadata: Value,
+}
+
+/// A hidden activation of an [`MlpUndoMap`].
+fn activation_fn(name: &str) -> Option<fn(f64) -> f64> {
+    match name {
+        "relu" => Some(|x: f64| x.max(0.0)),
+        "tanh" => Some(f64::tanh),
+        _ => None,
+    }
+}
+
+impl MlpUndoMap {
+    /// A map from trained layers, stamped with the current time.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        task: impl Into<String>,
+        source: impl Into<String>,
+        activation: impl Into<String>,
+        input_norm: Option<Normalisation>,
+        output_norm: Option<Normalisation>,
+        layers: Vec<MlpLayer>,
+        training: MlpTraining,
+        target_samples: u64,
+        metadata: Value,
+    ) -> Self {
+        let d_t = layers.first().and_then(|l| l.w.first()).map_or(0, Vec::len);
+        let d_s = layers.last().map_or(0, |l| l.w.len());
+        Self {
+            format: FORMAT.to_string(),
+            version: VERSION,
+            kind: KIND_MLP.to_string(),
+            task: task.into(),
+            source: source.into(),
+            d_t,
+            d_s,
+            activation: activation.into(),
+            input_norm,
+            output_norm,
+            layers,
+            training,
+            target_samples,
+            created: now_rfc3339(),
+            metadata,
+        }
+    }
+
+    /// Hidden layer widths (empty for a single affine layer).
+    pub fn hidden(&self) -> Vec<usize> {
+        let n = self.layers.len().saturating_sub(1);
+        self.layers[..n].iter().map(|l| l.w.len()).collect()
+    }
+
+    fn check(&self) -> Result<(), Problem> {
+        if self.format != FORMAT {
+            return Err(problem("format", format!("is `{}`, expected `{FORMAT}`", self.format)));
+        }
+        if self.version != VERSION {
+            return Err(problem("version", format!("is {}, expected {VERSION}", self.version)));
+        }
+        if self.kind != KIND_MLP {
+            return Err(problem("kind", format!("is `{}`, expected `{KIND_MLP}`", self.kind)));
+        }
+        if self.d_t == 0 {
+            return Err(problem("d_t", "is 0, expected a positive dimension"));
+        }
+        if self.d_s == 0 {
+            return Err(problem("d_s", "is 0, expected a positive dimension"));
+        }
+        if activation_fn(&self.activation).is_none() {
+            return Err(problem(
+                "activation",
+                format!("is `{}`, expected `relu` or `tanh`", self.activation),
+            ));
+        }
+        if self.layers.is_empty() {
+            return Err(problem("layers", "is empty, expected at least one layer"));
+        }
+        let mut fan_in = self.d_t;
+        for (l, layer) in self.layers.iter().enumerate() {
+            let rows = layer.w.len();
+            if rows == 0 {
+                return Err(problem(format!("layers[{l}].w"), "has no rows"));
+            }
+            for (i, row) in layer.w.iter().enumerate() {
+                if row.len() != fan_in {
+                    return Err(problem(
+                        format!("layers[{l}].w"),
+                        format!("row {i} has {} entries, expected {fan_in} (the layer's input size)", row.len()),
+                    ));
+                }
+                if let Some(j) = first_non_finite(row) {
+                    return Err(problem(format!("layers[{l}].w"), format!("row {i} entry {j} is not finite")));
+                }
+            }
+            if layer.b.len() != rows {
+                return Err(problem(
+                    format!("layers[{l}].b"),
+                    format!("has {} entries, expected {rows} (rows of w)", layer.b.len()),
+                ));
+            }
+            if let Some(j) = first_non_finite(&layer.b) {
+                return Err(problem(format!("layers[{l}].b"), format!("entry {j} is not finite")));
+            }
+            fan_in = rows;
+        }
+        if fan_in != self.d_s {
+            return Err(problem(
+                format!("layers[{}].w", self.layers.len() - 1),
+                format!("has {fan_in} rows, expected d_s = {}", self.d_s),
+            ));
+        }
+        for (field, norm, dim) in [
+            ("input_norm", &self.input_norm, self.d_t),
+            ("output_norm", &self.output_norm, self.d_s),
+        ] {
+            let Some(n) = norm else { continue };
+            for (part, v) in [("mean", &n.mean), ("std", &n.std)] {
+                if v.len() != dim {
+                    return Err(problem(format!("{field}.{part}"), format!("has {} entries, expected {dim}", v.len())));
+                }
+                if let Some(j) = first_non_finite(v) {
+                    return Err(problem(format!("{field}.{part}"), format!("entry {j} is not finite")));
+                }
+            }
+            if let Some(j) = n.std.iter().position(|s| *s <= 0.0) {
+                return Err(problem(format!("{field}.std"), format!("entry {j} is {}, expected > 0", n.std[j])));
+            }
+        }
+        Ok(())
+    }
+
+    fn check_at(&self, path: Option<&Path>) -> Result<(), MapFileError> {
+        self.check().map_err(|Problem { field, problem }| MapFileError::Invalid {
+            path: path.map(Path::to_path_buf),
+            field,
+            problem,
+        })
+    }
+
+    /// Checks the invariants [`load`](Self::load) enforces (format, version, kind, layer
+    /// shapes chaining `d_t -> ... -> d_s`, finiteness, positive scales).
+    pub fn validate(&self) -> Result<(), MapFileError> {
+        self.check_at(None)
+    }
+
+    /// Reads and validates an MLP map file (see [`AnyUndoMap::load`] for either kind).
+    pub fn load(path: impl AsRef<Path>) -> Result<MlpUndoMap, MapFileError> {
+        match AnyUndoMap::load(path.as_ref())? {
+            AnyUndoMap::Mlp(m) => Ok(m),
+            AnyUndoMap::Linear(_) => Err(MapFileError::Invalid {
+                path: Some(path.as_ref().to_path_buf()),
+                field: "kind".into(),
+                problem: format!("is `{KIND_LINEAR}`, expected `{KIND_MLP}`"),
+            }),
+        }
+    }
+
+    /// Validates, then writes the map atomically (as [`UndoMap::save`]).
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<(), MapFileError> {
+        let path = path.as_ref();
+        self.check_at(Some(path))?;
+        let json = serde_json::to_vec_pretty(self).map_err(|e| MapFileError::Write {
+            path: path.to_path_buf(),
+            source: io::Error::other(e),
+        })?;
+        write_atomic(path, json)
+    }
+}
+
+/// Writes `json` (plus a newline) to `path` through a fsynced temporary sibling and a
+/// rename, as [`UndoMap::save`] does.
+fn write_atomic(path: &Path, mut json: Vec<u8>) -> Result<(), MapFileError> {
+    let write_err = |source| MapFileError::Write { path: path.to_path_buf(), source };
+    json.push(b'\n');
+    let file_name = path
+        .file_name()
+        .ok_or_else(|| write_err(io::Error::new(io::ErrorKind::InvalidInput, "path has no file name")))?;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    fs::create_dir_all(dir).map_err(write_err)?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}-{}",
+        file_name.to_string_lossy(),
+        std::process::id(),
+        TEMP_COUNTER.fetch_add(1, Ordering::Relaxed)
+    ));
+    let result = (|| {
+        let mut f = OpenOptions::new().write(true).create_new(true).open(&tmp)?;
+        f.write_all(&json)?;
+        f.sync_all()?;
+        drop(f);
+        fs::rename(&tmp, path)
+    })();
+    if let Err(source) = result {
+        let _ = fs::remove_file(&tmp);
+        return Err(write_err(source));
+    }
+    if let Ok(d) = fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// What every undo map offers a consumer (`lumos deploy`): identity, dimensions, and the
+/// lift `phi_T -> phi_S`, whatever its kind.
+pub trait Undo {
+    /// `linear` or `mlp`.
+    fn kind(&self) -> &str;
+    /// Target task the map was fitted on.
+    fn task(&self) -> &str;
+    /// Source task whose policy the lifted observations feed.
+    fn source(&self) -> &str;
+    /// Input (target) dimension.
+    fn d_t(&self) -> usize;
+    /// Output (source) dimension.
+    fn d_s(&self) -> usize;
+    /// Accepted target observations the map was fitted with.
+    fn target_samples(&self) -> u64;
+    /// Writes `U(phi_t)` into `out` (length `d_s`), in f64; `phi_t` has length `d_t`.
+    fn lift_into(&self, phi_t: &[f64], out: &mut [f64]) -> Result<(), MapFileError>;
+    /// `U(phi_t)` as a new vector.
+    fn lift(&self, phi_t: &[f64]) -> Result<Vec<f64>, MapFileError> {
+        let mut out = vec![0.0; self.d_s()];
+        self.lift_into(phi_t, &mut out)?;
+        Ok(out)
+    }
+    /// Checks that the map was fitted for target `task` with these dimensions.
+    fn check_compatible(&self, task: &str, d_t: usize, d_s: usize) -> Result<(), MapFileError> {
+        let incompatible = |field, expected: String, got: String| MapFileError::Incompatible {
+            map_task: self.task().to_string(),
+            field,
+            expected,
+            got,
+        };
+        if self.task() != task {
+            return Err(incompatible("task", format!("`{task}`"), format!("`{}`", self.task())));
+        }
+        if self.d_t() != d_t {
+            return Err(incompatible("d_t", d_t.to_string(), self.d_t().to_string()));
+        }
+        if self.d_s() != d_s {
+            return Err(incompatible("d_s", d_s.to_string(), self.d_s().to_string()));
+        }
+        Ok(())
+    }
+}
+
+fn lift_lengths(d_t: usize, d_s: usize, phi_t: &[f64], out: &[f64]) -> Result<(), MapFileError> {
+    let bad = |field: &str, expected: usize, got: usize| MapFileError::Invalid {
+        path: None,
+        field: field.to_string(),
+        problem: format!("has {got} values, expected {expected}"),
+    };
+    if phi_t.len() != d_t {
+        return Err(bad("(lift input phi_t)", d_t, phi_t.len()));
+    }
+    if out.len() != d_s {
+        return Err(bad("(lift output)", d_s, out.len()));
+    }
+    Ok(())
+}
+
+impl Undo for UndoMap {
+    fn kind(&self) -> &str {
+        &self.kind
+    }
+    fn task(&self) -> &str {
+        &self.task
+    }
+    fn source(&self) -> &str {
+        &self.source
+    }
+    fn d_t(&self) -> usize {
+        self.d_t
+    }
+    fn d_s(&self) -> usize {
+        self.d_s
+    }
+    fn target_samples(&self) -> u64 {
+        self.target_samples
+    }
+    fn lift_into(&self, phi_t: &[f64], out: &mut [f64]) -> Result<(), MapFileError> {
+        lift_lengths(self.d_t, self.d_s, phi_t, out)?;
+        for (i, o) in out.iter_mut().enumerate() {
+            let dot: f64 = self.a[i].iter().zip(phi_t).map(|(x, y)| x * y).sum();
+            *o = dot + self.b.as_ref().map_or(0.0, |b| b[i]);
+        }
+        Ok(())
+    }
+}
+
+impl Undo for MlpUndoMap {
+    fn kind(&self) -> &str {
+        &self.kind
+    }
+    fn task(&self) -> &str {
+        &self.task
+    }
+    fn source(&self) -> &str {
+        &self.source
+    }
+    fn d_t(&self) -> usize {
+        self.d_t
+    }
+    fn d_s(&self) -> usize {
+        self.d_s
+    }
+    fn target_samples(&self) -> u64 {
+        self.target_samples
+    }
+    fn lift_into(&self, phi_t: &[f64], out: &mut [f64]) -> Result<(), MapFileError> {
+        lift_lengths(self.d_t, self.d_s, phi_t, out)?;
+        // Validated maps only reach here through load/validate; an unknown name would
+        // have been refused there, so relu is only a defensive fallback.
+        let act = activation_fn(&self.activation).unwrap_or(|x: f64| x.max(0.0));
+        let mut h: Vec<f64> = match &self.input_norm {
+            Some(n) => phi_t.iter().zip(&n.mean).zip(&n.std).map(|((x, m), s)| (x - m) / s).collect(),
+            None => phi_t.to_vec(),
+        };
+        let last = self.layers.len() - 1;
+        for (l, layer) in self.layers.iter().enumerate() {
+            let mut z: Vec<f64> = layer
+                .w
+                .iter()
+                .zip(&layer.b)
+                .map(|(row, b)| row.iter().zip(&h).map(|(w, x)| w * x).sum::<f64>() + b)
+                .collect();
+            if l < last {
+                z.iter_mut().for_each(|v| *v = act(*v));
+            }
+            h = z;
+        }
+        match &self.output_norm {
+            Some(n) => {
+                for (((o, z), m), s) in out.iter_mut().zip(&h).zip(&n.mean).zip(&n.std) {
+                    *o = m + s * z;
+                }
+            }
+            None => out.copy_from_slice(&h),
+        }
+        Ok(())
+    }
+}
+
+/// An undo map of either kind, as read from a file whose `kind` decides.
+#[derive(Clone, Debug, PartialEq)]
+pub enum AnyUndoMap {
+    /// `kind = "linear"`.
+    Linear(UndoMap),
+    /// `kind = "mlp"`.
+    Mlp(MlpUndoMap),
+}
+
+impl AnyUndoMap {
+    /// Reads a map file of either kind, dispatching on its `kind` field, and validates it.
+    pub fn load(path: impl AsRef<Path>) -> Result<AnyUndoMap, MapFileError> {
+        let path = path.as_ref();
+        let bytes = fs::read(path).map_err(|source| MapFileError::Read { path: path.to_path_buf(), source })?;
+        let value: Value = serde_json::from_slice(&bytes)
+            .map_err(|source| MapFileError::Parse { path: path.to_path_buf(), source })?;
+        let invalid = |field: &str, problem: String| MapFileError::Invalid {
+            path: Some(path.to_path_buf()),
+            field: field.to_string(),
+            problem,
+        };
+        let kind = match value.get("kind") {
+            Some(Value::String(k)) => k.clone(),
+            Some(other) => return Err(invalid("kind", format!("is {other}, expected a string"))),
+            None if value.is_object() => return Err(invalid("kind", "is missing".into())),
+            None => return Err(invalid("(top level)", "is not a JSON object".into())),
+        };
+        match kind.as_str() {
+            KIND_LINEAR => UndoMap::load(path).map(AnyUndoMap::Linear),
+            KIND_MLP => {
+                let map: MlpUndoMap = serde_json::from_value(value)
+                    .map_err(|e| invalid("(mlp map)", format!("does not decode: {e}")))?;
+                map.check_at(Some(path))?;
+                Ok(AnyUndoMap::Mlp(map))
+            }
+            other => Err(invalid("kind", format!("is `{other}`, expected `{KIND_LINEAR}` or `{KIND_MLP}`"))),
+        }
+    }
+
+    /// The map as the trait object `lumos deploy` uses.
+    pub fn as_undo(&self) -> &dyn Undo {
+        match self {
+            AnyUndoMap::Linear(m) => m,
+            AnyUndoMap::Mlp(m) => m,
+        }
+    }
+}
+
+impl Undo for AnyUndoMap {
+    fn kind(&self) -> &str {
+        self.as_undo().kind()
+    }
+    fn task(&self) -> &str {
+        self.as_undo().task()
+    }
+    fn source(&self) -> &str {
+        self.as_undo().source()
+    }
+    fn d_t(&self) -> usize {
+        self.as_undo().d_t()
+    }
+    fn d_s(&self) -> usize {
+        self.as_undo().d_s()
+    }
+    fn target_samples(&self) -> u64 {
+        self.as_undo().target_samples()
+    }
+    fn lift_into(&self, phi_t: &[f64], out: &mut [f64]) -> Result<(), MapFileError> {
+        self.as_undo().lift_into(phi_t, out)
+    }
 }

@@ -1,0 +1,245 @@
+//! Atomic, self-checking checkpoints of a [`Trainer`]: weights, Adam's moments, the
+//! schedule, the normalisation, the source statistics and the whole replay buffer, so
+//! [`load`] continues exactly where [`save`] stopped.
+//!
+//! # File layout (little endian)
+//!
+//! ```text
+//! b"LUMOSMLP"  u32 version (=1)  u32 0  u64 header_len
+//! header: JSON {format, version, config, state, norms, buffer, source, blobs: [{name, kind, len}]}
+//! blobs: the arrays named in `blobs`, in order (kind "f32" or "f64", `len` elements each)
+//! u64 checksum of every byte before it
+//! ```
+//!
+//! A file whose length disagrees with its header is reported as truncated, one whose
+//! checksum disagrees as corrupt; either way in one line naming the file. [`save`] writes
+//! a temporary sibling, fsyncs it and renames it over the destination.
+
+use std::fs::{self, OpenOptions};
+use std::io::Write;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Tensor};
+
+use crate::buffer::{BufferMeta, ReplayBuffer};
+use crate::config::TrainerConfig;
+use crate::trainer::{param_shapes, Norms, SourceMeta, TrainState, Trainer};
+use crate::MlpError;
+
+const MAGIC: &[u8; 8] = b"LUMOSMLP";
+const VERSION: u32 = 1;
+const FORMAT: &str = "lumos-mlp-checkpoint";
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Blob {
+    name: String,
+    kind: String,
+    len: u64,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Header {
+    format: String,
+    version: u32,
+    config: TrainerConfig,
+    state: TrainState,
+    norms: Option<Norms>,
+    buffer: BufferMeta,
+    source: SourceMeta,
+    blobs: Vec<Blob>,
+}
+
+/// A word-at-a-time 64-bit hash (FNV-style multiply-xor), enough to catch truncation,
+/// bit rot and partial overwrites; not a cryptographic checksum.
+fn checksum(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
+    let mut words = bytes.chunks_exact(8);
+    for w in &mut words {
+        h = (h ^ u64::from_le_bytes(w.try_into().expect("8 bytes"))).wrapping_mul(0x0000_0100_0000_01B3).rotate_left(29);
+    }
+    for &b in words.remainder() {
+        h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01B3);
+    }
+    h ^ bytes.len() as u64
+}
+
+fn tensor_f32(t: &Tensor) -> Result<Vec<f32>, MlpError> {
+    Ok(Vec::<f32>::try_from(t.detach().flatten(0, -1).to_device(Device::Cpu))?)
+}
+
+/// Writes the trainer's complete state to `path` atomically.
+pub fn save(trainer: &Trainer, path: &Path) -> Result<(), MlpError> {
+    let werr = |source| MlpError::CheckpointWrite { path: path.to_path_buf(), source };
+    let mut f32_blobs: Vec<(String, Vec<f32>)> = Vec::new();
+    for (i, p) in trainer.params.iter().enumerate() {
+        f32_blobs.push((format!("param{i}"), tensor_f32(p)?));
+    }
+    for (i, p) in trainer.adam_m.iter().enumerate() {
+        f32_blobs.push((format!("adam_m{i}"), tensor_f32(p)?));
+    }
+    for (i, p) in trainer.adam_v.iter().enumerate() {
+        f32_blobs.push((format!("adam_v{i}"), tensor_f32(p)?));
+    }
+    f32_blobs.push(("buffer_obs".into(), tensor_f32(trainer.buffer.obs())?));
+    f32_blobs.push(("buffer_mask".into(), tensor_f32(trainer.buffer.mask())?));
+    let f64_blobs = [("source_sum", &trainer.src_sum), ("source_sumsq", &trainer.src_sumsq)];
+    let mut blobs: Vec<Blob> = f32_blobs.iter().map(|(n, v)| Blob { name: n.clone(), kind: "f32".into(), len: v.len() as u64 }).collect();
+    blobs.extend(f64_blobs.iter().map(|(n, v)| Blob { name: (*n).into(), kind: "f64".into(), len: v.len() as u64 }));
+    let header = Header {
+        format: FORMAT.into(),
+        version: VERSION,
+        config: trainer.cfg.clone(),
+        state: trainer.state.clone(),
+        norms: trainer.norms.clone(),
+        buffer: trainer.buffer.meta().clone(),
+        source: trainer.src.clone(),
+        blobs,
+    };
+    let header = serde_json::to_vec(&header).map_err(|e| werr(std::io::Error::other(e)))?;
+    let mut out: Vec<u8> = Vec::with_capacity(24 + header.len() + f32_blobs.iter().map(|b| b.1.len() * 4).sum::<usize>() + 16 * trainer.src_sum.len() + 8);
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&VERSION.to_le_bytes());
+    out.extend_from_slice(&0u32.to_le_bytes());
+    out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    out.extend_from_slice(&header);
+    for (_, v) in &f32_blobs {
+        for x in v {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    for (_, v) in f64_blobs {
+        for x in v {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    let sum = checksum(&out);
+    out.extend_from_slice(&sum.to_le_bytes());
+
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    fs::create_dir_all(dir).map_err(werr)?;
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let result = (|| {
+        let mut f = OpenOptions::new().write(true).create(true).truncate(true).open(&tmp)?;
+        f.write_all(&out)?;
+        f.sync_all()?;
+        drop(f);
+        fs::rename(&tmp, path)
+    })();
+    if let Err(e) = result {
+        let _ = fs::remove_file(&tmp);
+        return Err(werr(e));
+    }
+    if let Ok(d) = fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// Reads a checkpoint and rebuilds the trainer on `device`.
+pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
+    let bad = |problem: String| MlpError::Checkpoint { path: path.to_path_buf(), problem };
+    let bytes = fs::read(path).map_err(|e| bad(format!("cannot read: {e}")))?;
+    if bytes.len() < 24 || &bytes[..8] != MAGIC {
+        return Err(bad(format!("not a lumos MLP checkpoint (no {:?} magic; {} bytes)", std::str::from_utf8(MAGIC).unwrap_or(""), bytes.len())));
+    }
+    let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+    if version != VERSION {
+        return Err(bad(format!("version {version}, this build reads {VERSION}")));
+    }
+    let header_len = u64::from_le_bytes(bytes[16..24].try_into().expect("8 bytes")) as usize;
+    let header_end = 24usize.checked_add(header_len).filter(|&e| e <= bytes.len()).ok_or_else(|| {
+        bad(format!("truncated: {} bytes, but its header alone claims {}", bytes.len(), 24u64.saturating_add(header_len as u64)))
+    })?;
+    let header: Header = serde_json::from_slice(&bytes[24..header_end]).map_err(|e| bad(format!("header is not valid: {e}")))?;
+    let data_len: u64 = header.blobs.iter().map(|b| b.len.saturating_mul(if b.kind == "f64" { 8 } else { 4 })).sum();
+    let expected = header_end as u64 + data_len + 8;
+    if bytes.len() as u64 != expected {
+        return Err(bad(format!("truncated or padded: {} bytes, expected {expected} from its header", bytes.len())));
+    }
+    let body = bytes.len() - 8;
+    let stored = u64::from_le_bytes(bytes[body..].try_into().expect("8 bytes"));
+    if checksum(&bytes[..body]) != stored {
+        return Err(bad("corrupt: checksum mismatch".into()));
+    }
+    if header.format != FORMAT {
+        return Err(bad(format!("field `format` is `{}`, expected `{FORMAT}`", header.format)));
+    }
+    let cfg = header.config;
+    cfg.validate().map_err(|e| bad(e.to_string()))?;
+    let mut at = header_end;
+    let mut f32s: std::collections::HashMap<String, Vec<f32>> = std::collections::HashMap::new();
+    let mut f64s: std::collections::HashMap<String, Vec<f64>> = std::collections::HashMap::new();
+    for b in &header.blobs {
+        let n = b.len as usize;
+        match b.kind.as_str() {
+            "f32" => {
+                let v = bytes[at..at + 4 * n].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4"))).collect();
+                at += 4 * n;
+                f32s.insert(b.name.clone(), v);
+            }
+            "f64" => {
+                let v = bytes[at..at + 8 * n].chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8"))).collect();
+                at += 8 * n;
+                f64s.insert(b.name.clone(), v);
+            }
+            k => return Err(bad(format!("blob `{}` has unknown kind `{k}`", b.name))),
+        }
+    }
+    let mut take32 = |name: &str, len: usize| -> Result<Vec<f32>, MlpError> {
+        let v = f32s.remove(name).ok_or_else(|| bad(format!("blob `{name}` is missing")))?;
+        if v.len() != len {
+            return Err(bad(format!("blob `{name}` has {} values, expected {len}", v.len())));
+        }
+        Ok(v)
+    };
+    let shapes = param_shapes(&cfg);
+    let tensors = |prefix: &str, take: &mut dyn FnMut(&str, usize) -> Result<Vec<f32>, MlpError>| -> Result<Vec<Tensor>, MlpError> {
+        shapes
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let n: i64 = s.iter().product();
+                let v = take(&format!("{prefix}{i}"), n as usize)?;
+                Ok(Tensor::from_slice(&v).view(s.as_slice()).to_device(device))
+            })
+            .collect()
+    };
+    let params: Vec<Tensor> = tensors("param", &mut take32)?.into_iter().map(|t| t.set_requires_grad(true)).collect();
+    let adam_m = tensors("adam_m", &mut take32)?;
+    let adam_v = tensors("adam_v", &mut take32)?;
+    let (s, h, d_t, d_s) = (cfg.sequences, cfg.horizon, cfg.d_t, cfg.d_s);
+    let meta = header.buffer;
+    let k = meta.quota;
+    if meta.slots.len() != s || meta.committed.len() != s || header.source.rollouts.len() != s || header.source.committed.len() != s {
+        return Err(bad(format!("buffer/source bookkeeping does not have {s} sequences")));
+    }
+    if let Some(j) = meta.slots.iter().position(|v| v.len() > k) {
+        return Err(bad(format!("sequence {j} has more than quota {k} slots")));
+    }
+    let obs = Tensor::from_slice(&take32("buffer_obs", s * k * h * d_t)?).view([(s * k) as i64, h as i64, d_t as i64]).to_device(device);
+    let mask = Tensor::from_slice(&take32("buffer_mask", s * k)?).view([s as i64, k as i64]).to_device(device);
+    let mut take64 = |name: &str| -> Result<Vec<f64>, MlpError> {
+        let v = f64s.remove(name).ok_or_else(|| bad(format!("blob `{name}` is missing")))?;
+        if v.len() != s * h * d_s {
+            return Err(bad(format!("blob `{name}` has {} values, expected {}", v.len(), s * h * d_s)));
+        }
+        Ok(v)
+    };
+    let src_sum = take64("source_sum")?;
+    let src_sumsq = take64("source_sumsq")?;
+    if let Some(n) = &header.norms {
+        let ok = n.input.as_ref().is_none_or(|(m, sd)| m.len() == d_t && sd.len() == d_t) && n.output.as_ref().is_none_or(|(m, sd)| m.len() == d_s && sd.len() == d_s);
+        if !ok {
+            return Err(bad("field `norms` does not match d_t/d_s".into()));
+        }
+    }
+    let buffer = ReplayBuffer::from_parts(s, h, d_t, meta, obs, mask);
+    Trainer::from_parts(cfg, device, buffer, src_sum, src_sumsq, header.source, header.norms, params, adam_m, adam_v, header.state)
+}

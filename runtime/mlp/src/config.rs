@@ -1,0 +1,169 @@
+//! [`TrainerConfig`]: everything that shapes a training run (serde, so a checkpoint
+//! carries it and a resume can check it).
+
+use serde::{Deserialize, Serialize};
+
+use crate::MlpError;
+
+/// Hidden-layer activation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    /// `max(0, x)`.
+    Relu,
+    /// `tanh(x)`.
+    Tanh,
+}
+
+impl Activation {
+    /// The name used in map files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Activation::Relu => "relu",
+            Activation::Tanh => "tanh",
+        }
+    }
+}
+
+/// Where training runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceChoice {
+    /// Always the CPU.
+    Cpu,
+    /// CUDA device 0; an error if tch sees none.
+    Cuda,
+    /// CUDA when tch sees a GPU, else the CPU.
+    Auto,
+}
+
+impl DeviceChoice {
+    /// Resolves to a tch device.
+    pub fn resolve(self) -> Result<tch::Device, MlpError> {
+        match self {
+            DeviceChoice::Cpu => Ok(tch::Device::Cpu),
+            DeviceChoice::Auto => Ok(tch::Device::cuda_if_available()),
+            DeviceChoice::Cuda if tch::Cuda::is_available() => Ok(tch::Device::Cuda(0)),
+            DeviceChoice::Cuda => Err(MlpError::Device("cuda".into())),
+        }
+    }
+}
+
+/// The shape of the data, the network and the optimisation of one LUMOS run.
+///
+/// The plan fields (`sequences`, `horizon`, `rollouts_per_sequence`) size the replay
+/// buffer: with a cap of `buffer_bytes`, each sequence keeps
+/// `k = min(rollouts_per_sequence, buffer_bytes / (sequences * horizon * d_t * 4))` target
+/// rollouts (see [`crate::buffer`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainerConfig {
+    /// Target observation dimension (network input).
+    pub d_t: usize,
+    /// Source observation dimension (network output).
+    pub d_s: usize,
+    /// Observations per rollout (`H†`).
+    pub horizon: usize,
+    /// Planned action sequences.
+    pub sequences: usize,
+    /// Planned target rollouts per sequence.
+    pub rollouts_per_sequence: u64,
+    /// Hidden layer widths (the paper: one layer; 128, 256 or 16).
+    pub hidden: Vec<usize>,
+    /// Hidden activation.
+    pub activation: Activation,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Adam's L2 weight decay (PyTorch `Adam(weight_decay=...)`: added to the gradient).
+    pub weight_decay: f64,
+    /// Adam beta1.
+    pub beta1: f64,
+    /// Adam beta2.
+    pub beta2: f64,
+    /// Adam epsilon.
+    pub adam_eps: f64,
+    /// Epochs (passes over the ready sequences) in all, counting those taken while
+    /// batches still arrive.
+    pub epochs: u64,
+    /// Epochs at least, after the last batch arrived (so the final data is trained on
+    /// even when `epochs` were spent during sampling).
+    pub final_epochs: u64,
+    /// Sequences per gradient step; 0 = all ready sequences (full batch).
+    pub batch_sequences: usize,
+    /// Memory cap of the target-observation buffer, bytes.
+    pub buffer_bytes: u64,
+    /// Seed of the initial weights, minibatch order and rollout subsampling.
+    pub seed: u64,
+    /// Standardise inputs with the buffered target observations' mean and std.
+    pub input_norm: bool,
+    /// Scale outputs with the source observations' mean and std.
+    pub output_norm: bool,
+    /// Ready sequences needed before the normalisation is frozen and training starts
+    /// (fewer once ingestion has finished).
+    pub warmup_sequences: usize,
+}
+
+impl TrainerConfig {
+    /// The paper's settings (Appendix D) for a plan, with hidden width `hidden`.
+    pub fn paper(d_t: usize, d_s: usize, horizon: usize, sequences: usize, rollouts: u64, hidden: usize) -> Self {
+        Self {
+            d_t,
+            d_s,
+            horizon,
+            sequences,
+            rollouts_per_sequence: rollouts,
+            hidden: vec![hidden],
+            activation: Activation::Relu,
+            lr: 1e-3,
+            weight_decay: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            adam_eps: 1e-8,
+            epochs: 10_000,
+            final_epochs: 1_000,
+            batch_sequences: 0,
+            buffer_bytes: 1 << 30,
+            seed: 0,
+            input_norm: true,
+            output_norm: true,
+            warmup_sequences: sequences.min(10),
+        }
+    }
+
+    /// Checks ranges before anything is allocated.
+    pub fn validate(&self) -> Result<(), MlpError> {
+        let bad = |m: String| Err(MlpError::Config(m));
+        for (name, v) in [("d_t", self.d_t), ("d_s", self.d_s), ("horizon", self.horizon), ("sequences", self.sequences)] {
+            if v == 0 {
+                return bad(format!("{name} must be at least 1"));
+            }
+        }
+        if self.rollouts_per_sequence == 0 {
+            return bad("rollouts per sequence must be at least 1".into());
+        }
+        if let Some(w) = self.hidden.iter().find(|w| **w == 0 || **w > 65_536) {
+            return bad(format!("--hidden widths must be in 1..=65536, got {w}"));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad(format!("--lr must be a finite number > 0, got {}", self.lr));
+        }
+        if !(self.weight_decay >= 0.0 && self.weight_decay.is_finite()) {
+            return bad(format!("--weight-decay must be a finite number >= 0, got {}", self.weight_decay));
+        }
+        for (name, b) in [("beta1", self.beta1), ("beta2", self.beta2)] {
+            if !(0.0..1.0).contains(&b) {
+                return bad(format!("Adam {name} must be in [0, 1), got {b}"));
+            }
+        }
+        if !(self.adam_eps > 0.0 && self.adam_eps.is_finite()) {
+            return bad(format!("Adam eps must be > 0, got {}", self.adam_eps));
+        }
+        if self.epochs == 0 {
+            return bad("--epochs must be at least 1".into());
+        }
+        if self.warmup_sequences == 0 {
+            return bad("warm-up sequences must be at least 1".into());
+        }
+        Ok(())
+    }
+}

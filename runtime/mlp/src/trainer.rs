@@ -1,0 +1,700 @@
+//! [`Trainer`]: the online LUMOS trainer (Algorithm 2, eq. 9).
+
+use std::time::{Duration, Instant};
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use lumos_stats::map_file::{MlpLayer, MlpTraining, MlpUndoMap, Normalisation};
+
+use crate::buffer::{claim, InsertOutcome, ReplayBuffer};
+use crate::config::{Activation, TrainerConfig};
+use crate::MlpError;
+
+/// How much [`Trainer::step_some`] may do.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StepBudget {
+    /// At most this many gradient steps.
+    pub max_steps: u64,
+    /// Stop starting new steps after this long (at least one step is taken when any is
+    /// due); `None` = steps only, which makes the result independent of timing.
+    pub max_time: Option<Duration>,
+}
+
+impl StepBudget {
+    /// Exactly `n` steps (fewer only when training is done), whatever they take.
+    pub fn steps(n: u64) -> Self {
+        Self { max_steps: n, max_time: None }
+    }
+
+    /// As many steps as fit in `t` (at least one when one is due).
+    pub fn time(t: Duration) -> Self {
+        Self { max_steps: u64::MAX, max_time: Some(t) }
+    }
+}
+
+/// What one [`Trainer::step_some`] call did.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepReport {
+    /// Gradient steps taken.
+    pub steps: u64,
+    /// Loss of the last step's minibatch (before its update); `None` without a step.
+    pub last_loss: Option<f64>,
+}
+
+/// The frozen normalisation of inputs and outputs (`None` sides are identity).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Norms {
+    /// Input `(mean, std)`.
+    pub input: Option<(Vec<f32>, Vec<f32>)>,
+    /// Output `(mean, std)`.
+    pub output: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+/// Counters and schedule state (serialised into checkpoints as is).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainState {
+    /// Gradient steps taken.
+    pub steps: u64,
+    /// Epochs trained (fractional with minibatches).
+    pub epochs: f64,
+    /// Epochs started (seeds the permutation of each).
+    pub epoch_index: u64,
+    /// The current epoch's sequence order (minibatch mode).
+    pub epoch_order: Vec<usize>,
+    /// Position in `epoch_order`.
+    pub epoch_pos: usize,
+    /// [`Trainer::finish_ingest`] was called.
+    pub ingest_finished: bool,
+    /// `epochs` at that moment.
+    pub epochs_at_finish: f64,
+    /// Loss of every step's minibatch, in order.
+    pub losses: Vec<f32>,
+    /// `epochs` after every step.
+    pub loss_epochs: Vec<f32>,
+    /// Seconds spent in gradient steps.
+    pub train_seconds: f64,
+}
+
+/// Source-side statistics: per job, the sums and sums of squares of each step's
+/// observations over its committed source rollouts (f64), from which
+/// `psi^S_h = sum_{t<h} sum_t / n` follows.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceMeta {
+    /// Committed source rollouts per job.
+    pub rollouts: Vec<u64>,
+    /// Committed source rollout ranges per job.
+    pub committed: Vec<Vec<(u64, u64)>>,
+}
+
+/// Summary of a loss curve for reports.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct LossSummary {
+    /// Steps taken.
+    pub steps: u64,
+    /// Loss of the first step.
+    pub first: f64,
+    /// Loss at 10 %, 50 % and 90 % of the steps.
+    pub at_10: f64,
+    /// See `at_10`.
+    pub at_50: f64,
+    /// See `at_10`.
+    pub at_90: f64,
+    /// Loss of the last step.
+    pub last: f64,
+    /// Smallest step loss.
+    pub min: f64,
+}
+
+/// The online LUMOS trainer.
+///
+/// Feed it committed chunks ([`add_target_chunk`](Self::add_target_chunk),
+/// [`add_source_chunk`](Self::add_source_chunk)) in any order, call
+/// [`step_some`](Self::step_some) whenever there is time (gradient steps start as soon as
+/// `warmup_sequences` sequences are ready and use all data ingested so far), then
+/// [`finish_ingest`](Self::finish_ingest) and [`train_to_end`](Self::train_to_end).
+///
+/// The loss of a minibatch `B` of sequences is eq. 9:
+/// `(1/|B|) sum_{j in B} sum_{h=1..H} || psi^S_{j,h} - sum_{t<h} (1/k_j) sum_{i kept} U_theta(x^{j,i}_t) ||^2`,
+/// minimised by Adam with L2 weight decay, exactly as `torch.optim.Adam` computes it.
+pub struct Trainer {
+    pub(crate) cfg: TrainerConfig,
+    pub(crate) device: Device,
+    pub(crate) buffer: ReplayBuffer,
+    pub(crate) src_sum: Vec<f64>,
+    pub(crate) src_sumsq: Vec<f64>,
+    pub(crate) src: SourceMeta,
+    /// `[S, H, d_s]` f32: `psi^S` of every job (zero until its first source chunk).
+    pub(crate) psi: Tensor,
+    pub(crate) norms: Option<Norms>,
+    norm_t: Option<NormTensors>,
+    pub(crate) params: Vec<Tensor>,
+    pub(crate) adam_m: Vec<Tensor>,
+    pub(crate) adam_v: Vec<Tensor>,
+    pub(crate) state: TrainState,
+}
+
+struct NormTensors {
+    in_mean: Option<Tensor>,
+    in_std: Option<Tensor>,
+    out_mean: Option<Tensor>,
+    out_std: Option<Tensor>,
+}
+
+/// Layer shapes `(out, in)` of the network.
+pub(crate) fn layer_shapes(cfg: &TrainerConfig) -> Vec<(usize, usize)> {
+    let mut dims = vec![cfg.d_t];
+    dims.extend(&cfg.hidden);
+    dims.push(cfg.d_s);
+    dims.windows(2).map(|w| (w[1], w[0])).collect()
+}
+
+/// PyTorch's `nn.Linear` initialisation, `U(-1/sqrt(fan_in), 1/sqrt(fan_in))` for weights
+/// and biases, drawn from a seeded ChaCha stream so it is the same on every device.
+pub(crate) fn init_params(cfg: &TrainerConfig) -> Vec<Vec<f32>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x1A11_0F00_D5EE_D000);
+    let mut out = Vec::new();
+    for (o, i) in layer_shapes(cfg) {
+        let bound = 1.0 / (i as f32).sqrt();
+        out.push((0..o * i).map(|_| rng.random_range(-bound..bound)).collect());
+        out.push((0..o).map(|_| rng.random_range(-bound..bound)).collect());
+    }
+    out
+}
+
+pub(crate) fn param_shapes(cfg: &TrainerConfig) -> Vec<Vec<i64>> {
+    layer_shapes(cfg).into_iter().flat_map(|(o, i)| [vec![o as i64, i as i64], vec![o as i64]]).collect()
+}
+
+fn norm_tensors(n: &Norms, device: Device) -> NormTensors {
+    let t = |v: &[f32]| Tensor::from_slice(v).to_device(device);
+    NormTensors {
+        in_mean: n.input.as_ref().map(|(m, _)| t(m)),
+        in_std: n.input.as_ref().map(|(_, s)| t(s)),
+        out_mean: n.output.as_ref().map(|(m, _)| t(m)),
+        out_std: n.output.as_ref().map(|(_, s)| t(s)),
+    }
+}
+
+/// Floors a standard deviation so constant components do not blow up: below
+/// `1e-3 * max std` (or `1e-6`) a component is scaled as if it had that std.
+fn floor_std(std: &mut [f32]) {
+    let max = std.iter().copied().fold(0.0f32, f32::max);
+    let floor = (1e-3 * max).max(1e-6);
+    for s in std {
+        if !(*s >= floor) {
+            *s = floor;
+        }
+    }
+}
+
+impl Trainer {
+    /// A fresh trainer: empty buffer, initial weights from `cfg.seed`.
+    pub fn new(cfg: TrainerConfig, device: Device) -> Result<Self, MlpError> {
+        cfg.validate()?;
+        let buffer = ReplayBuffer::new(cfg.buffer_bytes, cfg.sequences, cfg.horizon, cfg.d_t, cfg.rollouts_per_sequence, cfg.seed, device)?;
+        let init = init_params(&cfg);
+        let shapes = param_shapes(&cfg);
+        let params: Vec<Tensor> =
+            init.iter().zip(&shapes).map(|(v, s)| Tensor::from_slice(v).view(s.as_slice()).to_device(device).set_requires_grad(true)).collect();
+        let adam_m = params.iter().map(|p| p.zeros_like()).collect();
+        let adam_v = params.iter().map(|p| p.zeros_like()).collect();
+        let (s, h, ds) = (cfg.sequences, cfg.horizon, cfg.d_s);
+        let psi = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
+        Ok(Self {
+            src_sum: vec![0.0; s * h * ds],
+            src_sumsq: vec![0.0; s * h * ds],
+            src: SourceMeta { rollouts: vec![0; s], committed: vec![Vec::new(); s] },
+            psi,
+            norms: None,
+            norm_t: None,
+            params,
+            adam_m,
+            adam_v,
+            state: TrainState {
+                steps: 0,
+                epochs: 0.0,
+                epoch_index: 0,
+                epoch_order: Vec::new(),
+                epoch_pos: 0,
+                ingest_finished: false,
+                epochs_at_finish: 0.0,
+                losses: Vec::new(),
+                loss_epochs: Vec::new(),
+                train_seconds: 0.0,
+            },
+            buffer,
+            cfg,
+            device,
+        })
+    }
+
+    /// Rebuilds a trainer from checkpointed parts (see [`crate::checkpoint`]).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn from_parts(
+        cfg: TrainerConfig,
+        device: Device,
+        buffer: ReplayBuffer,
+        src_sum: Vec<f64>,
+        src_sumsq: Vec<f64>,
+        src: SourceMeta,
+        norms: Option<Norms>,
+        params: Vec<Tensor>,
+        adam_m: Vec<Tensor>,
+        adam_v: Vec<Tensor>,
+        state: TrainState,
+    ) -> Result<Self, MlpError> {
+        let (s, h, ds) = (cfg.sequences, cfg.horizon, cfg.d_s);
+        let psi = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
+        let norm_t = norms.as_ref().map(|n| norm_tensors(n, device));
+        let mut t = Self { cfg, device, buffer, src_sum, src_sumsq, src, psi, norms, norm_t, params, adam_m, adam_v, state };
+        for job in 0..s {
+            if t.src.rollouts[job] > 0 {
+                t.update_psi(job)?;
+            }
+        }
+        Ok(t)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &TrainerConfig {
+        &self.cfg
+    }
+
+    /// The training device.
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// The replay buffer.
+    pub fn buffer(&self) -> &ReplayBuffer {
+        &self.buffer
+    }
+
+    /// Counters and the loss curve.
+    pub fn state(&self) -> &TrainState {
+        &self.state
+    }
+
+    /// The frozen normalisation, once training has started.
+    pub fn norms(&self) -> Option<&Norms> {
+        self.norms.as_ref()
+    }
+
+    /// Committed source rollout ranges of `job`.
+    pub fn source_committed(&self, job: usize) -> &[(u64, u64)] {
+        &self.src.committed[job]
+    }
+
+    /// Committed source rollouts over all jobs.
+    pub fn source_rollouts(&self) -> u64 {
+        self.src.rollouts.iter().sum()
+    }
+
+    /// Target observations committed (kept or dropped by the cap): rollouts x horizon.
+    pub fn target_samples(&self) -> u64 {
+        self.buffer.committed_total() * self.cfg.horizon as u64
+    }
+
+    /// Sequences with source statistics and at least one kept target rollout.
+    pub fn ready(&self) -> Vec<usize> {
+        (0..self.cfg.sequences).filter(|&j| self.src.rollouts[j] > 0 && self.buffer.kept(j) > 0).collect()
+    }
+
+    /// Ingests a committed target chunk: rollouts `rollout_begin..+worlds` of `job`,
+    /// step-major `[horizon][worlds][d_t]`.
+    pub fn add_target_chunk(&mut self, job: usize, rollout_begin: u64, worlds: usize, obs: &[f32]) -> Result<InsertOutcome, MlpError> {
+        self.buffer.insert_chunk(job, rollout_begin, worlds, obs)
+    }
+
+    /// Ingests a committed source chunk, laid out as a target chunk with `d_s`: only its
+    /// per-step sums are kept, since `psi^S` is linear in the observations.
+    pub fn add_source_chunk(&mut self, job: usize, rollout_begin: u64, worlds: usize, obs: &[f32]) -> Result<(), MlpError> {
+        let (h, ds, s) = (self.cfg.horizon, self.cfg.d_s, self.cfg.sequences);
+        if job >= s {
+            return Err(MlpError::JobOutOfRange { job, sequences: s });
+        }
+        let expected = h * worlds * ds;
+        if obs.len() != expected {
+            return Err(MlpError::Shape {
+                what: format!("source chunk of job {job} ({worlds} rollouts x horizon {h} x d_S {ds})"),
+                expected,
+                got: obs.len(),
+            });
+        }
+        let end = rollout_begin + worlds as u64;
+        if let Some(index) = obs.iter().position(|x| !x.is_finite()) {
+            return Err(MlpError::NonFinite { role: "source", job, begin: rollout_begin, end, index });
+        }
+        if !claim(&mut self.src.committed[job], rollout_begin, end) {
+            return Err(MlpError::Duplicate { role: "source", job, begin: rollout_begin, end });
+        }
+        let base = job * h * ds;
+        for t in 0..h {
+            let sum = &mut self.src_sum[base + t * ds..base + (t + 1) * ds];
+            let sq = &mut self.src_sumsq[base + t * ds..base + (t + 1) * ds];
+            for row in obs[t * worlds * ds..(t + 1) * worlds * ds].chunks_exact(ds) {
+                for c in 0..ds {
+                    let v = f64::from(row[c]);
+                    sum[c] += v;
+                    sq[c] += v * v;
+                }
+            }
+        }
+        self.src.rollouts[job] += worlds as u64;
+        self.update_psi(job)
+    }
+
+    fn update_psi(&mut self, job: usize) -> Result<(), MlpError> {
+        let (h, ds) = (self.cfg.horizon, self.cfg.d_s);
+        let n = self.src.rollouts[job] as f64;
+        let base = job * h * ds;
+        let mut acc = vec![0.0f64; ds];
+        let mut row = Vec::with_capacity(h * ds);
+        for t in 0..h {
+            for c in 0..ds {
+                acc[c] += self.src_sum[base + t * ds + c] / n;
+            }
+            row.extend(acc.iter().map(|&x| x as f32));
+        }
+        let src = Tensor::from_slice(&row).view([h as i64, ds as i64]).to_device(self.device);
+        self.psi.get(job as i64).f_copy_(&src)?;
+        Ok(())
+    }
+
+    /// `psi^S` of `job`, row-major `horizon x d_s` (rows `h = 1..=H`).
+    pub fn source_psi(&self, job: usize) -> Vec<f32> {
+        Vec::<f32>::try_from(self.psi.get(job as i64).flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default()
+    }
+
+    /// No more chunks will come: from now on at least `final_epochs` are trained.
+    pub fn finish_ingest(&mut self) {
+        if !self.state.ingest_finished {
+            self.state.ingest_finished = true;
+            self.state.epochs_at_finish = self.state.epochs;
+        }
+    }
+
+    /// Whether the schedule is complete (ingestion finished, `epochs` reached, and
+    /// `final_epochs` trained since ingestion finished).
+    pub fn is_done(&self) -> bool {
+        let s = &self.state;
+        s.ingest_finished
+            && s.epochs + 1e-9 >= self.cfg.epochs as f64
+            && s.epochs - s.epochs_at_finish + 1e-9 >= self.cfg.final_epochs.min(self.cfg.epochs) as f64
+    }
+
+    /// Freezes the normalisation from the data ingested so far.
+    fn freeze_norms(&mut self, ready: &[usize]) -> Result<(), MlpError> {
+        let (d_t, d_s, h) = (self.cfg.d_t, self.cfg.d_s, self.cfg.horizon);
+        let input = if self.cfg.input_norm {
+            let mask = self.buffer.mask().view([-1]);
+            let filled = mask.nonzero().view([-1]);
+            let x = self.buffer.obs().index_select(0, &filled).view([-1, d_t as i64]).to_kind(Kind::Double);
+            let mean = x.mean_dim(0, false, Kind::Double);
+            let std = (x - &mean).square().mean_dim(0, false, Kind::Double).sqrt();
+            let to_vec = |t: Tensor| Vec::<f64>::try_from(t.to_device(Device::Cpu)).map(|v| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>());
+            let mean = to_vec(mean)?;
+            let mut std = to_vec(std)?;
+            floor_std(&mut std);
+            Some((mean, std))
+        } else {
+            None
+        };
+        let output = if self.cfg.output_norm {
+            let mut n = 0.0f64;
+            let mut sum = vec![0.0f64; d_s];
+            let mut sq = vec![0.0f64; d_s];
+            for &j in ready {
+                n += (self.src.rollouts[j] * h as u64) as f64;
+                for t in 0..h {
+                    let base = (j * h + t) * d_s;
+                    for c in 0..d_s {
+                        sum[c] += self.src_sum[base + c];
+                        sq[c] += self.src_sumsq[base + c];
+                    }
+                }
+            }
+            let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+            let mut std: Vec<f32> = sq.iter().zip(&mean).map(|(q, m)| ((q / n - m * m).max(0.0)).sqrt() as f32).collect();
+            floor_std(&mut std);
+            Some((mean.into_iter().map(|x| x as f32).collect(), std))
+        } else {
+            None
+        };
+        let norms = Norms { input, output };
+        self.norm_t = Some(norm_tensors(&norms, self.device));
+        self.norms = Some(norms);
+        Ok(())
+    }
+
+    /// `U_theta` on a `[N, d_t]` tensor (on the training device).
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let mut h = x.shallow_clone();
+        if let Some(n) = &self.norm_t {
+            if let (Some(m), Some(s)) = (&n.in_mean, &n.in_std) {
+                h = (h - m) / s;
+            }
+        }
+        let layers = self.params.len() / 2;
+        for l in 0..layers {
+            h = h.linear(&self.params[2 * l], Some(&self.params[2 * l + 1]));
+            if l + 1 < layers {
+                h = match self.cfg.activation {
+                    Activation::Relu => h.relu(),
+                    Activation::Tanh => h.tanh(),
+                };
+            }
+        }
+        if let Some(n) = &self.norm_t {
+            if let (Some(m), Some(s)) = (&n.out_mean, &n.out_std) {
+                h = h * s + m;
+            }
+        }
+        h
+    }
+
+    /// `U_theta` of observations `[n][d_t]` on the host.
+    pub fn lift(&self, obs: &[f32]) -> Result<Vec<f32>, MlpError> {
+        let d_t = self.cfg.d_t;
+        if obs.len() % d_t != 0 {
+            return Err(MlpError::Shape { what: format!("observations of dimension d_T {d_t}"), expected: obs.len() / d_t * d_t, got: obs.len() });
+        }
+        let x = Tensor::from_slice(obs).view([-1, d_t as i64]).to_device(self.device);
+        let y = tch::no_grad(|| self.forward(&x));
+        Ok(Vec::<f32>::try_from(y.flatten(0, -1).to_device(Device::Cpu))?)
+    }
+
+    /// The eq. 9 loss over the sequences `idx` (a graph for backward unless in no_grad).
+    fn loss_on(&self, idx: &[usize]) -> Result<Tensor, MlpError> {
+        let (s, k, h, d_t, d_s) = (self.cfg.sequences as i64, self.buffer.quota_per_sequence() as i64, self.cfg.horizon as i64, self.cfg.d_t as i64, self.cfg.d_s as i64);
+        let all = idx.len() == self.cfg.sequences;
+        let obs = self.buffer.obs().view([s, k, h, d_t]);
+        let (x, mask, psi) = if all {
+            (obs, self.buffer.mask().shallow_clone(), self.psi.shallow_clone())
+        } else {
+            let it = Tensor::from_slice(&idx.iter().map(|&j| j as i64).collect::<Vec<_>>()).to_device(self.device);
+            (obs.f_index_select(0, &it)?, self.buffer.mask().f_index_select(0, &it)?, self.psi.f_index_select(0, &it)?)
+        };
+        let b = idx.len() as i64;
+        let y = self.forward(&x.view([-1, d_t])).view([b, k, h, d_s]);
+        let weight = &mask / mask.sum_dim_intlist(1, true, Kind::Float).clamp_min(1.0);
+        let m = (y * weight.view([b, k, 1, 1])).sum_dim_intlist(1, false, Kind::Float);
+        let undone = m.cumsum(1, Kind::Float);
+        Ok((psi - undone).square().sum_dim_intlist([1i64, 2].as_slice(), false, Kind::Float).mean(Kind::Float))
+    }
+
+    /// The eq. 9 objective over every ready sequence at the current weights.
+    pub fn full_loss(&self) -> Result<f64, MlpError> {
+        let ready = self.ready();
+        if ready.is_empty() {
+            return Err(MlpError::NoData);
+        }
+        let l = tch::no_grad(|| self.loss_on(&ready))?;
+        Ok(l.double_value(&[]))
+    }
+
+    /// The next minibatch, advancing the epoch counter; `None` if nothing is ready.
+    fn next_batch(&mut self) -> Option<Vec<usize>> {
+        let ready = self.ready();
+        if ready.is_empty() {
+            return None;
+        }
+        let b = self.cfg.batch_sequences;
+        if b == 0 || b >= ready.len() {
+            self.state.epochs += 1.0;
+            self.state.epoch_index += 1;
+            return Some(ready);
+        }
+        if self.state.epoch_pos >= self.state.epoch_order.len() {
+            let mut order = ready;
+            let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0xE90C_4000_0000_0000 ^ self.state.epoch_index.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            order.shuffle(&mut rng);
+            self.state.epoch_order = order;
+            self.state.epoch_pos = 0;
+            self.state.epoch_index += 1;
+        }
+        let n = self.state.epoch_order.len();
+        let end = (self.state.epoch_pos + b).min(n);
+        let batch = self.state.epoch_order[self.state.epoch_pos..end].to_vec();
+        self.state.epochs += batch.len() as f64 / n as f64;
+        self.state.epoch_pos = end;
+        Some(batch)
+    }
+
+    /// One gradient step; `None` when nothing is ready yet or the warm-up is not met.
+    pub fn step(&mut self) -> Result<Option<f64>, MlpError> {
+        if self.norms.is_none() {
+            let ready = self.ready();
+            let warm = self.cfg.warmup_sequences.min(self.cfg.sequences);
+            if ready.is_empty() || (ready.len() < warm && !self.state.ingest_finished) {
+                return Ok(None);
+            }
+            self.freeze_norms(&ready)?;
+        }
+        let t0 = Instant::now();
+        let Some(batch) = self.next_batch() else { return Ok(None) };
+        for p in &mut self.params {
+            p.zero_grad();
+        }
+        let loss = self.loss_on(&batch)?;
+        loss.f_backward()?;
+        let value = loss.double_value(&[]);
+        self.adam_update()?;
+        self.state.steps += 1;
+        self.state.losses.push(value as f32);
+        self.state.loss_epochs.push(self.state.epochs as f32);
+        self.state.train_seconds += t0.elapsed().as_secs_f64();
+        Ok(Some(value))
+    }
+
+    /// `torch.optim.Adam` (L2 weight decay, bias-corrected moments), in place.
+    fn adam_update(&mut self) -> Result<(), MlpError> {
+        let cfg = &self.cfg;
+        let t = (self.state.steps + 1) as i32;
+        let bc1 = 1.0 - cfg.beta1.powi(t);
+        let bc2_sqrt = (1.0 - cfg.beta2.powi(t)).sqrt();
+        let step_size = cfg.lr / bc1;
+        tch::no_grad(|| -> Result<(), MlpError> {
+            for ((p, m), v) in self.params.iter_mut().zip(&mut self.adam_m).zip(&mut self.adam_v) {
+                let mut g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                if cfg.weight_decay != 0.0 {
+                    g = g + &*p * cfg.weight_decay;
+                }
+                let _ = m.f_lerp_(&g, 1.0 - cfg.beta1)?;
+                let _ = v.f_mul_scalar_(cfg.beta2)?;
+                let _ = v.f_add_(&(&g * &g * (1.0 - cfg.beta2)))?;
+                let denom = v.sqrt() / bc2_sqrt + cfg.adam_eps;
+                let _ = p.f_sub_(&(&*m / denom * step_size))?;
+            }
+            Ok(())
+        })
+    }
+
+    /// Gradient steps within `budget`; the call to make while waiting for batches.
+    /// Does nothing once [`is_done`](Self::is_done).
+    pub fn step_some(&mut self, budget: StepBudget) -> Result<StepReport, MlpError> {
+        let t0 = Instant::now();
+        let mut report = StepReport::default();
+        while report.steps < budget.max_steps && !self.is_done() {
+            if let Some(t) = budget.max_time {
+                if report.steps > 0 && t0.elapsed() >= t {
+                    break;
+                }
+            }
+            match self.step()? {
+                Some(l) => {
+                    report.steps += 1;
+                    report.last_loss = Some(l);
+                }
+                None => break,
+            }
+        }
+        Ok(report)
+    }
+
+    /// Finishes ingestion and trains until [`is_done`](Self::is_done); `on_step` sees the
+    /// trainer after every `every` steps (progress, checkpoints) and may stop early by
+    /// returning `false`.
+    pub fn train_to_end(&mut self, every: u64, mut on_step: impl FnMut(&Trainer) -> Result<bool, MlpError>) -> Result<(), MlpError> {
+        self.finish_ingest();
+        if self.ready().is_empty() {
+            return Err(MlpError::NoData);
+        }
+        let every = every.max(1);
+        while !self.is_done() {
+            let r = self.step_some(StepBudget::steps(every))?;
+            if r.steps == 0 {
+                return Err(MlpError::NoData);
+            }
+            if !on_step(self)? {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    /// Summary of the loss curve.
+    pub fn loss_summary(&self) -> LossSummary {
+        let l = &self.state.losses;
+        if l.is_empty() {
+            return LossSummary::default();
+        }
+        let at = |f: f64| f64::from(l[((l.len() - 1) as f64 * f).round() as usize]);
+        LossSummary {
+            steps: l.len() as u64,
+            first: f64::from(l[0]),
+            at_10: at(0.1),
+            at_50: at(0.5),
+            at_90: at(0.9),
+            last: f64::from(l[l.len() - 1]),
+            min: l.iter().copied().fold(f64::INFINITY, |m, x| m.min(f64::from(x))),
+        }
+    }
+
+    /// The weights as host vectors, `[w0, b0, w1, b1, ...]` (row-major `w`).
+    pub fn params_host(&self) -> Result<Vec<Vec<f32>>, MlpError> {
+        self.params.iter().map(|p| Ok(Vec::<f32>::try_from(p.detach().flatten(0, -1).to_device(Device::Cpu))?)).collect()
+    }
+
+    /// Replaces the weights (and resets Adam's moments), e.g. to start from given ones;
+    /// layout as [`params_host`](Self::params_host).
+    pub fn set_params(&mut self, values: &[Vec<f32>]) -> Result<(), MlpError> {
+        let shapes = param_shapes(&self.cfg);
+        if values.len() != shapes.len() {
+            return Err(MlpError::Shape { what: "parameter list".into(), expected: shapes.len(), got: values.len() });
+        }
+        for (i, (v, s)) in values.iter().zip(&shapes).enumerate() {
+            let n: i64 = s.iter().product();
+            if v.len() as i64 != n {
+                return Err(MlpError::Shape { what: format!("parameter {i}"), expected: n as usize, got: v.len() });
+            }
+        }
+        self.params = values.iter().zip(&shapes).map(|(v, s)| Tensor::from_slice(v).view(s.as_slice()).to_device(self.device).set_requires_grad(true)).collect();
+        self.adam_m = self.params.iter().map(|p| p.zeros_like()).collect();
+        self.adam_v = self.params.iter().map(|p| p.zeros_like()).collect();
+        Ok(())
+    }
+
+    /// The trained map in the plain map-file format.
+    pub fn to_map(&self, task: &str, source: &str, metadata: serde_json::Value) -> Result<MlpUndoMap, MlpError> {
+        let host = self.params_host()?;
+        let shapes = layer_shapes(&self.cfg);
+        let layers = shapes
+            .iter()
+            .enumerate()
+            .map(|(l, &(_, i))| MlpLayer {
+                w: host[2 * l].chunks(i).map(|r| r.iter().map(|&x| f64::from(x)).collect()).collect(),
+                b: host[2 * l + 1].iter().map(|&x| f64::from(x)).collect(),
+            })
+            .collect();
+        let conv = |p: &Option<(Vec<f32>, Vec<f32>)>| {
+            p.as_ref().map(|(m, s)| Normalisation { mean: m.iter().map(|&x| f64::from(x)).collect(), std: s.iter().map(|&x| f64::from(x)).collect() })
+        };
+        let (input_norm, output_norm) = match &self.norms {
+            Some(n) => (conv(&n.input), conv(&n.output)),
+            None => (None, None),
+        };
+        let final_loss = self.full_loss().unwrap_or(f64::NAN);
+        let training = MlpTraining {
+            epochs: self.state.epochs,
+            steps: self.state.steps,
+            sequences: self.ready().len(),
+            final_loss,
+            lr: self.cfg.lr,
+            weight_decay: self.cfg.weight_decay,
+        };
+        let map = MlpUndoMap::new(task, source, self.cfg.activation.name(), input_norm, output_norm, layers, training, self.target_samples(), metadata);
+        map.validate()?;
+        Ok(map)
+    }
+}
