@@ -41,6 +41,8 @@ class Args:
     parent_pid: int = 0
     log_every: float = 0.0
     backend: str = "cpu"
+    deploy_wait: str = "spin"
+    pin_cpu: int = -1
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -55,6 +57,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
                    help="exit when this process is gone (the runtime)")
     p.add_argument("--backend", default="cpu", choices=["cpu", "warp"],
                    help="simulator backend: MuJoCo C (cpu) or mujoco-warp (warp)")
+    p.add_argument("--deploy-wait", default="spin", choices=["spin", "polite"],
+                   help="deployment loop: busy-wait for actions (spin) or sleep on an "
+                        "iceoryx2 event (polite)")
+    p.add_argument("--pin-cpu", type=int, default=-1,
+                   help="pin this process to one CPU (-1: no pinning)")
     p.add_argument("--log-every", type=float, default=0.0,
                    help="print env steps/s to stderr every N seconds (0: never)")
     ns = p.parse_args(argv)
@@ -118,6 +125,7 @@ class SimProcess:
             raise FatalError(
                 f"task {args.task}: source act_dim {self.src.act_dim} != target act_dim {self.tgt.act_dim}")
         self._policy = None
+        self._deploy = None  # deployment ports, opened by the first DEPLOY job
         self.steps_done = 0
         self.t_start = time.perf_counter()
         self.t_log = self.t_start
@@ -276,6 +284,123 @@ class SimProcess:
         self._send(self._header(wire.BATCH_ACTIONS, wire.ROLE_SOURCE, job,
                                 num_steps=job.horizon), actions)
 
+    # -- deployment (closed loop) ----------------------------------------------------------
+    # Same seeds for every row of a deployment: world w starts from (seed, DEPLOY_TAG, w) and
+    # auto-resets with that seed's episode counter, whatever the role, so the source row,
+    # the lifted target row and the raw target row see the same initial states.
+    DEPLOY_TAG = 7
+    LATENCY_CHUNK = 1 << 16
+
+    def _open_deploy_ports(self) -> dict:
+        if self._deploy is not None:
+            return self._deploy
+        iox2, a = self.iox2, self.args
+        name = wire.actions_service(a.run_id, a.sim_id)
+        svc = (self.node.service_builder(iox2.ServiceName.new(name))
+               .publish_subscribe(iox2.Slice[ctypes.c_float])
+               .user_header(wire.BatchHeader)
+               .open())
+        ports = {"actions": svc.subscriber_builder().create(), "listener": None, "notifier": None}
+        if a.deploy_wait == "polite":
+            ev = (self.node.service_builder(iox2.ServiceName.new(wire.event_of(name)))
+                  .event().open())
+            ports["listener"] = ev.listener_builder().create()
+            obs_ev = (self.node.service_builder(
+                iox2.ServiceName.new(wire.event_of(wire.obs_service(a.run_id)))).event().open())
+            ports["notifier"] = obs_ev.notifier_builder().create()
+        self._deploy = ports
+        return ports
+
+    def _shutdown_requested(self) -> bool:
+        """A SHUTDOWN job waiting (the runtime ends a deployment whose policy died)."""
+        sample = self.jobs.receive()
+        if sample is None:
+            return False
+        job = wire.JobHeader.from_buffer_copy(
+            ctypes.string_at(sample.user_header_ptr, ctypes.sizeof(wire.JobHeader)))
+        sample.delete()
+        return job.kind == wire.JOB_SHUTDOWN
+
+    def _wait_actions(self, ports, job, step: int, n: int, act_dim: int, out: np.ndarray) -> bool:
+        """Waits for the actions of `step` into `out`; False when told to stop."""
+        sub, listener = ports["actions"], ports["listener"]
+        polls = 0
+        while True:
+            sample = sub.receive()
+            if sample is not None:
+                h = wire.BatchHeader.from_buffer_copy(
+                    ctypes.string_at(sample.user_header_ptr, ctypes.sizeof(wire.BatchHeader)))
+                k = sample.header.number_of_elements
+                ok = (h.kind == wire.BATCH_STEP_ACTIONS and h.job_id == job.job_id
+                      and h.step_begin == step and h.num_worlds == n and k == n * act_dim)
+                if ok:
+                    out[:] = np.ctypeslib.as_array(
+                        (ctypes.c_float * k).from_address(sample.payload_ptr)).reshape(n, act_dim)
+                sample.delete()
+                if not ok:
+                    raise ValueError(
+                        f"deploy step {step}: got actions kind {h.kind} job {h.job_id} step "
+                        f"{h.step_begin} worlds {h.num_worlds} ({k} values), expected job "
+                        f"{job.job_id} step {step} worlds {n} ({n * act_dim} values)")
+                return True
+            polls += 1
+            if listener is not None:
+                listener.timed_wait(self.iox2.Duration.from_millis(50))
+            elif polls % 4096 == 0:
+                os.sched_yield()  # a spinning loop must not starve a process sharing its core
+            if polls % (20 if listener is not None else 65536) == 0:
+                if self._shutdown_requested() or not self.parent_alive():
+                    return False
+
+    def run_deploy(self, job) -> None:
+        sim = self._sims.get(job.role)
+        if sim is None:
+            raise ValueError(f"unknown role {job.role}")
+        ports = self._open_deploy_ports()
+        n, episodes = int(job.num_worlds), int(job.horizon)
+        if n < 1 or episodes < 1:
+            raise ValueError(f"deploy job needs worlds >= 1 and episodes >= 1, got {n}, {episodes}")
+        obs = sim.reset([(int(job.seed), self.DEPLOY_TAG, w) for w in range(n)])
+        ret = np.zeros(n)
+        length = np.zeros(n, np.int64)
+        done = np.zeros(n, np.int64)
+        actions = np.zeros((n, sim.act_dim), np.float32)
+        lat = np.empty(self.LATENCY_CHUNK, np.float32)
+        nlat = 0
+        step = 0
+        clock = time.perf_counter_ns
+        notifier = ports["notifier"]
+        while (done < episodes).any():
+            t0 = clock()
+            self._send(self._header(wire.BATCH_STEP, job.role, job, step_begin=step, num_steps=1,
+                                    num_worlds=n), obs)
+            if notifier is not None:
+                notifier.notify()
+            if not self._wait_actions(ports, job, step, n, sim.act_dim, actions):
+                return  # stopped by the runtime; no CHUNK_DONE: the deployment is incomplete
+            lat[nlat] = (clock() - t0) * 1e-3
+            nlat += 1
+            if nlat == lat.size:
+                self._send(self._header(wire.BATCH_LATENCY, job.role, job, num_worlds=nlat), lat)
+                nlat = 0
+            obs, reward, term, trunc = sim.step(actions)
+            active = done < episodes
+            ret += np.where(active, reward, 0.0)
+            length += active
+            finished = np.flatnonzero((term | trunc) & active)
+            if finished.size:
+                rows = np.stack([finished, done[finished], ret[finished], length[finished]], axis=1)
+                self._send(self._header(wire.BATCH_EPISODE, job.role, job, step_begin=step,
+                                        num_worlds=len(finished)), rows)
+                done[finished] += 1
+                ret[finished] = 0.0
+                length[finished] = 0
+            step += 1
+        if nlat:
+            self._send(self._header(wire.BATCH_LATENCY, job.role, job, num_worlds=nlat), lat[:nlat])
+        self._send(self._header(wire.BATCH_CHUNK_DONE, job.role, job, num_steps=step,
+                                num_worlds=n), None)
+
     def parent_alive(self) -> bool:
         if self.args.parent_pid <= 0:
             return True
@@ -319,6 +444,12 @@ class SimProcess:
             if job.kind == wire.JOB_SHUTDOWN:
                 self._send(self._header(wire.BATCH_BYE, wire.ROLE_TARGET), None)
                 return 0
+            if job.kind == wire.JOB_DEPLOY:
+                try:
+                    self.run_deploy(job)
+                except Exception as e:  # noqa: BLE001 - reported to the runtime
+                    self.send_error(job, f"{type(e).__name__}: {e}")
+                continue
             if job.kind == wire.JOB_POLICY_ROLLOUT:
                 try:
                     self.run_policy_rollout(job)
@@ -341,6 +472,12 @@ class SimProcess:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.pin_cpu >= 0:
+        try:
+            os.sched_setaffinity(0, {args.pin_cpu})
+        except OSError as e:
+            print(f"lumos-sim: cannot pin to CPU {args.pin_cpu}: {e}", file=sys.stderr, flush=True)
+            return 2
     try:
         proc = SimProcess(args)
     except Exception as e:  # noqa: BLE001 - one line for the runtime to show the user

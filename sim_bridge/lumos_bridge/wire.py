@@ -15,6 +15,7 @@ WIRE_VERSION = 1
 JOB_OPEN_LOOP = 1
 JOB_SHUTDOWN = 2
 JOB_POLICY_ROLLOUT = 3
+JOB_DEPLOY = 4
 
 # BatchKind
 BATCH_HELLO = 1
@@ -23,12 +24,18 @@ BATCH_CHUNK_DONE = 3
 BATCH_ERROR = 4
 BATCH_BYE = 5
 BATCH_ACTIONS = 6
+BATCH_STEP = 7
+BATCH_STEP_ACTIONS = 8
+BATCH_EPISODE = 9
+BATCH_LATENCY = 10
 
 # Role
 ROLE_SOURCE = 0
 ROLE_TARGET = 1
 ROLES = {"source": ROLE_SOURCE, "target": ROLE_TARGET}
 
+POLICY_SIM_ID = 0xFFFFFFF0
+STEP_BUFFER = 4
 MAX_BATCH_ELEMS = 1 << 20
 OBS_BUFFER = 16
 JOB_BUFFER = 8
@@ -105,3 +112,16 @@ def jobs_service(run_id: str, sim_id: int) -> str:
 
 def obs_service(run_id: str) -> str:
     return f"lumos/{run_id}/obs"
+
+
+def lifted_service(run_id: str) -> str:
+    return f"lumos/{run_id}/lifted"
+
+
+def actions_service(run_id: str, sim_id: int) -> str:
+    return f"lumos/{run_id}/sim/{sim_id}/actions"
+
+
+def event_of(data_service: str) -> str:
+    """Event service that wakes the reader of `data_service` (polite mode)."""
+    return f"{data_service}/ev"

@@ -36,6 +36,11 @@ pub enum JobKind {
     /// `(seed, role, job_id, rollout_begin)`) for `horizon` steps and answer with its
     /// actions ([`BatchKind::Actions`]): a source-anchored action sequence.
     PolicyRollout = 3,
+    /// Run closed-loop episodes for deployment: `num_worlds` worlds, each running
+    /// `horizon` episodes (world `w`, episode `e` reset from `(seed, role, job_id, w, e)`),
+    /// publishing every step's observations ([`BatchKind::Step`]) and waiting for the
+    /// step's actions ([`BatchKind::StepActions`]) on its actions service.
+    Deploy = 4,
 }
 
 impl JobKind {
@@ -45,6 +50,7 @@ impl JobKind {
             1 => Some(Self::OpenLoop),
             2 => Some(Self::Shutdown),
             3 => Some(Self::PolicyRollout),
+            4 => Some(Self::Deploy),
             _ => None,
         }
     }
@@ -68,6 +74,18 @@ pub enum BatchKind {
     Bye = 5,
     /// Answer to [`JobKind::PolicyRollout`]: payload `[num_steps][act_dim]` actions.
     Actions = 6,
+    /// Deployment: one closed-loop step's observations, `[num_worlds][obs_dim]`;
+    /// `step_begin` is the step index within the job. The runtime forwards the lifted
+    /// observations in the same kind (with `obs_dim` = d_S) to the policy process.
+    Step = 7,
+    /// Deployment: the policy's actions for one step, `[num_worlds][act_dim]`.
+    StepActions = 8,
+    /// Deployment: finished episodes, `[num_worlds][4]` rows of (world, episode, return,
+    /// length); `num_worlds` is the number of rows.
+    Episode = 9,
+    /// Deployment: whole-loop latencies measured by the simulator (observation published →
+    /// actions in hand), `num_worlds` values in microseconds.
+    Latency = 10,
 }
 
 impl BatchKind {
@@ -80,6 +98,10 @@ impl BatchKind {
             4 => Some(Self::Error),
             5 => Some(Self::Bye),
             6 => Some(Self::Actions),
+            7 => Some(Self::Step),
+            8 => Some(Self::StepActions),
+            9 => Some(Self::Episode),
+            10 => Some(Self::Latency),
             _ => None,
         }
     }
@@ -201,6 +223,10 @@ impl BatchHeader {
             Some(BatchKind::Hello) => 2 * self.act_dim as usize,
             Some(BatchKind::Actions) => self.num_steps as usize * self.act_dim as usize,
             Some(BatchKind::Error) => (self.num_worlds as usize).div_ceil(4),
+            Some(BatchKind::Step) => self.num_worlds as usize * self.obs_dim as usize,
+            Some(BatchKind::StepActions) => self.num_worlds as usize * self.act_dim as usize,
+            Some(BatchKind::Episode) => self.num_worlds as usize * 4,
+            Some(BatchKind::Latency) => self.num_worlds as usize,
             _ => 0,
         }
     }
@@ -239,6 +265,18 @@ impl ServiceNames {
     pub fn obs(&self) -> String {
         format!("lumos/{}/obs", self.run_id)
     }
+    /// Deployment, runtime → policy process: lifted observations.
+    pub fn lifted(&self) -> String {
+        format!("lumos/{}/lifted", self.run_id)
+    }
+    /// Deployment, policy process → simulator `sim_id`: actions.
+    pub fn actions(&self, sim_id: u32) -> String {
+        format!("lumos/{}/sim/{}/actions", self.run_id, sim_id)
+    }
+    /// Event service that wakes the reader of the data service `data` (polite mode).
+    pub fn event_of(data: &str) -> String {
+        format!("{data}/ev")
+    }
 }
 
 /// Largest payload of one observation batch in `f32` elements (4 MiB); simulators split
@@ -246,6 +284,10 @@ impl ServiceNames {
 pub const MAX_BATCH_ELEMS: usize = 1 << 20;
 /// Subscriber buffer of the observation service, in batches.
 pub const OBS_BUFFER: usize = 16;
+/// `sim_id` of the policy process in the headers it publishes.
+pub const POLICY_SIM_ID: u32 = 0xFFFF_FFF0;
+/// Subscriber buffer of the deployment services (lifted observations, actions), in steps.
+pub const STEP_BUFFER: usize = 4;
 /// Subscriber buffer of each job service, in chunks.
 pub const JOB_BUFFER: usize = 8;
 
