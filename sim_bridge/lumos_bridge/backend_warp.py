@@ -355,6 +355,9 @@ class WarpSimulator(Simulator):
     graph: capture each env step in a CUDA graph (None: on CUDA devices only).
     reset_draw: "counter" (default; one device kernel for all worlds) or "pcg64" (the CPU
     backend's per-world draws, for parity tests); see the module docstring.
+    warmup: run one 1-world env step at construction, so that warp's modules are loaded
+    (and compiled, the first time on a machine) before the first job rather than during it
+    (None: on CUDA devices only; it takes ~1 s there, one env step on the CPU device).
     The closed-loop API (`reset`, `step`, `final_obs`) is CpuSimulator's.
     """
 
@@ -362,7 +365,8 @@ class WarpSimulator(Simulator):
                  task: str | None = None, role: str = "source",
                  max_episode_steps: int = MAX_EPISODE_STEPS, nconmax: int | None = None,
                  njmax: int | None = None, contact_margin: float = 1.5,
-                 graph: bool | None = None, quiet: bool = True, reset_draw: str = "counter"):
+                 graph: bool | None = None, quiet: bool = True, reset_draw: str = "counter",
+                 warmup: bool | None = None):
         if reset_draw not in ("counter", "pcg64"):
             raise ValueError(f"reset_draw must be 'counter' or 'pcg64', got {reset_draw!r}")
         self.reset_draw = reset_draw
@@ -405,6 +409,10 @@ class WarpSimulator(Simulator):
         self._elapsed = np.zeros(0, np.int64)
         self._track_prev: np.ndarray | None = None
         self.final_obs = None
+        if self.device.is_cuda if warmup is None else warmup:
+            for _ in self.iter_open_loop(np.zeros((1, self.act_dim)), np.zeros((1, 1), np.uint64), 2):
+                pass
+            self.iteration_limit_hits = 0
 
     # -- layout of the gathered rows -----------------------------------------------------
     def _layout(self, closed: bool) -> dict:
