@@ -51,8 +51,11 @@ pub struct Slot {
 pub struct BufferMeta {
     /// Slots per sequence.
     pub quota: usize,
-    /// Filled slots per sequence.
-    pub slots: Vec<Vec<Slot>>,
+    /// Whether every planned rollout fits (`quota >= rollouts`): rollout `i` then lives in
+    /// slot `i`, so the layout does not depend on arrival order either.
+    pub direct: bool,
+    /// The slots of each sequence (`quota` entries, `None` = empty).
+    pub slots: Vec<Vec<Option<Slot>>>,
     /// Committed rollout ranges `[begin, end)` per sequence.
     pub committed: Vec<Vec<(u64, u64)>>,
     /// Rollouts committed but not kept (or evicted) because of the cap.
@@ -127,7 +130,8 @@ impl ReplayBuffer {
         let quota = Self::quota(cap_bytes, sequences, horizon, d_t, rollouts)?;
         let meta = BufferMeta {
             quota,
-            slots: vec![Vec::new(); sequences],
+            direct: quota as u64 >= rollouts,
+            slots: vec![vec![None; quota]; sequences],
             committed: vec![Vec::new(); sequences],
             dropped: 0,
             seed,
@@ -154,19 +158,19 @@ impl ReplayBuffer {
 
     /// Kept rollouts of job `j`.
     pub fn kept(&self, job: usize) -> usize {
-        self.meta.slots[job].len()
+        self.meta.slots[job].iter().flatten().count()
     }
 
     /// Rollout indices kept for `job`, ascending.
     pub fn kept_rollouts(&self, job: usize) -> Vec<u64> {
-        let mut v: Vec<u64> = self.meta.slots[job].iter().map(|s| s.rollout).collect();
+        let mut v: Vec<u64> = self.meta.slots[job].iter().flatten().map(|s| s.rollout).collect();
         v.sort_unstable();
         v
     }
 
     /// Kept rollouts over all jobs.
     pub fn kept_total(&self) -> u64 {
-        self.meta.slots.iter().map(|s| s.len() as u64).sum()
+        self.meta.slots.iter().map(|s| s.iter().flatten().count() as u64).sum()
     }
 
     /// Rollouts committed over all jobs (kept or dropped).
@@ -224,13 +228,18 @@ impl ReplayBuffer {
             let rollout = rollout_begin + w as u64;
             let p = priority(self.meta.seed, job, rollout);
             let slots = &mut self.meta.slots[job];
-            let slot = if slots.len() < k {
-                slots.push(Slot { priority: p, rollout });
-                Some(slots.len() - 1)
+            let new = Some(Slot { priority: p, rollout });
+            let slot = if self.meta.direct && (rollout as usize) < k && slots[rollout as usize].is_none() {
+                slots[rollout as usize] = new;
+                Some(rollout as usize)
+            } else if let Some(free) = slots.iter().position(Option::is_none).filter(|_| !self.meta.direct) {
+                slots[free] = new;
+                Some(free)
             } else {
-                let (worst, max_p) = slots.iter().enumerate().map(|(i, s)| (i, s.priority)).max_by_key(|(_, p)| *p).expect("k >= 1");
+                // Bottom-k: the kept rollouts are the k smallest priorities seen.
+                let (worst, max_p) = slots.iter().enumerate().filter_map(|(i, s)| s.map(|s| (i, s.priority))).max_by_key(|(_, p)| *p).unwrap_or((0, u64::MAX));
                 if p < max_p {
-                    slots[worst] = Slot { priority: p, rollout };
+                    slots[worst] = new;
                     outcome.dropped += 1; // the evicted one
                     Some(worst)
                 } else {

@@ -6,7 +6,7 @@
 //!
 //! ```text
 //! b"LUMOSMLP"  u32 version (=1)  u32 0  u64 header_len
-//! header: JSON {format, version, config, state, norms, buffer, source, blobs: [{name, kind, len}]}
+//! header: JSON {format, version, config, state, norms, buffer, source, run, blobs: [{name, kind, len}]}
 //! blobs: the arrays named in `blobs`, in order (kind "f32" or "f64", `len` elements each)
 //! u64 checksum of every byte before it
 //! ```
@@ -49,6 +49,8 @@ struct Header {
     norms: Option<Norms>,
     buffer: BufferMeta,
     source: SourceMeta,
+    /// The caller's run description ([`Trainer::run_meta`]).
+    run: serde_json::Value,
     blobs: Vec<Blob>,
 }
 
@@ -96,6 +98,7 @@ pub fn save(trainer: &Trainer, path: &Path) -> Result<(), MlpError> {
         norms: trainer.norms.clone(),
         buffer: trainer.buffer.meta().clone(),
         source: trainer.src.clone(),
+        run: trainer.run_meta.clone(),
         blobs,
     };
     let header = serde_json::to_vec(&header).map_err(|e| werr(std::io::Error::other(e)))?;
@@ -220,8 +223,8 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
     if meta.slots.len() != s || meta.committed.len() != s || header.source.rollouts.len() != s || header.source.committed.len() != s {
         return Err(bad(format!("buffer/source bookkeeping does not have {s} sequences")));
     }
-    if let Some(j) = meta.slots.iter().position(|v| v.len() > k) {
-        return Err(bad(format!("sequence {j} has more than quota {k} slots")));
+    if let Some(j) = meta.slots.iter().position(|v| v.len() != k) {
+        return Err(bad(format!("sequence {j} does not have quota {k} slots")));
     }
     let obs = Tensor::from_slice(&take32("buffer_obs", s * k * h * d_t)?).view([(s * k) as i64, h as i64, d_t as i64]).to_device(device);
     let mask = Tensor::from_slice(&take32("buffer_mask", s * k)?).view([s as i64, k as i64]).to_device(device);
@@ -241,5 +244,7 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
         }
     }
     let buffer = ReplayBuffer::from_parts(s, h, d_t, meta, obs, mask);
-    Trainer::from_parts(cfg, device, buffer, src_sum, src_sumsq, header.source, header.norms, params, adam_m, adam_v, header.state)
+    let mut t = Trainer::from_parts(cfg, device, buffer, src_sum, src_sumsq, header.source, header.norms, params, adam_m, adam_v, header.state)?;
+    t.set_run_meta(header.run);
+    Ok(t)
 }

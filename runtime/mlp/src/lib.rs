@@ -40,5 +40,8 @@ pub use error::MlpError;
 pub use eval::TchUndo;
 pub use trainer::{LossSummary, Norms, StepBudget, StepReport, Trainer};
 
+/// The tch version this crate is built with, for callers that name devices or tensors.
+pub use tch;
+
 /// The libtorch library directory this crate was built against (its rpath).
 pub const LIBTORCH_LIB_DIR: &str = env!("LUMOS_MLP_LIBTORCH_LIB");

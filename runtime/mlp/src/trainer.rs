@@ -138,6 +138,10 @@ pub struct Trainer {
     pub(crate) adam_m: Vec<Tensor>,
     pub(crate) adam_v: Vec<Tensor>,
     pub(crate) state: TrainState,
+    /// The caller's description of the run (task, seed, plan), carried by checkpoints.
+    pub(crate) run_meta: serde_json::Value,
+    /// Seconds per sequence of one gradient step (moving average), to size online steps.
+    sec_per_seq: Option<f64>,
 }
 
 struct NormTensors {
@@ -232,6 +236,8 @@ impl Trainer {
             buffer,
             cfg,
             device,
+            run_meta: serde_json::Value::Null,
+            sec_per_seq: None,
         })
     }
 
@@ -253,13 +259,23 @@ impl Trainer {
         let (s, h, ds) = (cfg.sequences, cfg.horizon, cfg.d_s);
         let psi = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
         let norm_t = norms.as_ref().map(|n| norm_tensors(n, device));
-        let mut t = Self { cfg, device, buffer, src_sum, src_sumsq, src, psi, norms, norm_t, params, adam_m, adam_v, state };
+        let mut t = Self { cfg, device, buffer, src_sum, src_sumsq, src, psi, norms, norm_t, params, adam_m, adam_v, state, run_meta: serde_json::Value::Null, sec_per_seq: None };
         for job in 0..s {
             if t.src.rollouts[job] > 0 {
                 t.update_psi(job)?;
             }
         }
         Ok(t)
+    }
+
+    /// The caller's run description stored in checkpoints.
+    pub fn run_meta(&self) -> &serde_json::Value {
+        &self.run_meta
+    }
+
+    /// Sets the run description stored in checkpoints (task, seed, plan, ...).
+    pub fn set_run_meta(&mut self, meta: serde_json::Value) {
+        self.run_meta = meta;
     }
 
     /// The configuration.
@@ -371,6 +387,17 @@ impl Trainer {
     /// `psi^S` of `job`, row-major `horizon x d_s` (rows `h = 1..=H`).
     pub fn source_psi(&self, job: usize) -> Vec<f32> {
         Vec::<f32>::try_from(self.psi.get(job as i64).flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default()
+    }
+
+    /// Changes the schedule's length (e.g. a resumed run asked for more epochs); the
+    /// weights, optimiser and data are untouched.
+    pub fn set_schedule(&mut self, epochs: u64, final_epochs: u64) -> Result<(), MlpError> {
+        if epochs == 0 {
+            return Err(MlpError::Config("--epochs must be at least 1".into()));
+        }
+        self.cfg.epochs = epochs;
+        self.cfg.final_epochs = final_epochs;
+        Ok(())
     }
 
     /// No more chunks will come: from now on at least `final_epochs` are trained.
@@ -501,12 +528,16 @@ impl Trainer {
     }
 
     /// The next minibatch, advancing the epoch counter; `None` if nothing is ready.
-    fn next_batch(&mut self) -> Option<Vec<usize>> {
+    fn next_batch(&mut self, cap: Option<usize>) -> Option<Vec<usize>> {
         let ready = self.ready();
         if ready.is_empty() {
             return None;
         }
-        let b = self.cfg.batch_sequences;
+        let b = match (self.cfg.batch_sequences, cap) {
+            (0, Some(c)) => c.max(1),
+            (b, Some(c)) => b.min(c.max(1)),
+            (b, None) => b,
+        };
         if b == 0 || b >= ready.len() {
             self.state.epochs += 1.0;
             self.state.epoch_index += 1;
@@ -530,6 +561,11 @@ impl Trainer {
 
     /// One gradient step; `None` when nothing is ready yet or the warm-up is not met.
     pub fn step(&mut self) -> Result<Option<f64>, MlpError> {
+        self.step_capped(None)
+    }
+
+    /// [`step`](Self::step) on at most `cap` sequences (`None`: the configured batch).
+    fn step_capped(&mut self, cap: Option<usize>) -> Result<Option<f64>, MlpError> {
         if self.norms.is_none() {
             let ready = self.ready();
             let warm = self.cfg.warmup_sequences.min(self.cfg.sequences);
@@ -539,7 +575,7 @@ impl Trainer {
             self.freeze_norms(&ready)?;
         }
         let t0 = Instant::now();
-        let Some(batch) = self.next_batch() else { return Ok(None) };
+        let Some(batch) = self.next_batch(cap) else { return Ok(None) };
         for p in &mut self.params {
             p.zero_grad();
         }
@@ -550,7 +586,10 @@ impl Trainer {
         self.state.steps += 1;
         self.state.losses.push(value as f32);
         self.state.loss_epochs.push(self.state.epochs as f32);
-        self.state.train_seconds += t0.elapsed().as_secs_f64();
+        let dt = t0.elapsed().as_secs_f64();
+        self.state.train_seconds += dt;
+        let per = dt / batch.len() as f64;
+        self.sec_per_seq = Some(self.sec_per_seq.map_or(per, |e| 0.8 * e + 0.2 * per));
         Ok(Some(value))
     }
 
@@ -582,6 +621,12 @@ impl Trainer {
 
     /// Gradient steps within `budget`; the call to make while waiting for batches.
     /// Does nothing once [`is_done`](Self::is_done).
+    ///
+    /// With a time budget while ingestion is still running, a step whose full batch would
+    /// overrun the budget is taken on a random minibatch of the ready sequences sized to
+    /// fit it (from the measured cost per sequence), so a call stays within a few
+    /// milliseconds and the simulators are not kept waiting; after
+    /// [`finish_ingest`](Self::finish_ingest) the configured batch is always used.
     pub fn step_some(&mut self, budget: StepBudget) -> Result<StepReport, MlpError> {
         let t0 = Instant::now();
         let mut report = StepReport::default();
@@ -591,7 +636,11 @@ impl Trainer {
                     break;
                 }
             }
-            match self.step()? {
+            let cap = match (budget.max_time, self.sec_per_seq, self.state.ingest_finished) {
+                (Some(t), Some(per), false) if per > 0.0 => Some(((t.as_secs_f64() / per) as usize).max(1)),
+                _ => None,
+            };
+            match self.step_capped(cap)? {
                 Some(l) => {
                     report.steps += 1;
                     report.last_loss = Some(l);

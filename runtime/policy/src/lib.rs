@@ -79,6 +79,13 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use tch::{CModule, Device, Kind, Tensor};
 
+mod native;
+/// The kernels crate the native path runs on (its `Activation`, `Isa`, `Linear`).
+pub use lumos_kernels;
+pub use native::{
+    NativeLayer, NativeLoadError, NativeMlp, NativePolicy, LOAD_CHECK_PROBES, LOAD_CHECK_TOL,
+};
+
 /// The libtorch library directory this crate was built against (and put into the rpath of
 /// its own test binaries), as found by `build.rs`.
 pub const LIBTORCH_LIB_DIR: &str = env!("LUMOS_POLICY_LIBTORCH_LIB");
@@ -437,14 +444,7 @@ impl Policy {
     /// Writes the normalised, clipped observations of `obs` (row-major `[n, obs_dim]`)
     /// into `dst` (same length). Computed in f64, rounded to f32, as SB3 does.
     pub fn normalise_into(&self, obs: &[f32], dst: &mut [f32]) {
-        let d = self.obs_dim();
-        let c = self.clip_obs;
-        for (row_in, row_out) in obs.chunks_exact(d).zip(dst.chunks_exact_mut(d)) {
-            for j in 0..d {
-                let z = (row_in[j] as f64 - self.mean[j]) / self.std[j];
-                row_out[j] = z.clamp(-c, c) as f32;
-            }
-        }
+        normalise_rows(obs, dst, &self.mean, &self.std, self.clip_obs);
     }
 
     /// Acts on a batch: `obs` is row-major `[n, obs_dim]` raw observations, `out` receives
@@ -489,23 +489,39 @@ impl Policy {
             raw.f_to_kind(Kind::Float).map_err(fwd)?
         };
         raw.f_copy_data(out, n * a).map_err(fwd)?;
-        for row in out.chunks_exact_mut(a) {
-            let bounds = self.action_low.iter().zip(&self.action_high);
-            for (x, (&lo, &hi)) in row.iter_mut().zip(bounds) {
-                // Comparisons, as np.clip does: a NaN action stays NaN.
-                if *x < lo {
-                    *x = lo;
-                } else if *x > hi {
-                    *x = hi;
-                }
-            }
-        }
+        clip_actions(out, &self.action_low, &self.action_high);
         Ok(())
     }
 
     /// Acts on one observation (`obs_dim` values) into `out` (`act_dim` values).
     pub fn act(&self, obs: &[f32], out: &mut [f32]) -> Result<(), PolicyError> {
         self.act_batch(obs, 1, out)
+    }
+}
+
+/// The normalisation of [`Policy::normalise_into`], shared with [`NativePolicy`]: rows of
+/// `mean.len()` values, in f64, rounded to f32.
+pub(crate) fn normalise_rows(obs: &[f32], dst: &mut [f32], mean: &[f64], std: &[f64], clip: f64) {
+    let d = mean.len();
+    for (row_in, row_out) in obs.chunks_exact(d).zip(dst.chunks_exact_mut(d)) {
+        for j in 0..d {
+            let z = (row_in[j] as f64 - mean[j]) / std[j];
+            row_out[j] = z.clamp(-clip, clip) as f32;
+        }
+    }
+}
+
+/// Clips rows of `low.len()` actions to the bounds, shared with [`NativePolicy`].
+pub(crate) fn clip_actions(out: &mut [f32], low: &[f32], high: &[f32]) {
+    for row in out.chunks_exact_mut(low.len()) {
+        for (x, (&lo, &hi)) in row.iter_mut().zip(low.iter().zip(high)) {
+            // Comparisons, as np.clip does: a NaN action stays NaN.
+            if *x < lo {
+                *x = lo;
+            } else if *x > hi {
+                *x = hi;
+            }
+        }
     }
 }
 

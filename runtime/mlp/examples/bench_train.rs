@@ -1,0 +1,107 @@
+//! Training throughput of the LUMOS trainer (epochs/s, rollouts/s), on synthetic data of a
+//! task's shape or on a checkpoint's real data.
+//!
+//! ```text
+//! bench_train --shape S,K,H,DT,DS,HIDDEN [--epochs N] [--device cpu|cuda|auto] [--threads T]
+//! bench_train --checkpoint ck.bin [--epochs N] [--device ...] [--map out.json --task T --source S]
+//! ```
+//! Prints one JSON line: shape, device, epochs, seconds, epochs_per_s, rollouts_per_s,
+//! obs_per_s, first/last loss. `--checkpoint` continues the checkpoint's training for
+//! `--epochs` more epochs (e.g. a CPU-sampled paper-budget run trained on a GPU) and can
+//! write the resulting map.
+use std::time::Instant;
+
+use lumos_mlp::tch::{self, Device};
+use lumos_mlp::{checkpoint, DeviceChoice, StepBudget, Trainer, TrainerConfig};
+use rand::{Rng, SeedableRng};
+
+fn arg(args: &[String], name: &str) -> Option<String> {
+    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1).cloned())
+}
+
+fn main() {
+    if let Err(e) = run() {
+        eprintln!("bench_train: error: {e}");
+        std::process::exit(2);
+    }
+}
+
+fn run() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let device = match arg(&args, "--device").as_deref() {
+        Some("cpu") => DeviceChoice::Cpu,
+        Some("cuda") => DeviceChoice::Cuda,
+        _ => DeviceChoice::Auto,
+    }
+    .resolve()?;
+    if let Some(t) = arg(&args, "--threads") {
+        tch::set_num_threads(t.parse()?);
+    }
+    let epochs: u64 = arg(&args, "--epochs").map(|s| s.parse()).transpose()?.unwrap_or(20);
+    let (mut trainer, shape) = if let Some(ck) = arg(&args, "--checkpoint") {
+        let t = checkpoint::load(std::path::Path::new(&ck), device)?;
+        let c = t.config().clone();
+        let shape = format!("{},{},{},{},{},{:?}", c.sequences, t.buffer().quota_per_sequence(), c.horizon, c.d_t, c.d_s, c.hidden);
+        (t, shape)
+    } else {
+        let s = arg(&args, "--shape").unwrap_or_else(|| "500,10,17,17,17,128".into());
+        let v: Vec<usize> = s.split(',').map(|x| x.parse()).collect::<Result<_, _>>()?;
+        let [seqs, k, h, d_t, d_s, hidden] = v[..] else { return Err("--shape needs S,K,H,DT,DS,HIDDEN".into()) };
+        let mut cfg = TrainerConfig::paper(d_t, d_s, h, seqs, k as u64, hidden);
+        cfg.buffer_bytes = (seqs * k * h * d_t * 4) as u64;
+        cfg.epochs = 1_000_000;
+        let mut t = Trainer::new(cfg, device)?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        for j in 0..seqs {
+            let x: Vec<f32> = (0..h * k * d_t).map(|_| rng.random_range(-1.0..1.0)).collect();
+            t.add_target_chunk(j, 0, k, &x)?;
+            let y: Vec<f32> = (0..h * d_s).map(|_| rng.random_range(-1.0..1.0)).collect();
+            t.add_source_chunk(j, 0, 1, &y)?;
+        }
+        t.finish_ingest();
+        (t, s)
+    };
+    // One step to freeze the normalisation and warm up kernels (and CUDA), not timed.
+    trainer.step_some(StepBudget::steps(1))?;
+    let target = trainer.state().epochs + epochs as f64;
+    let cfg = trainer.config().clone();
+    trainer.set_schedule(cfg.epochs.max(target.ceil() as u64), 0)?;
+    trainer.finish_ingest();
+    let (e0, s0, c0) = (trainer.state().epochs, trainer.state().steps, trainer.state().train_seconds);
+    let t0 = Instant::now();
+    while trainer.state().epochs < target {
+        trainer.step_some(StepBudget::steps(1))?;
+    }
+    if let Device::Cuda(_) = device {
+        tch::Cuda::synchronize(0);
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let done = trainer.state().epochs - e0;
+    let kept = trainer.buffer().kept_total() as f64;
+    let losses = &trainer.state().losses;
+    let out = serde_json::json!({
+        "shape": shape,
+        "device": format!("{device:?}"),
+        "threads": tch::get_num_threads(),
+        "epochs": done,
+        "steps": trainer.state().steps - s0,
+        "seconds": secs,
+        "train_seconds": trainer.state().train_seconds - c0,
+        "epochs_per_s": done / secs,
+        "rollouts_per_s": kept * done / secs,
+        "obs_per_s": kept * done * cfg.horizon as f64 / secs,
+        "first_loss": losses.first(),
+        "last_loss": losses.last(),
+        "total_epochs": trainer.state().epochs,
+    });
+    if let Some(path) = arg(&args, "--map") {
+        let task = arg(&args, "--task").unwrap_or_default();
+        let source = arg(&args, "--source").unwrap_or_default();
+        trainer.to_map(&task, &source, out.clone())?.save(&path)?;
+    }
+    if let Some(path) = arg(&args, "--save-checkpoint") {
+        checkpoint::save(&trainer, std::path::Path::new(&path))?;
+    }
+    println!("{out}");
+    Ok(())
+}
