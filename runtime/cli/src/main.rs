@@ -20,15 +20,25 @@ struct Cli {
 enum Command {
     /// Fit an undo map for a target task from matched open-loop feature sums.
     Calibrate(cmd::calibrate::Args),
+    /// Run the lifted policy π_S∘Û on the target task in the closed loop: returns and latency.
+    Deploy(cmd::deploy::Args),
+    /// Evaluate or serve a shipped source policy.
+    #[command(subcommand)]
+    Policy(cmd::policy::Cmd),
     /// List the built-in tasks.
     Tasks(cmd::tasks::Args),
+    /// Calibrations back to back under load: sample accounting, memory, shared memory, latency.
+    Stress(cmd::stress::Args),
 }
 
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Calibrate(a) => cmd::calibrate::run(a),
+        Command::Deploy(a) => cmd::deploy::run(a),
+        Command::Policy(c) => cmd::policy::run(c),
         Command::Tasks(a) => cmd::tasks::run(a),
+        Command::Stress(a) => cmd::stress::run(a),
     };
     if let Err(e) = result {
         // One line: the context chain joined, never a backtrace.

@@ -44,6 +44,8 @@ pub struct SimLaunch {
     pub threads: usize,
     /// Simulator backend: `cpu` (MuJoCo C) or `warp` (mujoco-warp).
     pub backend: String,
+    /// Further arguments for `lumos_bridge.sim` (deployment wait mode, CPU pinning).
+    pub extra_args: Vec<String>,
 }
 
 struct SimProc {
@@ -90,6 +92,7 @@ impl Fleet {
             if let Some(s) = &launch.source {
                 cmd.args(["--source", s]);
             }
+            cmd.args(&launch.extra_args);
             let mut child = cmd.spawn().map_err(|e| FleetError::Spawn {
                 sim,
                 python: project.python.display().to_string(),

@@ -14,12 +14,22 @@
 //!   open-loop chunks out, batches into a [`sampler::ChunkSink`], every sample accounted for.
 //! - [`calibrate::calibrate`]: a whole LUMOS-LIN calibration — jobs out, batches in, every
 //!   sample accounted for, fit, verification, map file.
+//! - [`checkpoint::LinCheckpoint`]: the crash-safe checkpoint of a calibration's completed
+//!   chunks that `--resume` continues from.
+//! - [`stress::stress`]: calibrations back to back under load, with sample accounting,
+//!   memory, shared-memory and latency figures.
 #![deny(missing_docs)]
 
 pub mod actions;
 pub mod calibrate;
+pub mod deploy;
+pub mod calibrate_mlp;
+pub mod checkpoint;
 pub mod fleet;
 pub mod project;
 pub mod sampler;
+pub mod stress;
 pub mod task;
 pub mod transport;
+pub mod undo;
+pub mod policy_server;

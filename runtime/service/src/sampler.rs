@@ -17,7 +17,7 @@ use std::collections::{HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
 use lumos_wire::{task_hash, BatchHeader, BatchKind, JobHeader, JobKind, Role, ServiceNames, MAGIC, MAX_BATCH_ELEMS, WIRE_VERSION};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::calibrate::CalibrateError;
 use crate::fleet::{Fleet, FleetError, SimLaunch};
@@ -44,6 +44,8 @@ pub struct SessionConfig {
     pub seed: u64,
     /// Give up when no batch arrives for this long.
     pub stall_timeout: Duration,
+    /// Extra command-line arguments of every simulator (e.g. deployment wait mode).
+    pub sim_args: Vec<String>,
 }
 
 /// The resolved identity of a session's task.

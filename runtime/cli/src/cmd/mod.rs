@@ -1,3 +1,6 @@
 //! One module per subcommand.
 pub mod calibrate;
+pub mod deploy;
+pub mod policy;
+pub mod stress;
 pub mod tasks;
