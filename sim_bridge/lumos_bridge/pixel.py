@@ -21,6 +21,11 @@ The image (all of it is stored in the task file's `params.render`, and read from
   render time and draw nothing). Anti-aliasing: MuJoCo's default 4x MSAA offscreen
   buffer, kept because the pole moves less than a pixel per step and MSAA turns that into
   a graded change of edge pixels instead of an occasional one-pixel jump.
+* Supersampling (`supersample` k, default 1): render at (40 k) x (60 k) and average k x k
+  blocks (exact integer sums). llvmpipe clamps MSAA to 4 samples (8 and 16 give the same
+  frames), so this is the only way to more coverage samples per pixel; k = 2 costs 2.8x
+  render time (411 vs 1156 frames/s) and did not clearly help a supervised map
+  (docs/TASKS.md), so the task uses k = 1.
 * Tessellation: capsules with 12 slices and 6 stacks instead of MuJoCo's 28 / 16. Vertex
   work, not pixels, is what a 40 x 60 frame costs on llvmpipe: measured 355 -> 1368
   frames/s, while the 3-pixel-wide pole's silhouette changes by a fraction of a pixel
@@ -81,6 +86,7 @@ DEFAULT_RENDER = {
                "distance": 1.6, "azimuth": 90.0, "elevation": 0.0},
     "headlight": {"ambient": 0.4, "diffuse": 0.6},
     "msaa_samples": 4,
+    "supersample": 1,
     "quality": {"numslices": 12, "numstacks": 6},
     "flags_off": ["shadow", "reflection", "skybox"],
     "gray_weights": list(GRAY_WEIGHTS),
@@ -156,6 +162,8 @@ class PixelRenderer:
     context's __del__ can fail at interpreter exit).
     """
 
+    BLOCK = 64  # worlds per uint8 frame buffer
+
     def __init__(self, render: dict | None = None):
         import mujoco
 
@@ -164,10 +172,14 @@ class PixelRenderer:
         self.height, self.width = int(r["height"]), int(r["width"])
         if (self.height, self.width) != (HEIGHT, WIDTH):
             raise TaskError(f"render size {self.height}x{self.width}, expected {HEIGHT}x{WIDTH}")
+        self.supersample = k = int(r.get("supersample", 1))
+        if k < 1:
+            raise TaskError(f"render supersample must be >= 1, got {k}")
+        self._rh, self._rw = self.height * k, self.width * k  # rendered, then k x k pooled
         spec = source_spec("invertedpendulum")
         m = mujoco.MjModel.from_xml_path(spec.xml_path)
-        m.vis.global_.offwidth = self.width  # the offscreen buffer is cleared whole
-        m.vis.global_.offheight = self.height
+        m.vis.global_.offwidth = self._rw  # the offscreen buffer is cleared whole
+        m.vis.global_.offheight = self._rh
         m.vis.quality.offsamples = int(r["msaa_samples"])
         m.vis.quality.numslices = int(r["quality"]["numslices"])
         m.vis.quality.numstacks = int(r["quality"]["numstacks"])
@@ -180,7 +192,7 @@ class PixelRenderer:
         self._ctx = None
         GLContext = _gl_context_class()
         try:
-            self._gl = GLContext(self.width, self.height)
+            self._gl = GLContext(self._rw, self._rh)
             self._gl.make_current()
             self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
         except Exception as e:  # noqa: BLE001 - a GL driver failure, one line
@@ -202,17 +214,17 @@ class PixelRenderer:
         cam.azimuth = float(r["camera"]["azimuth"])
         cam.elevation = float(r["camera"]["elevation"])
         self._cam = cam
-        self._viewport = mujoco.MjrRect(0, 0, self.width, self.height)
+        self._viewport = mujoco.MjrRect(0, 0, self._rw, self._rh)
         self._catmask = mujoco.mjtCatBit.mjCAT_ALL.value
         self._w = tuple(float(x) for x in r["gray_weights"])
-        self._rgb = np.empty((0, self.height, self.width, 3), np.uint8)
-        self._one = np.empty((self.height, self.width, 3), np.uint8)
+        self._rgb = np.empty((0, self._rh, self._rw, 3), np.uint8)
+        self._one = np.empty((self._rh, self._rw, 3), np.uint8)
         self.frames_rendered = 0
         _OPEN.add(self)
 
     def _rgb_buffer(self, n: int) -> np.ndarray:
         if self._rgb.shape[0] < n:
-            self._rgb = np.empty((n, self.height, self.width, 3), np.uint8)
+            self._rgb = np.empty((n, self._rh, self._rw, 3), np.uint8)
         return self._rgb[:n]
 
     def render(self, qpos: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -228,28 +240,40 @@ class PixelRenderer:
             i = int(np.flatnonzero(~finite)[0])
             raise TaskError(f"world {i}: non-finite state qpos {q[i].tolist()} cannot be rendered")
         n = q.shape[0]
-        rgb = self._rgb_buffer(n)
-        self._gl.make_current()  # another renderer in this thread may have been current
-        cam, scn, vp, ctx, one = self._cam, self._scene, self._viewport, self._ctx, self._one
-        for k in range(n):
-            d.qpos[:] = q[k]
-            mj.mj_kinematics(m, d)
-            cam.lookat[:] = d.xpos[self._cart]
-            mj.mjv_updateScene(m, d, self._opt, self._pert, cam, self._catmask, scn)
-            mj.mjr_render(vp, scn, ctx)
-            mj.mjr_readPixels(one, None, vp, ctx)
-            rgb[k] = one[::-1]  # OpenGL rows start at the bottom
         if out is None:
             out = np.empty((n, self.height, self.width))
+        self._gl.make_current()  # another renderer in this thread may have been current
+        cam, scn, vp, ctx, one = self._cam, self._scene, self._viewport, self._ctx, self._one
+        h, w, k = self.height, self.width, self.supersample
         w0, w1, w2 = self._w
-        np.multiply(rgb[..., 0], w0 / 255.0, out=out)
-        out += rgb[..., 1] * (w1 / 255.0)
-        out += rgb[..., 2] * (w2 / 255.0)
+        for lo in range(0, n, self.BLOCK):  # blocks bound the uint8 buffer of large batches
+            hi = min(n, lo + self.BLOCK)
+            rgb = self._rgb_buffer(hi - lo)
+            for i in range(lo, hi):
+                d.qpos[:] = q[i]
+                mj.mj_kinematics(m, d)
+                cam.lookat[:] = d.xpos[self._cart]
+                mj.mjv_updateScene(m, d, self._opt, self._pert, cam, self._catmask, scn)
+                mj.mjr_render(vp, scn, ctx)
+                mj.mjr_readPixels(one, None, vp, ctx)
+                rgb[i - lo] = one[::-1]  # OpenGL rows start at the bottom
+            # k x k pooling as exact integer sums, then the gray weights: deterministic
+            c = rgb if k == 1 else rgb.reshape(hi - lo, h, k, w, k, 3).sum(axis=(2, 4),
+                                                                              dtype=np.uint32)
+            o = out[lo:hi]
+            np.multiply(c[..., 0], w0, out=o)
+            o += c[..., 1] * w1
+            o += c[..., 2] * w2
+            o /= 255.0 * k * k
         self.frames_rendered += n
         return out
 
     def close(self) -> None:
         if self._ctx is not None:
+            # mjr_freeContext deletes GL objects of the CURRENT context: make it ours, or
+            # closing this renderer would wreck another one's buffers
+            if self._gl is not None:
+                self._gl.make_current()
             self._ctx.free()
             self._ctx = None
         if self._gl is not None:

@@ -7,7 +7,9 @@ All in one process and one run, interleaved repeat by repeat, medians over `--re
                  off): per state mj_forward, camera on the cart, update_scene, render()
                  (a new array each frame), numpy gray. Its frames are checked equal to
                  lumos' (so the ratio is about the loop, not about the picture).
-- stock_loop:    the same loop on the unmodified Gymnasium model with mujoco.Renderer's
+                 With the task's k x k supersampling it renders at (40 k) x (60 k) and
+                 averages k x k blocks in numpy.
+- stock_loop:    the same loop at 40 x 60 on the unmodified Gymnasium model with mujoco.Renderer's
                  defaults (28x16 capsule tessellation, shadow/reflection/skybox passes on):
                  the out-of-the-box cost of a 40x60 frame.
 - batched:       `lumos_bridge.pixel.PixelRenderer.render` of the whole batch (one GL
@@ -57,7 +59,7 @@ def parse_args(argv=None) -> Args:
     return Args(**vars(p.parse_args(argv)))
 
 
-def renderer_loop(renderer, model, data, cam, qpos, weights):
+def renderer_loop(renderer, model, data, cam, qpos, weights, k=1):
     import mujoco
 
     frames = []
@@ -66,7 +68,9 @@ def renderer_loop(renderer, model, data, cam, qpos, weights):
         mujoco.mj_forward(model, data)
         cam.lookat[:] = data.xpos[1]
         renderer.update_scene(data, camera=cam)
-        rgb = renderer.render()
+        rgb = renderer.render().astype(np.float64)
+        if k > 1:  # the task's k x k supersampling: block means
+            rgb = rgb.reshape(rgb.shape[0] // k, k, rgb.shape[1] // k, k, 3).mean(axis=(1, 3))
         frames.append((rgb[..., 0] * weights[0] + rgb[..., 1] * weights[1]
                        + rgb[..., 2] * weights[2]) / 255.0)
     return np.stack(frames)
@@ -84,7 +88,8 @@ def make_renderer(stock: bool, render: dict):
         m.vis.quality.numstacks = render["quality"]["numstacks"]
         m.vis.headlight.ambient[:] = render["headlight"]["ambient"]
         m.vis.headlight.diffuse[:] = render["headlight"]["diffuse"]
-    r = mujoco.Renderer(m, height=render["height"], width=render["width"])
+    k = 1 if stock else render.get("supersample", 1)
+    r = mujoco.Renderer(m, height=render["height"] * k, width=render["width"] * k)
     if not stock:
         for f in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
                   mujoco.mjtRndFlag.mjRND_SKYBOX):
@@ -94,7 +99,12 @@ def make_renderer(stock: bool, render: dict):
     cam.distance = render["camera"]["distance"]
     cam.azimuth = render["camera"]["azimuth"]
     cam.elevation = render["camera"]["elevation"]
-    return r, m, mujoco.MjData(m), cam
+    return r, m, mujoco.MjData(m), cam, k
+
+
+def run_loop(parts, qpos, w):
+    r, m, d, cam, k = parts
+    return renderer_loop(r, m, d, cam, qpos, w, k)
 
 
 def main(argv=None) -> dict:
@@ -113,11 +123,11 @@ def main(argv=None) -> dict:
     seeds = [(0, i) for i in range(a.worlds)]
     # warm-up (shader compilation, buffers) and the same-picture check
     same = ours.render(qpos)
-    loop_frames = renderer_loop(*loops["renderer_loop"], qpos, w)
+    loop_frames = run_loop(loops["renderer_loop"], qpos, w)
     # the pixels are the same; the gray sums round differently (a few 1e-16)
     max_diff = float(np.abs(same - loop_frames).max())
     identical = max_diff < 1e-12
-    renderer_loop(*loops["stock_loop"], qpos[:8], w)
+    run_loop(loops["stock_loop"], qpos[:8], w)
     sim.open_loop(acts, seeds[:8], a.horizon)
     times: dict[str, list[float]] = {k: [] for k in ("batched", "renderer_loop", "stock_loop",
                                                      "open_loop")}
@@ -127,7 +137,7 @@ def main(argv=None) -> dict:
         times["batched"].append(time.perf_counter() - t)
         for name, parts in loops.items():
             t = time.perf_counter()
-            renderer_loop(*parts, qpos, w)
+            run_loop(parts, qpos, w)
             times[name].append(time.perf_counter() - t)
         t = time.perf_counter()
         sim.open_loop(acts, seeds, a.horizon)
@@ -139,6 +149,7 @@ def main(argv=None) -> dict:
     res = {
         "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cpus",
         "gl": f"{pixel.gl_platform()} LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')}",
+        "supersample": render.get("supersample", 1), "msaa_samples": render["msaa_samples"],
         "worlds": a.worlds, "repeats": a.repeats, "horizon": a.horizon,
         "frames_identical_to_renderer_loop": identical, "max_abs_diff": max_diff,
         "batched_frames_per_s": a.worlds / med["batched"],

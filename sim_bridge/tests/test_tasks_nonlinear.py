@@ -159,6 +159,20 @@ def test_pixel_frames_follow_the_state(pix):
     assert np.abs(pushed[1:]).sum() > 10 * max(np.abs(still[1:]).sum(), 1e-3)
 
 
+def test_pixel_supersampling_pools_to_the_same_picture(pix):
+    import copy
+
+    render = copy.deepcopy(tasks.task_info("pixelcartpole")["params"]["render"])
+    assert render["supersample"] == 1
+    render["supersample"] = 2
+    fine = pixel.PixelRenderer(render)
+    q = np.array([[0.0, 0.0], [0.3, 0.12]])
+    a, b = fine.render(q), pix.renderer.render(q)
+    fine.close()
+    assert a.shape == b.shape == (2, 40, 60) and 0.0 <= a.min() and a.max() <= 1.0
+    assert not np.array_equal(a, b) and np.abs(a - b).mean() < 0.01
+
+
 def test_pixel_closed_loop_auto_reset(pix):
     seeds = [(4, 0), (4, 1)]
     acts = np.zeros((6, 1))
