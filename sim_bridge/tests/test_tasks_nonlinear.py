@@ -326,3 +326,24 @@ def test_lumos_calibrate_drives_the_new_targets(name, tmp_path):
     for role in ("target", "source_accounting"):
         acc = rep[role]
         assert acc["sent"] == acc["received"] == acc["accumulated"] == 16 * 6, (role, acc)
+
+
+# -- the scripts, with a tiny budget --------------------------------------------------------
+
+@pytest.mark.parametrize("script, args, words", [
+    ("bench_render.py", ["--worlds", "4", "--repeats", "1", "--horizon", "2"],
+     "same frames: True"),
+    ("pixel_upper_bound.py", ["--worlds", "2", "--steps", "3", "--epochs", "1", "--seeds", "0",
+                              "--episodes", "1", "--max-steps", "3"], "held-out R2"),
+])
+def test_script_smoke(script, args, words, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = tmp_path / "out.json"
+    res = subprocess.run([sys.executable, str(root / "sim_bridge/scripts" / script), *args,
+                          "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert words in res.stdout and json.loads(out.read_text())
