@@ -91,12 +91,15 @@ class SimProcess:
             .name(iox2.NodeName.new(f"lumos-sim-{args.sim_id}"))
             .create(iox2.ServiceType.Ipc)
         )
-        obs_service = (
-            self.node.service_builder(iox2.ServiceName.new(wire.obs_service(args.run_id)))
-            .publish_subscribe(iox2.Slice[ctypes.c_float])
-            .user_header(wire.BatchHeader)
-            .open()
-        )
+        try:
+            obs_service = (
+                self.node.service_builder(iox2.ServiceName.new(wire.obs_service(args.run_id)))
+                .publish_subscribe(iox2.Slice[ctypes.c_float])
+                .user_header(wire.BatchHeader)
+                .open()
+            )
+        except Exception as e:  # noqa: BLE001 - one line naming the run
+            raise FatalError(f"cannot join run '{args.run_id}': no runtime serves it ({e})") from e
         self.publisher = (
             obs_service.publisher_builder()
             .initial_max_slice_len(1 << 16)
@@ -104,14 +107,25 @@ class SimProcess:
             .backpressure_strategy(iox2.BackpressureStrategy.RetryUntilDelivered)
             .create()
         )
-        job_service = (
-            self.node.service_builder(
-                iox2.ServiceName.new(wire.jobs_service(args.run_id, args.sim_id)))
-            .publish_subscribe(iox2.Slice[ctypes.c_float])
-            .user_header(wire.JobHeader)
-            .open()
-        )
-        self.jobs = job_service.subscriber_builder().create()
+        # The runtime creates one job service per simulator slot, with a single subscriber:
+        # a process started by hand on a live run (another task, a second sim 0) is refused
+        # here, before it can publish anything.
+        try:
+            job_service = (
+                self.node.service_builder(
+                    iox2.ServiceName.new(wire.jobs_service(args.run_id, args.sim_id)))
+                .publish_subscribe(iox2.Slice[ctypes.c_float])
+                .user_header(wire.JobHeader)
+                .open()
+            )
+        except Exception as e:  # noqa: BLE001 - one line naming the slot
+            raise FatalError(f"cannot join run '{args.run_id}' as simulator {args.sim_id}: "
+                             f"the run has no such simulator slot ({e})") from e
+        try:
+            self.jobs = job_service.subscriber_builder().create()
+        except Exception as e:  # noqa: BLE001 - one line naming the slot
+            raise FatalError(f"cannot join run '{args.run_id}' as simulator {args.sim_id}: "
+                             f"that slot is taken by a running simulator ({e})") from e
         # Both roles are created up front so that a bad task or a bad --target-env fails
         # before any job is accepted, with the simulator's own one-line message.
         for role in (wire.ROLE_SOURCE, wire.ROLE_TARGET):

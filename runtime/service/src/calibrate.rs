@@ -16,8 +16,10 @@ use lumos_wire::Role;
 use serde::Serialize;
 
 use crate::actions::{random_sequences, ActionPlan};
+use crate::checkpoint::{remaining_chunks, CheckpointError, CheckpointPolicy, CheckpointingSink, LinCheckpoint, RunFingerprint};
 use crate::fleet::FleetError;
 use crate::project::Project;
+use crate::stress::LatencyProbe;
 use crate::task::TaskError;
 use crate::transport::TransportError;
 
@@ -61,6 +63,18 @@ pub struct CalibrateConfig {
     pub out: PathBuf,
     /// Give up when no batch arrives for this long.
     pub stall_timeout: Duration,
+    /// Service names `lumos/<run_id>/...`; `None` = unique to this process.
+    pub run_id: Option<String>,
+    /// Write a checkpoint of the completed chunks here (with `resume` and no `checkpoint`,
+    /// the resumed file is updated).
+    pub checkpoint: Option<PathBuf>,
+    /// Write it after this many newly completed chunks (`None`: by time only).
+    pub checkpoint_every: Option<usize>,
+    /// Write it after this long with newly completed chunks.
+    pub checkpoint_interval: Duration,
+    /// Continue the run a checkpoint describes: only the chunks it had not completed are
+    /// sampled, with the same sequences and seeds.
+    pub resume: Option<PathBuf>,
 }
 
 /// Errors of [`calibrate`].
@@ -118,6 +132,9 @@ pub enum CalibrateError {
     /// The requested action plan needs something that is missing.
     #[error("{0}")]
     Actions(String),
+    /// A checkpoint could not be written, read, or does not fit this run.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
 }
 
 impl CalibrateConfig {
@@ -153,6 +170,25 @@ impl CalibrateConfig {
         if let Some(c) = self.chunk_worlds {
             if c == 0 {
                 return bad("--chunk-worlds must be at least 1".into());
+            }
+        }
+        if self.checkpoint_every == Some(0) {
+            return bad("--checkpoint-every must be at least 1".into());
+        }
+        let secs = self.checkpoint_interval.as_secs_f64();
+        if !(secs > 0.0 && secs <= 86_400.0) {
+            return bad(format!("--checkpoint-secs must be in (0, 86400], got {secs}"));
+        }
+        if let Some(id) = &self.run_id {
+            crate::sampler::check_run_id(id)?;
+        }
+        if let (Some(c), Some(r)) = (&self.checkpoint, &self.resume) {
+            if c == &self.out || r == &self.out {
+                return bad(format!("--checkpoint/--resume {} is the map's --out path", c.display()));
+            }
+        } else if let Some(c) = self.checkpoint.as_ref().or(self.resume.as_ref()) {
+            if c == &self.out {
+                return bad(format!("checkpoint {} is the map's --out path", c.display()));
             }
         }
         match (&self.target_env, &self.source) {
@@ -241,6 +277,33 @@ pub struct CalibrationReport {
     pub source_accounting: Accounting,
     /// Where the map was written.
     pub out: String,
+    /// The run id of this attempt (service names `lumos/<run_id>/...`).
+    pub run_id: String,
+    /// The checkpoint this run resumed from.
+    pub resumed_from: Option<String>,
+    /// What the checkpoint already held (included in every total above).
+    pub carried_over: Option<CarriedOver>,
+    /// Where checkpoints were written.
+    pub checkpoint: Option<String>,
+    /// Checkpoints written by this attempt.
+    pub checkpoints_written: u64,
+    /// Dead nodes of crashed earlier runs whose shared memory was removed at start.
+    pub stale_nodes_cleaned: u64,
+}
+
+/// The part of a resumed run's totals that came from its checkpoint.
+#[derive(Debug, Clone, Serialize)]
+pub struct CarriedOver {
+    /// Completed chunks.
+    pub chunks: usize,
+    /// Target samples.
+    pub target_samples: u64,
+    /// Target rollouts.
+    pub target_rollouts: u64,
+    /// Source samples.
+    pub source_samples: u64,
+    /// Earlier attempts this checkpoint went through.
+    pub resumes: u32,
 }
 
 impl CalibrateConfig {
@@ -255,6 +318,7 @@ impl CalibrateConfig {
             backend: self.backend.clone(),
             seed: self.seed,
             stall_timeout: self.stall_timeout,
+            sim_args: Vec::new(),
         }
     }
 }
@@ -279,6 +343,21 @@ impl LinSink {
     /// The accumulator of one sequence and role.
     pub fn accumulator(&self, job: usize, role: Role) -> Option<&StepAccumulator> {
         self.acc.get(&(job, role))
+    }
+
+    /// Every (sequence, role) accumulator (for checkpoints).
+    pub fn accumulators(&self) -> Vec<((usize, Role), &StepAccumulator)> {
+        self.acc.iter().map(|(k, v)| (*k, v)).collect()
+    }
+
+    /// Replaces the accumulator of one sequence and role (a resume from a checkpoint).
+    pub fn restore(&mut self, job: usize, role: Role, acc: StepAccumulator) -> Result<(), CalibrateError> {
+        let slot = self.acc.get_mut(&(job, role)).ok_or_else(|| CalibrateError::Fit(format!("no accumulator for sequence {job}")))?;
+        if slot.horizon() != acc.horizon() || slot.dim() != acc.dim() {
+            return Err(CalibrateError::Fit(format!("restored accumulator of sequence {job} is {}x{}, expected {}x{}", acc.horizon(), acc.dim(), slot.horizon(), slot.dim())));
+        }
+        *slot = acc;
+        Ok(())
     }
 
     /// The stacked LUMOS-LIN equations of all sequences.
@@ -312,6 +391,11 @@ impl ChunkSink for LinSink {
 
 /// Runs a LUMOS-LIN calibration end to end and writes the map to `cfg.out`.
 pub fn calibrate(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progress) -> Result<CalibrationReport, CalibrateError> {
+    calibrate_probed(project, cfg, progress, None)
+}
+
+/// [`calibrate`], recording batch and chunk latencies into `probe` (`lumos stress`).
+pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progress, probe: Option<&LatencyProbe>) -> Result<CalibrationReport, CalibrateError> {
     cfg.validate()?;
     if cfg.actions == ActionPlan::Source {
         let source = match (&cfg.target_env, &cfg.source) {
@@ -326,15 +410,69 @@ pub fn calibrate(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progre
             )));
         }
     }
-    let mut session = Session::start(project, &cfg.session(), progress)?;
+    // A resume is checked against the flags before any simulator starts, and against the
+    // dimensions and sequences once they are known.
+    let resumed = match &cfg.resume {
+        Some(p) => {
+            let ck = LinCheckpoint::load(p)?;
+            let mut run = ck.fingerprint.clone();
+            run.method = "lin".into();
+            run.seed = cfg.seed;
+            run.rollouts = cfg.rollouts;
+            run.source_rollouts = cfg.source_rollouts;
+            run.sequences = cfg.sequences;
+            run.actions = actions_name(cfg.actions).into();
+            run.backend = cfg.backend.clone();
+            run.source = cfg.target_env.as_ref().and(cfg.source.clone());
+            run.task = match &cfg.target_env {
+                Some(t) => format!("user:{t}"),
+                None => cfg.task.clone(),
+            };
+            if let Some(h) = cfg.horizon {
+                run.horizon = h;
+            }
+            ck.check_matches(p, &run)?;
+            Some((p.clone(), ck))
+        }
+        None => None,
+    };
+    let mut session = Session::start_with_run_id(project, &cfg.session(), cfg.run_id.as_deref(), progress)?;
     let (d_t, d_s) = (session.d_t(), session.d_s());
+    let run_id = session.run_id().to_string();
+    let stale = session.stale_cleanup();
 
     // The paper uses H = d_T, the fewest equations that identify a linear map; an affine
     // fit has one more unknown per row, so the default grows by one.
     let horizon = cfg.horizon.unwrap_or(d_t + usize::from(cfg.affine));
-    let sequences = match cfg.actions {
-        ActionPlan::Random => random_sequences(cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()),
-        ActionPlan::Source => {
+    let fingerprint = RunFingerprint {
+        method: "lin".into(),
+        task: session.task().label.clone(),
+        source: cfg.target_env.as_ref().and(cfg.source.clone()),
+        seed: cfg.seed,
+        rollouts: cfg.rollouts,
+        source_rollouts: cfg.source_rollouts,
+        sequences: cfg.sequences,
+        horizon,
+        actions: actions_name(cfg.actions).into(),
+        backend: cfg.backend.clone(),
+        d_t,
+        d_s,
+        act_dim: session.act_dim(),
+    };
+    let sequences = match (&resumed, cfg.actions) {
+        (Some((p, ck)), actions) => {
+            ck.check_matches(p, &fingerprint)?;
+            if actions == ActionPlan::Random {
+                // Regenerated from the seed: must be the checkpoint's, bit for bit.
+                let fresh = random_sequences(cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high());
+                if fresh != ck.sequences {
+                    return Err(CheckpointError::Mismatch { path: p.clone(), field: "action sequences", checkpoint: "stored sequences".into(), run: "other sequences from the same seed (action bounds differ?)".into() }.into());
+                }
+            }
+            ck.sequences.clone()
+        }
+        (None, ActionPlan::Random) => random_sequences(cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()),
+        (None, ActionPlan::Source) => {
             progress.phase("source policy rollouts");
             session.policy_sequences(cfg.sequences, horizon)?
         }
@@ -349,7 +487,47 @@ pub fn calibrate(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progre
         chunk_worlds: default_chunk_worlds(horizon, d_t.max(d_s), per_sim, cfg.chunk_worlds),
     };
     let mut sink = LinSink::new(cfg.sequences, horizon, d_t, d_s);
-    let outcome = session.sample(&plan, &mut sink, progress)?;
+    let (state, todo, carried) = match resumed {
+        Some((p, mut ck)) => {
+            for a in std::mem::take(&mut ck.accumulators) {
+                sink.restore(a.job, a.role.into(), a.acc)?;
+            }
+            let todo = remaining_chunks(&plan.chunks(), &ck.done, &fingerprint).map_err(|problem| CheckpointError::Corrupt { path: p.clone(), problem })?;
+            let carried = CarriedOver { chunks: ck.done.len(), target_samples: ck.target.accumulated, target_rollouts: ck.target.rollouts, source_samples: ck.source.accumulated, resumes: ck.resumes };
+            ck.resumes += 1;
+            (ck, todo, Some((p, carried)))
+        }
+        None => {
+            let ck = LinCheckpoint {
+                fingerprint: fingerprint.clone(),
+                sequences: plan.sequences.clone(),
+                done: Vec::new(),
+                accumulators: Vec::new(),
+                target: Accounting::default(),
+                source: Accounting::default(),
+                sampling_s: 0.0,
+                resumes: 0,
+            };
+            (ck, plan.chunks(), None)
+        }
+    };
+    let (carried_target, carried_source) = (state.target.clone(), state.source.clone());
+    let ck_path = cfg.checkpoint.clone().or_else(|| cfg.resume.clone());
+    let policy = ck_path.clone().map(|path| CheckpointPolicy { path, every_chunks: cfg.checkpoint_every, every: cfg.checkpoint_interval });
+    let mut ck_sink = CheckpointingSink::new(&mut sink, state, policy).with_probe(probe);
+    let sampled = session.sample_chunks(&plan.sequences, horizon, &todo, &mut ck_sink, progress);
+    let mut outcome = match sampled {
+        Ok(o) => o,
+        Err(e) => return Err(ck_sink.take_error().map(CalibrateError::from).unwrap_or(e)),
+    };
+    // All chunks are in: a crash while fitting resumes without sampling anything.
+    ck_sink.write()?;
+    let checkpoints_written = ck_sink.writes();
+    drop(ck_sink);
+    outcome.target.add(&carried_target);
+    outcome.source.add(&carried_source);
+    outcome.target.check("target (with the checkpoint's)")?;
+    outcome.source.check("source (with the checkpoint's)")?;
     let task = session.task().clone();
     drop(session);
 
@@ -373,6 +551,9 @@ pub fn calibrate(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progre
 
     let d = &fit.diagnostics;
     let (target, source, sampling_s) = (outcome.target, outcome.source, outcome.sampling_s);
+    // Throughput is this attempt's: its own samples over its own sampling time.
+    let fresh_samples = (target.accumulated - carried_target.accumulated) + (source.accumulated - carried_source.accumulated);
+    let fresh_target = target.accumulated - carried_target.accumulated;
     let report = CalibrationReport {
         task: task.label.clone(),
         source: task.source.clone(),
@@ -384,7 +565,7 @@ pub fn calibrate(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progre
         d_s,
         horizon,
         sequences: cfg.sequences,
-        actions: match cfg.actions { ActionPlan::Random => "random", ActionPlan::Source => "source" }.into(),
+        actions: actions_name(cfg.actions).into(),
         affine: cfg.affine,
         ridge: cfg.ridge,
         lambda_min: d.lambda_min,
@@ -397,8 +578,8 @@ pub fn calibrate(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progre
         residual_max: d.residual_max,
         undo_error_max: err_id,
         undo_error_max_raw: err_raw,
-        env_steps_per_s: (target.accumulated + source.accumulated) as f64 / sampling_s,
-        target_steps_per_s: target.accumulated as f64 / sampling_s,
+        env_steps_per_s: if sampling_s > 0.0 { fresh_samples as f64 / sampling_s } else { 0.0 },
+        target_steps_per_s: if sampling_s > 0.0 { fresh_target as f64 / sampling_s } else { 0.0 },
         sampling_s,
         fit_s,
         sims: cfg.sims,
@@ -407,8 +588,21 @@ pub fn calibrate(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progre
         target,
         source_accounting: source,
         out: cfg.out.display().to_string(),
+        run_id,
+        resumed_from: carried.as_ref().map(|(p, _)| p.display().to_string()),
+        carried_over: carried.map(|(_, c)| c),
+        checkpoint: ck_path.map(|p| p.display().to_string()),
+        checkpoints_written,
+        stale_nodes_cleaned: stale.dead_nodes_cleaned,
     };
     let map = UndoMap::from_fit(&task.label, &task.source, &fit, report.target_samples, serde_json::to_value(&report).unwrap_or_default());
     map.save(&cfg.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;
     Ok(report)
+}
+
+fn actions_name(a: ActionPlan) -> &'static str {
+    match a {
+        ActionPlan::Random => "random",
+        ActionPlan::Source => "source",
+    }
 }

@@ -94,7 +94,8 @@ pub fn resolve(project: &Project, cfg: &SessionConfig) -> Result<Resolved, Calib
 }
 
 /// Why an observation batch was not accumulated.
-#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
 pub struct Rejected {
     /// Contained NaN or Inf (quarantined whole).
     pub nonfinite: u64,
@@ -116,7 +117,8 @@ impl Rejected {
 }
 
 /// Sample accounting of one role.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
 pub struct Accounting {
     /// Samples the simulators said they sent (sum over finished chunks).
     pub sent: u64,
@@ -356,6 +358,14 @@ fn unique_run_id() -> String {
     format!("r{}_{:x}", std::process::id(), nanos & 0xffff_ffff)
 }
 
+/// Checks a user-chosen run id: it becomes part of iceoryx2 service names.
+pub fn check_run_id(id: &str) -> Result<(), CalibrateError> {
+    if id.is_empty() || id.len() > 64 || !id.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+        return Err(CalibrateError::Config(format!("--run-id must be 1 to 64 characters of [A-Za-z0-9_-], got '{id}'")));
+    }
+    Ok(())
+}
+
 pub(crate) fn read_error_message(h: &BatchHeader, payload: &[f32]) -> String {
     let bytes: Vec<u8> = payload.iter().flat_map(|f| f.to_ne_bytes()).take(h.num_worlds as usize).collect();
     String::from_utf8_lossy(&bytes).into_owned()
@@ -364,11 +374,21 @@ pub(crate) fn read_error_message(h: &BatchHeader, payload: &[f32]) -> String {
 impl Session {
     /// Validates `cfg`, starts the simulators and waits for every one's hello.
     pub fn start(project: &Project, cfg: &SessionConfig, progress: &dyn Progress) -> Result<Session, CalibrateError> {
+        Self::start_with_run_id(project, cfg, None, progress)
+    }
+
+    /// [`Session::start`] on the services of `run_id` (`[A-Za-z0-9_-]`, at most 64
+    /// characters) instead of a fresh id unique to this process; a second runtime on the
+    /// same id is refused.
+    pub fn start_with_run_id(project: &Project, cfg: &SessionConfig, run_id: Option<&str>, progress: &dyn Progress) -> Result<Session, CalibrateError> {
         if !(1..=64).contains(&cfg.sims) {
             return Err(CalibrateError::Config(format!("--sims must be in 1..=64, got {}", cfg.sims)));
         }
+        if let Some(id) = run_id {
+            check_run_id(id)?;
+        }
         let task = resolve(project, cfg)?;
-        let names = ServiceNames::new(unique_run_id());
+        let names = ServiceNames::new(run_id.map(str::to_string).unwrap_or_else(unique_run_id));
         progress.phase("starting simulators");
         let transport = Transport::create(names.clone(), cfg.sims)?;
         let launch = SimLaunch {
@@ -377,6 +397,7 @@ impl Session {
             source: cfg.source.clone(),
             threads: cfg.threads_per_sim,
             backend: cfg.backend.clone(),
+            extra_args: cfg.sim_args.clone(),
         };
         let fleet = Fleet::spawn(project, names.run_id(), cfg.sims, &launch)?;
         let mut s = Session {
@@ -428,9 +449,35 @@ impl Session {
     pub fn config(&self) -> &SessionConfig {
         &self.cfg
     }
+    /// The run id (service names are `lumos/<run_id>/...`).
+    pub fn run_id(&self) -> &str {
+        self.transport.names().run_id()
+    }
+    /// Dead nodes of crashed earlier runs removed when this session started.
+    pub fn stale_cleanup(&self) -> crate::transport::StaleCleanup {
+        self.transport.stale_cleanup()
+    }
+    /// Process ids of the simulators.
+    pub fn sim_pids(&self) -> Vec<u32> {
+        (0..self.fleet.len()).map(|s| self.fleet.pid(s)).collect()
+    }
 
+    /// The run's transport (deployment adds its own services to its node).
+    pub fn transport(&self) -> &Transport {
+        &self.transport
+    }
+
+    /// A simulator that exited since the last call, with its last words.
+    pub fn dead_simulator(&mut self) -> Option<String> {
+        self.fleet.reap().into_iter().next().map(|(sim, why)| {
+            self.alive[sim] = false;
+            format!("simulator {sim} exited ({why})")
+        })
+    }
+
+    /// A job header of this session's task and seed.
     #[allow(clippy::too_many_arguments)]
-    fn job_header(&self, kind: JobKind, role: Role, sim: usize, job: usize, chunk: u64, rollout_begin: u64, worlds: u32, horizon: u32) -> JobHeader {
+    pub fn job_header(&self, kind: JobKind, role: Role, sim: usize, job: usize, chunk: u64, rollout_begin: u64, worlds: u32, horizon: u32) -> JobHeader {
         JobHeader {
             magic: MAGIC,
             version: WIRE_VERSION,
@@ -717,6 +764,11 @@ impl Session {
                         return Err(CalibrateError::Simulator { sim: h.sim_id, message: read_error_message(&h, payload) });
                     }
                     Some(BatchKind::Hello) | Some(BatchKind::Bye) | Some(BatchKind::Actions) => {}
+                    // Deployment kinds have no place in a calibration: counted as malformed.
+                    Some(BatchKind::Step | BatchKind::StepActions | BatchKind::Episode | BatchKind::Latency) => {
+                        acct.rejected.malformed += samples;
+                        acct.received += samples;
+                    }
                     None => {
                         acct.rejected.malformed += samples;
                         acct.received += samples;

@@ -73,6 +73,27 @@ pub struct Args {
     /// Print one JSON object on stdout instead of the table.
     #[arg(long)]
     json: bool,
+    /// iceoryx2 run id: services are `lumos/<run-id>/...`, so a simulator started by hand
+    /// can join (default: unique to this process). A second runtime on a live id is refused.
+    #[arg(long)]
+    run_id: Option<String>,
+    /// Checkpoint file, for every --method: written atomically (temporary file, fsync,
+    /// rename) as work completes, so `--resume` can continue after a crash.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Write the checkpoint after every N completed units of work, for every --method
+    /// (lin: sampled chunks) [default: by time only].
+    #[arg(long)]
+    checkpoint_every: Option<usize>,
+    /// Write the checkpoint at least every T seconds while work completes, for every
+    /// --method [default: 30].
+    #[arg(long)]
+    checkpoint_secs: Option<f64>,
+    /// Continue a killed run from its checkpoint, for every --method: give the same
+    /// settings; only work the checkpoint lacks is redone, and the file keeps being updated
+    /// unless --checkpoint names another.
+    #[arg(long)]
+    resume: Option<PathBuf>,
 }
 
 /// The same settings as a file (`--config`); unknown keys are an error.
@@ -95,6 +116,9 @@ struct FileConfig {
     ridge: Option<f64>,
     chunk_worlds: Option<usize>,
     out: Option<PathBuf>,
+    checkpoint: Option<PathBuf>,
+    checkpoint_every: Option<usize>,
+    checkpoint_secs: Option<f64>,
 }
 
 struct Bar(ProgressBar);
@@ -130,6 +154,10 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         Some(other) => anyhow::bail!("config: field `actions` must be \"random\" or \"source\", got \"{other}\""),
     };
     let target_env = args.target_env.clone().or(file.target_env);
+    let checkpoint_secs = args.checkpoint_secs.or(file.checkpoint_secs).unwrap_or(30.0);
+    if !(checkpoint_secs > 0.0 && checkpoint_secs <= 86_400.0) {
+        anyhow::bail!("invalid configuration: --checkpoint-secs must be in (0, 86400], got {checkpoint_secs}");
+    }
     let label = match &target_env {
         Some(t) => format!("user-{}", t.replace([':', '.', '/'], "_")),
         None => task.clone(),
@@ -152,6 +180,11 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         chunk_worlds: args.chunk_worlds.or(file.chunk_worlds),
         out: args.out.clone().or(file.out).unwrap_or_else(|| project.models().join("maps").join(format!("{label}.json"))),
         stall_timeout: Duration::from_secs(120),
+        run_id: args.run_id.clone(),
+        checkpoint: args.checkpoint.clone().or(file.checkpoint),
+        checkpoint_every: args.checkpoint_every.or(file.checkpoint_every),
+        checkpoint_interval: Duration::from_secs_f64(checkpoint_secs),
+        resume: args.resume.clone(),
     })
 }
 
@@ -175,6 +208,13 @@ fn print_table(r: &CalibrationReport) {
         ("time", format!("sampling {:.2} s, fit {:.3} s", r.sampling_s, r.fit_s)),
         ("map", r.out.clone()),
     ];
+    let mut rows = rows;
+    if let (Some(from), Some(c)) = (&r.resumed_from, &r.carried_over) {
+        rows.push(("resumed from", format!("{from} ({} chunks, {} target samples carried over)", c.chunks, c.target_samples)));
+    }
+    if let Some(c) = &r.checkpoint {
+        rows.push(("checkpoint", format!("{c} ({} written)", r.checkpoints_written)));
+    }
     for (k, v) in rows {
         println!("{k:>18}  {v}");
     }
