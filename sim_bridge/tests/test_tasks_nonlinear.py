@@ -168,7 +168,8 @@ def test_pixel_supersampling_pools_to_the_same_picture(pix):
     fine = pixel.PixelRenderer(render)
     q = np.array([[0.0, 0.0], [0.3, 0.12]])
     a, b = fine.render(q), pix.renderer.render(q)
-    fine.close()
+    fine.close()  # frees its GL objects in its own context, not in the current one (pix's)
+    np.testing.assert_array_equal(pix.renderer.render(q), b)
     assert a.shape == b.shape == (2, 40, 60) and 0.0 <= a.min() and a.max() <= 1.0
     assert not np.array_equal(a, b) and np.abs(a - b).mean() < 0.01
 
