@@ -31,9 +31,10 @@ Measured per model (default halfcheetah, ant) and nworld (default 1024 4096 8192
 * warp_physics: the captured env-step graph alone (set ctrl + frame_skip mj steps +
   rne_postconstraint for Ant + the observation gather kernel), launched back to back,
   one synchronisation at the end: the device's ceiling.
-* warp_sim: `WarpSimulator.iter_open_loop`, i.e. what a publisher gets: the same graph plus
-  one device->host copy of the (nworld, obs_dim + 1) float32 observation rows per env step
-  (synchronised), the overflow check on the host.
+* warp_sim: `WarpSimulator.iter_open_loop`, i.e. what a publisher gets: the device reset
+  draw, the same graph plus one device->host copy of the (nworld, obs_dim + 1) float32
+  observation rows per env step (double-buffered), the overflow check on the host.
+  reset_draw_s: the device reset draw alone (reset_data + the counter kernel).
 * cpu_rollout: `mujoco.rollout` with --cpu-threads threads (nbatch --cpu-worlds), the
   CPU backend's own engine (for Ant without cfrc_ext, which the CPU backend's per-world
   path adds within ~5 %), and cpu_sim: `CpuSimulator.open_loop` itself, same threads.
@@ -104,7 +105,7 @@ def bench_warp(source: str, n: int, seconds: float, device: str) -> dict:
     sim = WarpSimulator(source, device=device)
     t_init = time.perf_counter() - t0
     rng = np.random.default_rng(0)
-    seeds = [(1, i) for i in range(n)]
+    seeds = chunk_seeds(1, 0, 0, 0, n)
     # warm-up: compiles, captures the graph, allocates
     t0 = time.perf_counter()
     warm = rng.uniform(sim.act_low, sim.act_high, (10, sim.act_dim))
@@ -136,8 +137,13 @@ def bench_warp(source: str, n: int, seconds: float, device: str) -> dict:
         t_phys = time.perf_counter() - t0
         host = sim._download(sim._out_obs, sim._host_obs)
     sim._check_overflow(host[:, sim._layout_obs["overflow"]], "physics-only run")
+    from lumos_bridge.backend_warp import counter_words
+
+    words, lens = counter_words(seeds)
+    wp.synchronize_device(sim.device)
     t0 = time.perf_counter()
-    sim.initial_qpos_qvel(seeds)
+    sim._draw_on_device(words, lens)  # what iter_open_loop does per call
+    wp.synchronize_device(sim.device)
     t_draw = time.perf_counter() - t0
     res = {"backend": "warp", "source": source, "nworld": n, "env_steps": h,
            "init_s": t_init, "warmup_s": t_warm, "graph": sim.use_graph,
@@ -145,7 +151,7 @@ def bench_warp(source: str, n: int, seconds: float, device: str) -> dict:
            "warp_physics_steps_per_s": n * h / t_phys,
            "warp_sim_steps_per_s": n * h / t_sim,
            "warp_sim_excl_reset_draw_steps_per_s": n * h / max(t_sim - t_draw, 1e-9),
-           "host_reset_draw_s": t_draw, "obs_finite": finite,
+           "reset_draw_s": t_draw, "reset_draw": sim.reset_draw, "obs_finite": finite,
            "iteration_limit_hits": sim.iteration_limit_hits}
     sim.close()
     return res
@@ -240,7 +246,7 @@ def check_parity(source: str, device: str, n: int = 64, steps: int = 3) -> dict:
     """max |warp - cpu| per env step on the GPU (same seeds and actions), for the record."""
     from lumos_bridge.backend_warp import WarpSimulator
 
-    w = WarpSimulator(source, device=device)
+    w = WarpSimulator(source, device=device, reset_draw="pcg64")  # the CPU backend's states
     c = CpuSimulator(source, 1)
     seeds = [(3, i) for i in range(n)]
     acts = np.random.default_rng(1).uniform(c.act_low, c.act_high, (steps, c.act_dim))
@@ -256,7 +262,7 @@ def check_closed_loop(source: str, device: str, n: int = 256, steps: int = 1005)
     (past the 1000-step truncation, so every world auto-resets once) with random actions."""
     from lumos_bridge.backend_warp import WarpSimulator
 
-    w = WarpSimulator(source, device=device)
+    w = WarpSimulator(source, device=device, reset_draw="pcg64")
     c = CpuSimulator(source, 1)
     seeds = [(5, i) for i in range(n)]
     rng = np.random.default_rng(2)
