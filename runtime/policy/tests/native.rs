@@ -602,3 +602,77 @@ fn weights_of_another_model_are_caught_by_the_load_check() {
         "{msg}"
     );
 }
+
+// ---- informative per-call timing ----------------------------------------------------------
+fn thread_cpu_ns() -> u128 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid out-pointer for clock_gettime.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u128 * 1_000_000_000 + ts.tv_nsec as u128
+}
+
+fn pct(sorted: &[f64], q: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Per-call wall-clock percentiles of `act` (tch and native, interleaved in blocks so
+/// that both see the same machine load) and on-CPU time per call (thread CPU clock: what
+/// the call costs with the other processes of a loaded machine taken out).
+/// `cargo test --release -p lumos-policy --test native -- --ignored --nocapture per_call`
+#[test]
+#[ignore = "informative timing; run with --ignored --nocapture"]
+fn per_call_latency() {
+    tch::set_num_threads(1);
+    let p = Policy::load(&model("halfcheetah")).unwrap();
+    let mut native = p.native().unwrap();
+    let obs = observations(&p, 64, 21);
+    let d = p.obs_dim();
+    let mut out = [0f32; 6];
+    let (blocks, per_block) = (20, 1000);
+    let mut wall: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
+    let mut cpu = [0u128; 2];
+    for k in 0..200 {
+        p.act(&obs[(k % 64) * d..(k % 64 + 1) * d], &mut out)
+            .unwrap();
+        native
+            .act(&obs[(k % 64) * d..(k % 64 + 1) * d], &mut out)
+            .unwrap();
+    }
+    for _ in 0..blocks {
+        for (which, times) in wall.iter_mut().enumerate() {
+            let c0 = thread_cpu_ns();
+            for k in 0..per_block {
+                let o = &obs[(k % 64) * d..(k % 64 + 1) * d];
+                let t = std::time::Instant::now();
+                if which == 0 {
+                    p.act(o, &mut out).unwrap();
+                } else {
+                    native.act(o, &mut out).unwrap();
+                }
+                times.push(t.elapsed().as_secs_f64() * 1e6);
+            }
+            cpu[which] += thread_cpu_ns() - c0;
+        }
+    }
+    let n = (blocks * per_block) as f64;
+    let mut rows = Vec::new();
+    for (which, name) in ["tch CModule", "native"].iter().enumerate() {
+        let t = &mut wall[which];
+        t.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let (p50, p99, p999) = (pct(t, 0.5), pct(t, 0.99), pct(t, 0.999));
+        let c = cpu[which] as f64 / n / 1e3;
+        eprintln!(
+            "halfcheetah act, {name} [{:?}]: wall p50 {p50:.2} us, p99 {p99:.2} us, p99.9 {p999:.2} us; on-CPU {c:.2} us/call ({n} calls)",
+            if which == 0 { None } else { Some(native.isa()) }
+        );
+        rows.push((p50, c));
+    }
+    eprintln!(
+        "ratio tch/native: wall p50 {:.1}x, on-CPU {:.1}x",
+        rows[0].0 / rows[1].0,
+        rows[0].1 / rows[1].1
+    );
+}
