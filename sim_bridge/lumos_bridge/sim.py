@@ -335,38 +335,10 @@ class SimProcess:
         sample.delete()
         return job.kind == wire.JOB_SHUTDOWN
 
-    def _wait_actions(self, ports, job, step: int, n: int, act_dim: int, out: np.ndarray) -> bool:
-        """Waits for the actions of `step` into `out`; False when told to stop."""
-        sub, listener = ports["actions"], ports["listener"]
-        polls = 0
-        while True:
-            sample = sub.receive()
-            if sample is not None:
-                h = wire.BatchHeader.from_buffer_copy(
-                    ctypes.string_at(sample.user_header_ptr, ctypes.sizeof(wire.BatchHeader)))
-                k = sample.header.number_of_elements
-                ok = (h.kind == wire.BATCH_STEP_ACTIONS and h.job_id == job.job_id
-                      and h.step_begin == step and h.num_worlds == n and k == n * act_dim)
-                if ok:
-                    out[:] = np.ctypeslib.as_array(
-                        (ctypes.c_float * k).from_address(sample.payload_ptr)).reshape(n, act_dim)
-                sample.delete()
-                if not ok:
-                    raise ValueError(
-                        f"deploy step {step}: got actions kind {h.kind} job {h.job_id} step "
-                        f"{h.step_begin} worlds {h.num_worlds} ({k} values), expected job "
-                        f"{job.job_id} step {step} worlds {n} ({n * act_dim} values)")
-                return True
-            polls += 1
-            if listener is not None:
-                listener.timed_wait(self.iox2.Duration.from_millis(50))
-            elif polls % 4096 == 0:
-                os.sched_yield()  # a spinning loop must not starve a process sharing its core
-            if polls % (20 if listener is not None else 65536) == 0:
-                if self._shutdown_requested() or not self.parent_alive():
-                    return False
-
     def run_deploy(self, job) -> None:
+        """Closed-loop episodes (see JOB_DEPLOY). The hot loop touches shared memory only
+        through preallocated ctypes/numpy buffers and memmove: every Python object built per
+        step costs microseconds of the loop's latency."""
         sim = self._sims.get(job.role)
         if sim is None:
             raise ValueError(f"unknown role {job.role}")
@@ -374,30 +346,85 @@ class SimProcess:
         n, episodes = int(job.num_worlds), int(job.horizon)
         if n < 1 or episodes < 1:
             raise ValueError(f"deploy job needs worlds >= 1 and episodes >= 1, got {n}, {episodes}")
+        d, a = sim.obs_dim, sim.act_dim
+        # rollout_begin carries the episode step limit of a deployment (0: the task's own).
+        chain, node = [], sim
+        while node is not None:
+            chain.append((node, node.max_episode_steps))
+            node = getattr(node, "base", None)
+        try:
+            if job.rollout_begin:
+                for node, _ in chain:
+                    node.max_episode_steps = int(job.rollout_begin)
+            self._deploy_loop(job, sim, ports, n, episodes, d, a)
+        finally:
+            for node, limit in chain:
+                node.max_episode_steps = limit
+
+    def _deploy_loop(self, job, sim, ports, n: int, episodes: int, d: int, a: int) -> None:
         obs = sim.reset([(int(job.seed), self.DEPLOY_TAG, w) for w in range(n)])
         ret = np.zeros(n)
         length = np.zeros(n, np.int64)
         done = np.zeros(n, np.int64)
-        actions = np.zeros((n, sim.act_dim), np.float32)
         lat = np.empty(self.LATENCY_CHUNK, np.float32)
         nlat = 0
         step = 0
         clock = time.perf_counter_ns
-        notifier = ports["notifier"]
+        memmove = ctypes.memmove
+        sub, listener, notifier = ports["actions"], ports["listener"], ports["notifier"]
+        publisher = self.publisher
+        hdr = self._header(wire.BATCH_STEP, job.role, job, step_begin=0, num_steps=1, num_worlds=n)
+        hsize = ctypes.sizeof(wire.BatchHeader)
+        haddr = ctypes.addressof(hdr)
+        obs32 = np.empty((n, d), np.float32)
+        obs_ptr, obs_bytes = obs32.ctypes.data, obs32.nbytes
+        act = np.empty((n, a), np.float32)
+        act_ptr, act_bytes = act.ctypes.data, act.nbytes
+        ahdr = wire.BatchHeader()
+        ahaddr = ctypes.addressof(ahdr)
+        timeout_ms = self.iox2.Duration.from_millis(50) if listener is not None else None
+        check_every = 20 if listener is not None else 1 << 16
         while (done < episodes).any():
+            np.copyto(obs32, obs, casting="same_kind")
+            hdr.seq = self.seq
+            hdr.step_begin = step
             t0 = clock()
-            self._send(self._header(wire.BATCH_STEP, job.role, job, step_begin=step, num_steps=1,
-                                    num_worlds=n), obs)
+            sample = publisher.loan_slice_uninit(n * d)
+            memmove(sample.user_header_ptr, haddr, hsize)
+            memmove(sample.payload_ptr, obs_ptr, obs_bytes)
+            sample.assume_init().send()
+            self.seq += 1
             if notifier is not None:
                 notifier.notify()
-            if not self._wait_actions(ports, job, step, n, sim.act_dim, actions):
-                return  # stopped by the runtime; no CHUNK_DONE: the deployment is incomplete
+            polls = 0
+            while True:
+                got = sub.receive()
+                if got is not None:
+                    break
+                polls += 1
+                if timeout_ms is not None:
+                    listener.timed_wait(timeout_ms)
+                elif polls & 4095 == 0:
+                    os.sched_yield()  # never starve a process sharing this core
+                if polls % check_every == 0 and (self._shutdown_requested() or not self.parent_alive()):
+                    return  # stopped by the runtime: no CHUNK_DONE, the deployment is incomplete
+            memmove(ahaddr, got.user_header_ptr, hsize)
+            k = got.header.number_of_elements
+            if (ahdr.kind != wire.BATCH_STEP_ACTIONS or ahdr.job_id != job.job_id
+                    or ahdr.step_begin != step or ahdr.num_worlds != n or k != n * a):
+                got.delete()
+                raise ValueError(
+                    f"deploy step {step}: got actions kind {ahdr.kind} job {ahdr.job_id} step "
+                    f"{ahdr.step_begin} worlds {ahdr.num_worlds} ({k} values), expected job "
+                    f"{job.job_id} step {step} worlds {n} ({n * a} values)")
+            memmove(act_ptr, got.payload_ptr, act_bytes)
+            got.delete()
             lat[nlat] = (clock() - t0) * 1e-3
             nlat += 1
             if nlat == lat.size:
                 self._send(self._header(wire.BATCH_LATENCY, job.role, job, num_worlds=nlat), lat)
                 nlat = 0
-            obs, reward, term, trunc = sim.step(actions)
+            obs, reward, term, trunc = sim.step(act)
             active = done < episodes
             ret += np.where(active, reward, 0.0)
             length += active

@@ -102,6 +102,8 @@ pub struct DeployConfig {
     pub rows: Rows,
     /// MuJoCo threads of the simulator.
     pub threads: usize,
+    /// Episode step limit (0: the task's own, 1000 for the MuJoCo tasks).
+    pub max_episode_steps: u64,
     /// Give up when the loop makes no progress for this long.
     pub stall_timeout: Duration,
 }
@@ -591,7 +593,7 @@ fn wait_policy_hello(session: &mut Session, policy: &mut PolicyProc, d_s: usize,
 fn run_row(session: &mut Session, ports: &Ports, policy: &mut PolicyProc, job: u64, spec: &mut RowSpec, cfg: &DeployConfig, _scratch: &mut [f32]) -> Result<RowReport, DeployError> {
     let (d_in, d_out) = (spec.undo.d_t(), spec.undo.d_s());
     let episodes_per_world = cfg.episodes.div_ceil(cfg.worlds);
-    let h = session.job_header(JobKind::Deploy, spec.role, 0, job as usize, job, 0, cfg.worlds as u32, episodes_per_world as u32);
+    let h = session.job_header(JobKind::Deploy, spec.role, 0, job as usize, job, cfg.max_episode_steps, cfg.worlds as u32, episodes_per_world as u32);
     session.transport().send_job(0, h, &[]).map_err(|e| DeployError::Ipc { what: "send deploy job".into(), message: e.to_string() })?;
 
     let mut hop = histogram();
@@ -611,8 +613,9 @@ fn run_row(session: &mut Session, ports: &Ports, policy: &mut PolicyProc, job: u
             polls += 1;
             if let Some(l) = &ports.obs_listener {
                 let _ = l.timed_wait(|_| {}, Duration::from_millis(20));
-            } else if polls % 64 == 0 {
-                // Share the core with the policy process pinned beside us.
+            } else {
+                // The policy process is pinned to this same CPU: yielding on every empty poll
+                // hands it the CPU at once when it has work, and costs ~1 µs when it has none.
                 std::thread::yield_now();
             }
             if polls % 4096 == 0 || ports.obs_listener.is_some() {

@@ -166,8 +166,8 @@ pub fn serve(cfg: &ServeConfig) -> Result<u64, ServeError> {
             polls += 1;
             if let Some(l) = &listener {
                 let _ = l.timed_wait(|_| {}, Duration::from_millis(50));
-            } else if polls % 64 == 0 {
-                std::thread::yield_now(); // the runtime may share this CPU
+            } else {
+                std::thread::yield_now(); // the runtime shares this CPU (see deploy.rs)
             }
             if (polls % 65_536 == 0 || listener.is_some()) && !parent_alive(cfg.parent_pid) {
                 return Ok(steps);

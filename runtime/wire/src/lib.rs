@@ -40,6 +40,7 @@ pub enum JobKind {
     /// `horizon` episodes (world `w`, episode `e` reset from `(seed, role, job_id, w, e)`),
     /// publishing every step's observations ([`BatchKind::Step`]) and waiting for the
     /// step's actions ([`BatchKind::StepActions`]) on its actions service.
+    /// `rollout_begin` carries the episode step limit (0: the task's own, 1000).
     Deploy = 4,
 }
 

@@ -46,6 +46,9 @@ pub struct Args {
     /// MuJoCo threads of the simulator.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Episode step limit (0: the task's own, 1000).
+    #[arg(long, default_value_t = 0)]
+    pub max_episode_steps: u64,
     /// Give up when the loop makes no progress for this many seconds.
     #[arg(long, default_value_t = 30.0)]
     pub stall_timeout: f64,
@@ -76,6 +79,7 @@ impl Args {
             engine: if self.engine == "tch" { Engine::Tch } else { Engine::Native },
             rows: Rows { source: self.rows.iter().any(|r| r == "source"), lifted: self.rows.iter().any(|r| r == "lifted"), raw: self.rows.iter().any(|r| r == "raw") },
             threads: self.threads,
+            max_episode_steps: self.max_episode_steps,
             stall_timeout: Duration::from_secs_f64(self.stall_timeout),
         })
     }

@@ -102,6 +102,7 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
                 engine: engine(&a.engine),
                 rows: Rows { source: true, lifted: false, raw: false },
                 threads: 1,
+                max_episode_steps: 0,
                 stall_timeout: Duration::from_secs(60),
             };
             let r = deploy(&project, &cfg).with_context(|| format!("failed to evaluate the {} policy", a.source))?;
