@@ -16,8 +16,9 @@ pub struct Args {
     /// Target task (see `lumos tasks`) [default: rotated-halfcheetah].
     #[arg(long)]
     task: Option<String>,
-    /// Fitting method: `lin` (LUMOS-LIN, closed-form least squares).
-    #[arg(long, default_value = "lin", value_parser = ["lin"])]
+    /// Fitting method: `lin` (LUMOS-LIN, closed-form least squares) or `mlp` (LUMOS, a tch
+    /// MLP trained online; its flags are marked [mlp]).
+    #[arg(long, default_value = "lin", value_parser = ["lin", "mlp"])]
     method: String,
     /// A user's own target env, `pkg.module:make_env` (needs --source).
     #[arg(long)]
@@ -73,6 +74,8 @@ pub struct Args {
     /// Print one JSON object on stdout instead of the table.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    mlp: super::calibrate_mlp::MlpArgs,
     /// iceoryx2 run id: services are `lumos/<run-id>/...`, so a simulator started by hand
     /// can join (default: unique to this process). A second runtime on a live id is refused.
     #[arg(long)]
@@ -147,9 +150,11 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
     let task = args.task.clone().or(file.task).unwrap_or_else(|| "rotated-halfcheetah".to_string());
     let sims = args.sims.or(file.sims).unwrap_or(1);
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let rollouts = args.rollouts.or(file.rollouts).unwrap_or(5000);
+    let mlp = (args.method == "mlp").then(|| super::calibrate_mlp::paper_plan(&task));
+    let rollouts = args.rollouts.or(file.rollouts).unwrap_or(mlp.map_or(5000, |p| p.rollouts));
     let actions = match args.actions.clone().or(file.actions.clone()).as_deref() {
-        None | Some("random") => ActionPlan::Random,
+        None => mlp.map_or(ActionPlan::Random, |p| p.actions),
+        Some("random") => ActionPlan::Random,
         Some("source") => ActionPlan::Source,
         Some(other) => anyhow::bail!("config: field `actions` must be \"random\" or \"source\", got \"{other}\""),
     };
@@ -167,8 +172,8 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         target_env,
         source: args.source.clone().or(file.source),
         rollouts,
-        source_rollouts: args.source_rollouts.or(file.source_rollouts).unwrap_or(rollouts),
-        sequences: args.sequences.or(file.sequences).unwrap_or(1),
+        source_rollouts: args.source_rollouts.or(file.source_rollouts).unwrap_or(mlp.map_or(rollouts, |p| p.source_rollouts)),
+        sequences: args.sequences.or(file.sequences).unwrap_or(mlp.map_or(1, |p| p.sequences)),
         horizon: args.horizon.or(file.horizon),
         sims,
         threads_per_sim: args.threads.or(file.threads).unwrap_or((cores / sims.max(1)).max(1)),
@@ -232,6 +237,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .progress_chars("=> "),
     );
     let progress = Bar(bar);
+    if args.method == "mlp" {
+        let ck = super::calibrate_mlp::CheckpointFlags {
+            checkpoint: cfg.checkpoint.clone(),
+            every: cfg.checkpoint_every.map(|n| n as u64),
+            interval: Some(cfg.checkpoint_interval),
+            resume: cfg.resume.clone(),
+        };
+        return super::calibrate_mlp::run(&project, &cfg, &args.mlp, &ck, args.json, &progress, || progress.0.finish_and_clear());
+    }
     let label = cfg.target_env.as_deref().map(|t| format!("user target {t}")).unwrap_or_else(|| cfg.task.clone());
     let report = calibrate(&project, &cfg, &progress).with_context(|| format!("failed to calibrate {label}"));
     progress.0.finish_and_clear();

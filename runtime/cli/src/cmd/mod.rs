@@ -1,5 +1,6 @@
 //! One module per subcommand.
 pub mod calibrate;
+pub mod calibrate_mlp;
 pub mod deploy;
 pub mod policy;
 pub mod stress;

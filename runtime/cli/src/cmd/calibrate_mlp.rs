@@ -1,0 +1,182 @@
+//! `lumos calibrate --method mlp`: LUMOS (Algorithm 2), a tch MLP undo map trained online.
+//!
+//! The flags of the network and its training ([`MlpArgs`]) are flattened into
+//! `lumos calibrate`'s own; the sampling flags (`--task`, `--sequences`, `--rollouts`,
+//! `--horizon`, ...) and `--checkpoint`/`--checkpoint-every`/`--resume` are shared with
+//! `--method lin`. Defaults follow the paper's Appendix D per task ([`paper_plan`]).
+
+use std::time::Duration;
+
+use anyhow::Context;
+use lumos_mlp::{Activation, DeviceChoice};
+use lumos_service::actions::ActionPlan;
+use lumos_service::calibrate::{CalibrateConfig, Progress};
+use lumos_service::calibrate_mlp::{calibrate_mlp, MlpCalibrateConfig, MlpCalibrationReport};
+use lumos_service::project::Project;
+
+/// Flags of `--method mlp` (ignored by `--method lin`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct MlpArgs {
+    /// [mlp] Hidden layer widths, comma-separated [default: the paper's per task: 128
+    /// polar-halfcheetah, 256 polar-ant, 16 pixelcartpole, else 128].
+    #[arg(long, value_delimiter = ',')]
+    pub hidden: Option<Vec<usize>>,
+    /// [mlp] Training epochs in all, counting those taken while batches still arrive.
+    #[arg(long, default_value_t = 10_000)]
+    pub epochs: u64,
+    /// [mlp] Epochs at least after the last batch arrived [default: epochs / 10].
+    #[arg(long)]
+    pub final_epochs: Option<u64>,
+    /// [mlp] Adam learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// [mlp] Adam weight decay (L2, as torch.optim.Adam).
+    #[arg(long, default_value_t = 1e-4)]
+    pub weight_decay: f64,
+    /// [mlp] Action sequences per gradient step; 0 = all (full batch).
+    #[arg(long, default_value_t = 0)]
+    pub batch_sequences: usize,
+    /// [mlp] Memory cap of the per-rollout target-observation buffer, MiB; beyond it a
+    /// uniform subsample of rollouts per sequence is kept (see docs/MLP.md).
+    #[arg(long, default_value_t = 1024)]
+    pub buffer_mb: u64,
+    /// [mlp] Training device: cpu, cuda, or auto (CUDA when tch sees a GPU).
+    #[arg(long, default_value = "auto", value_parser = ["cpu", "cuda", "auto"])]
+    pub device: String,
+    /// [mlp] libtorch threads for CPU training (1 leaves the other cores to the simulators).
+    #[arg(long, default_value_t = 1)]
+    pub train_threads: usize,
+    /// [mlp] Hidden activation.
+    #[arg(long, default_value = "relu", value_parser = ["relu", "tanh"])]
+    pub activation: String,
+    /// [mlp] Longest stretch of gradient steps while waiting for a batch, ms; 0 = train
+    /// only after sampling (the run then depends on its seed alone).
+    #[arg(long, default_value_t = 5)]
+    pub idle_ms: u64,
+    /// [mlp] Held-out target rollouts for verification against a task's ground truth
+    /// (not used by training; 0 = skip).
+    #[arg(long, default_value_t = 64)]
+    pub verify_rollouts: u64,
+    /// [mlp] Do not standardise the network's inputs.
+    #[arg(long)]
+    pub no_input_norm: bool,
+    /// [mlp] Do not scale the network's outputs by the source statistics.
+    #[arg(long)]
+    pub no_output_norm: bool,
+}
+
+/// The paper's sampling plan for `--method mlp` on a task (Appendix D).
+#[derive(Debug, Clone, Copy)]
+pub struct PaperPlan {
+    /// Action sequences.
+    pub sequences: usize,
+    /// Target rollouts per sequence.
+    pub rollouts: u64,
+    /// Source rollouts per sequence.
+    pub source_rollouts: u64,
+    /// Source-anchored (pixel) or random (Polar) sequences.
+    pub actions: ActionPlan,
+}
+
+/// Polar tasks: 500 random sequences of length d_T, 10 target rollouts each, 10 source
+/// rollouts (HalfCheetah) or 3 (Ant); pixel: 500 source-anchored sequences of length 5,
+/// 500 target and 20 source rollouts. Other tasks get the Polar-HalfCheetah plan.
+pub fn paper_plan(task: &str) -> PaperPlan {
+    match task {
+        "polar-ant" => PaperPlan { sequences: 500, rollouts: 10, source_rollouts: 3, actions: ActionPlan::Random },
+        "pixelcartpole" => PaperPlan { sequences: 500, rollouts: 500, source_rollouts: 20, actions: ActionPlan::Source },
+        _ => PaperPlan { sequences: 500, rollouts: 10, source_rollouts: 10, actions: ActionPlan::Random },
+    }
+}
+
+/// Checkpoint flags shared with `--method lin`.
+#[derive(Debug, Clone, Default)]
+pub struct CheckpointFlags {
+    /// `--checkpoint PATH`.
+    pub checkpoint: Option<std::path::PathBuf>,
+    /// `--checkpoint-every N` (for mlp: epochs).
+    pub every: Option<u64>,
+    /// `--checkpoint-secs T`.
+    pub interval: Option<Duration>,
+    /// `--resume PATH`.
+    pub resume: Option<std::path::PathBuf>,
+}
+
+fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyhow::Result<MlpCalibrateConfig> {
+    let device = match a.device.as_str() {
+        "cpu" => DeviceChoice::Cpu,
+        "cuda" => DeviceChoice::Cuda,
+        _ => DeviceChoice::Auto,
+    };
+    let activation = if a.activation == "tanh" { Activation::Tanh } else { Activation::Relu };
+    if a.buffer_mb == 0 || a.buffer_mb > (1 << 24) {
+        anyhow::bail!("invalid configuration: --buffer-mb must be in 1..=16777216, got {}", a.buffer_mb);
+    }
+    Ok(MlpCalibrateConfig {
+        base: base.clone(),
+        hidden: a.hidden.clone(),
+        activation,
+        epochs: a.epochs,
+        final_epochs: a.final_epochs.unwrap_or(a.epochs / 10),
+        lr: a.lr,
+        weight_decay: a.weight_decay,
+        batch_sequences: a.batch_sequences,
+        buffer_bytes: a.buffer_mb << 20,
+        device,
+        train_threads: a.train_threads,
+        // Resuming keeps writing the file it resumed from unless --checkpoint names another.
+        checkpoint: ck.checkpoint.clone().or_else(|| ck.resume.clone()),
+        checkpoint_every: ck.every.unwrap_or(1000).max(1),
+        checkpoint_interval: ck.interval.unwrap_or(Duration::from_secs(30)),
+        resume: ck.resume.clone(),
+        idle_budget: Duration::from_millis(a.idle_ms),
+        verify_rollouts: a.verify_rollouts,
+        input_norm: !a.no_input_norm,
+        output_norm: !a.no_output_norm,
+    })
+}
+
+fn print_table(r: &MlpCalibrationReport) {
+    let mut rows: Vec<(&str, String)> = vec![
+        ("task", format!("{} (source {})", r.task, r.source)),
+        ("method", format!("mlp ({} actions, hidden {:?} {}, device {})", r.actions, r.hidden, r.activation, r.device)),
+        ("dimensions", format!("d_T {} -> d_S {}, horizon {}, sequences {}", r.d_t, r.d_s, r.horizon, r.sequences)),
+        ("target samples", format!("{} ({} rollouts; {} kept, {} dropped by the cap, {} quarantined)", r.target_samples, r.target_rollouts, r.target_rollouts_kept, r.target_rollouts_dropped_by_cap, r.target_rollouts_quarantined)),
+        ("source samples", format!("{}", r.source_samples)),
+        ("buffer", format!("{} rollouts per sequence, {:.1} MiB", r.buffer_quota, r.buffer_bytes as f64 / 1048576.0)),
+        ("training", format!("{:.0} epochs, {} steps ({} while sampling), lr {}, wd {}", r.epochs, r.steps, r.steps_during_sampling, r.lr, r.weight_decay)),
+        ("loss", format!("first {:.4e}, 10% {:.4e}, 50% {:.4e}, last {:.4e}, final full {:.4e}", r.loss.first, r.loss.at_10, r.loss.at_50, r.loss.last, r.final_loss)),
+        ("throughput", format!("{:.3e} rollouts/s, {:.2} epochs/s in training; ingest {:.0} target rollouts/s", r.train_rollouts_per_s, r.epochs_per_s, r.ingest_rollouts_per_s)),
+        ("time", format!("sampling {:.2} s, training after sampling {:.2} s (compute {:.2} s)", r.sampling_s, r.training_after_sampling_s, r.train_compute_s)),
+    ];
+    match &r.verification {
+        Some(v) => rows.push(("|U - U*| lifted", format!("rms {:.4e}, max {:.4e}, relative rms {:.4} ({} held-out obs, {} truth)", v.rms, v.max_abs, v.relative_rms, v.samples, v.truth))),
+        None => rows.push(("|U - U*| lifted", "n/a (no closed-form ground truth)".into())),
+    }
+    if let Some(c) = &r.checkpoint {
+        rows.push(("checkpoint", c.clone()));
+    }
+    if let Some(c) = &r.resumed_from {
+        rows.push(("resumed from", c.clone()));
+    }
+    rows.push(("map", r.out.clone()));
+    for (k, v) in rows {
+        println!("{k:>18}  {v}");
+    }
+}
+
+/// Runs `lumos calibrate --method mlp` with the shared settings `base`.
+pub fn run(project: &Project, base: &CalibrateConfig, args: &MlpArgs, ck: &CheckpointFlags, json: bool, progress: &dyn Progress, finish: impl FnOnce()) -> anyhow::Result<()> {
+    let cfg = mlp_config(base, args, ck)?;
+    cfg.validate().context("failed to start calibration")?;
+    let label = base.target_env.as_deref().map(|t| format!("user target {t}")).unwrap_or_else(|| base.task.clone());
+    let report = calibrate_mlp(project, &cfg, progress).with_context(|| format!("failed to calibrate {label} (--method mlp)"));
+    finish();
+    let report = report?;
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print_table(&report);
+    }
+    Ok(())
+}

@@ -1,0 +1,724 @@
+//! A whole LUMOS calibration (the paper's Algorithm 2): a tch MLP `U_theta` trained online
+//! while the simulators still stream batches, then to the end of its schedule.
+//!
+//! - [`MlpCalibrateConfig`]: the shared sampling settings ([`CalibrateConfig`]) plus the
+//!   network, optimiser, buffer cap, checkpointing and verification settings.
+//! - [`MlpSink`]: the [`ChunkSink`] that copies each chunk's batches into its partial
+//!   state, moves a chunk into the trainer only on [`ChunkSink::commit`], and takes
+//!   gradient steps in [`ChunkSink::idle`] (a few milliseconds each time, sized from the
+//!   measured cost of a step), checkpointing as it goes.
+//! - [`calibrate_mlp`] runs it: sequences, sampling, training, verification, map file, and
+//!   an [`MlpCalibrationReport`].
+//!
+//! Target samples are counted end to end: every committed target observation is in the
+//! trainer (kept in the buffer, or dropped by the memory cap and counted as such), or in a
+//! chunk quarantined for a non-finite batch (counted), and the identity is checked.
+//! Verification against a task's ground truth runs only after training, on fresh held-out
+//! target rollouts that training never sees (their samples are reported separately).
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use lumos_mlp::tch::Device;
+use lumos_mlp::{checkpoint, Activation, DeviceChoice, LossSummary, StepBudget, Trainer, TrainerConfig};
+use lumos_stats::map_file::Undo;
+use lumos_wire::Role;
+use serde::Serialize;
+
+use crate::actions::{random_sequences, ActionPlan};
+use crate::calibrate::{Accounting, CalibrateConfig, CalibrateError, Progress};
+use crate::project::Project;
+use crate::sampler::{default_chunk_worlds, AddOutcome, ChunkMeta, ChunkSink, ChunkSpec, SamplingPlan, Session, SinkError};
+use crate::task::{NonlinearTruth, TaskSpec};
+
+/// Settings of a LUMOS calibration (validated by [`MlpCalibrateConfig::validate`]).
+#[derive(Debug, Clone)]
+pub struct MlpCalibrateConfig {
+    /// Task, sampling plan, simulators, output path (`affine` and `ridge` are unused).
+    pub base: CalibrateConfig,
+    /// Hidden layer widths; `None` = the paper's per task (128 PolarHalfCheetah, 256
+    /// PolarAnt, 16 PixelCartPole, else 128).
+    pub hidden: Option<Vec<usize>>,
+    /// Hidden activation.
+    pub activation: Activation,
+    /// Epochs in all (paper: 10,000).
+    pub epochs: u64,
+    /// Epochs at least after the last batch arrived.
+    pub final_epochs: u64,
+    /// Adam learning rate (paper: 1e-3).
+    pub lr: f64,
+    /// Adam weight decay (paper: 1e-4).
+    pub weight_decay: f64,
+    /// Sequences per gradient step, 0 = all (full batch).
+    pub batch_sequences: usize,
+    /// Memory cap of the target-observation buffer, bytes.
+    pub buffer_bytes: u64,
+    /// Where training runs.
+    pub device: DeviceChoice,
+    /// libtorch intra-op threads for CPU training (1 leaves the other cores to the
+    /// simulators; on a loaded 2-core machine 2 threads ran 2-12x slower than 1).
+    pub train_threads: usize,
+    /// Checkpoint file, written atomically every `checkpoint_every` epochs and at the end.
+    pub checkpoint: Option<PathBuf>,
+    /// Epochs between checkpoints.
+    pub checkpoint_every: u64,
+    /// Longest time between checkpoints while work completes.
+    pub checkpoint_interval: Duration,
+    /// Resume from this checkpoint: its committed chunks are not sampled again and
+    /// training continues from its exact state; only `epochs` and `final_epochs` are taken
+    /// from this configuration, everything else from the checkpoint.
+    pub resume: Option<PathBuf>,
+    /// Longest stretch of gradient steps while the sampler waits for a batch; zero =
+    /// no steps until sampling is done (a run then depends on its seed only).
+    pub idle_budget: Duration,
+    /// Held-out target rollouts for verification against the ground truth (0 = none).
+    pub verify_rollouts: u64,
+    /// Standardise inputs (target observations).
+    pub input_norm: bool,
+    /// Scale outputs by the source observations' statistics.
+    pub output_norm: bool,
+}
+
+impl MlpCalibrateConfig {
+    /// Checks ranges before anything starts.
+    pub fn validate(&self) -> Result<(), CalibrateError> {
+        self.base.validate()?;
+        let bad = |m: String| Err(CalibrateError::Config(m));
+        if self.epochs == 0 {
+            return bad("--epochs must be at least 1".into());
+        }
+        if self.checkpoint_every == 0 {
+            return bad("--checkpoint-every must be at least 1".into());
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad(format!("--lr must be a finite number > 0, got {}", self.lr));
+        }
+        if !(self.weight_decay >= 0.0 && self.weight_decay.is_finite()) {
+            return bad(format!("--weight-decay must be a finite number >= 0, got {}", self.weight_decay));
+        }
+        if self.buffer_bytes == 0 {
+            return bad("--buffer-mb must be positive".into());
+        }
+        if let Some(h) = &self.hidden {
+            if h.is_empty() || h.iter().any(|w| *w == 0 || *w > 65_536) {
+                return bad(format!("--hidden must list widths in 1..=65536, got {h:?}"));
+            }
+        }
+        if let Some(r) = &self.resume {
+            if !r.is_file() {
+                return bad(format!("--resume {}: no such file", r.display()));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The paper's hidden width for a task (Appendix D).
+pub fn paper_hidden(task: &str) -> usize {
+    match task {
+        "polar-ant" => 256,
+        "pixelcartpole" => 16,
+        _ => 128,
+    }
+}
+
+/// Lifted-observation error of `U_theta` against the ground truth on held-out target
+/// observations (verification only).
+#[derive(Debug, Clone, Serialize)]
+pub struct Verification {
+    /// Held-out target observations compared.
+    pub samples: u64,
+    /// RMS over observations and components of `U_theta(x) - U*(x)`.
+    pub rms: f64,
+    /// Largest absolute component error.
+    pub max_abs: f64,
+    /// `rms / RMS(U*(x) - mean U*(x))`: 0 is perfect, 1 is no better than a constant.
+    pub relative_rms: f64,
+    /// Per source component, the RMS error.
+    pub rms_per_component: Vec<f64>,
+    /// What the truth is (`linear` or `polar`).
+    pub truth: String,
+}
+
+/// Everything a LUMOS calibration reports (table, or JSON with `--json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct MlpCalibrationReport {
+    /// Task label.
+    pub task: String,
+    /// Source task.
+    pub source: String,
+    /// Always `mlp`.
+    pub method: String,
+    /// Target dimension.
+    pub d_t: usize,
+    /// Source dimension.
+    pub d_s: usize,
+    /// Observations per rollout.
+    pub horizon: usize,
+    /// Action sequences.
+    pub sequences: usize,
+    /// `random` or `source`.
+    pub actions: String,
+    /// Target rollouts planned per sequence.
+    pub rollouts: u64,
+    /// Source rollouts planned per sequence.
+    pub source_rollouts: u64,
+    /// Target observations ingested by the trainer (the budget spent for the map).
+    pub target_samples: u64,
+    /// Target rollouts ingested.
+    pub target_rollouts: u64,
+    /// Target rollouts kept in the buffer (used by the loss).
+    pub target_rollouts_kept: u64,
+    /// Target rollouts ingested but not kept because of the memory cap.
+    pub target_rollouts_dropped_by_cap: u64,
+    /// Target rollouts of chunks quarantined for a non-finite batch.
+    pub target_rollouts_quarantined: u64,
+    /// Target observations of quarantined chunks that were finite (accepted by the
+    /// sampler, unusable without the rest of their rollouts).
+    pub target_samples_quarantined_finite: u64,
+    /// Source observations ingested.
+    pub source_samples: u64,
+    /// Rollouts per sequence the buffer holds.
+    pub buffer_quota: usize,
+    /// Bytes of the observation buffer.
+    pub buffer_bytes: u64,
+    /// Hidden widths.
+    pub hidden: Vec<usize>,
+    /// Hidden activation.
+    pub activation: String,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Adam weight decay.
+    pub weight_decay: f64,
+    /// Sequences per step (0 = all).
+    pub batch_sequences: usize,
+    /// Training device.
+    pub device: String,
+    /// Epochs trained.
+    pub epochs: f64,
+    /// Gradient steps.
+    pub steps: u64,
+    /// Epochs trained while batches still arrived.
+    pub epochs_during_sampling: f64,
+    /// Gradient steps taken while batches still arrived.
+    pub steps_during_sampling: u64,
+    /// The loss curve in brief (per-step minibatch losses).
+    pub loss: LossSummary,
+    /// The eq. 9 objective over all sequences at the final weights.
+    pub final_loss: f64,
+    /// Kept target rollouts pushed through forward and backward passes per second of
+    /// training compute (`kept rollouts x epochs / train_compute_s`).
+    pub train_rollouts_per_s: f64,
+    /// Epochs per second of training compute.
+    pub epochs_per_s: f64,
+    /// Target rollouts ingested per second of sampling.
+    pub ingest_rollouts_per_s: f64,
+    /// Seconds in gradient steps (during and after sampling).
+    pub train_compute_s: f64,
+    /// Seconds sampling (this process; a resumed run counts only its own).
+    pub sampling_s: f64,
+    /// Seconds from the end of sampling to the end of training.
+    pub training_after_sampling_s: f64,
+    /// Verification against the ground truth (held-out rollouts), where the task has one.
+    pub verification: Option<Verification>,
+    /// Held-out target samples drawn for verification only (not used by training).
+    pub verification_target_samples: u64,
+    /// Simulators that died (their chunks were re-issued).
+    pub dead_simulators: Vec<String>,
+    /// Target accounting of this process's sampling.
+    pub target: Accounting,
+    /// Source accounting of this process's sampling.
+    pub source_accounting: Accounting,
+    /// Whether this run resumed a checkpoint.
+    pub resumed_from: Option<String>,
+    /// Checkpoint written.
+    pub checkpoint: Option<String>,
+    /// Checkpoints written by this process.
+    pub checkpoints_written: u64,
+    /// Simulator processes.
+    pub sims: usize,
+    /// Run seed.
+    pub seed: u64,
+    /// Where the map was written.
+    pub out: String,
+}
+
+/// A chunk's observations while its batches arrive, step-major `[horizon][worlds][dim]`.
+pub struct MlpPartial {
+    data: Vec<f32>,
+    quarantined: bool,
+    finite_samples: u64,
+}
+
+/// When and where checkpoints are written: every `every` epochs or `interval`, whichever
+/// comes first.
+#[derive(Debug, Clone)]
+pub struct Checkpointing {
+    /// The file.
+    pub path: PathBuf,
+    /// Epochs between checkpoints.
+    pub every: u64,
+    /// Longest time between checkpoints.
+    pub interval: Duration,
+    last_epoch: f64,
+    last_time: Instant,
+    /// Checkpoints written.
+    pub written: u64,
+}
+
+impl Checkpointing {
+    /// A schedule starting now, at `epochs`.
+    pub fn new(path: PathBuf, every: u64, interval: Duration, epochs: f64) -> Self {
+        Self { path, every, interval, last_epoch: epochs, last_time: Instant::now(), written: 0 }
+    }
+
+    /// Writes a checkpoint if one is due (or `force`).
+    pub fn maybe_save(&mut self, t: &Trainer, force: bool) -> Result<(), lumos_mlp::MlpError> {
+        let due = t.state().epochs - self.last_epoch >= self.every as f64 || self.last_time.elapsed() >= self.interval;
+        if force || due {
+            checkpoint::save(t, &self.path)?;
+            self.last_epoch = t.state().epochs;
+            self.last_time = Instant::now();
+            self.written += 1;
+        }
+        Ok(())
+    }
+}
+
+/// The [`ChunkSink`] of a LUMOS calibration: see the module docs.
+pub struct MlpSink<'a> {
+    trainer: &'a mut Trainer,
+    idle_budget: Duration,
+    checkpoint: Option<Checkpointing>,
+    quarantined_rollouts: u64,
+    quarantined_finite: u64,
+}
+
+impl<'a> MlpSink<'a> {
+    /// A sink feeding `trainer`, stepping at most `idle_budget` per idle call, and
+    /// checkpointing to `checkpoint` every `every` epochs.
+    pub fn new(trainer: &'a mut Trainer, idle_budget: Duration, checkpoint: Option<Checkpointing>) -> Self {
+        Self { trainer, idle_budget, checkpoint, quarantined_rollouts: 0, quarantined_finite: 0 }
+    }
+
+    fn maybe_checkpoint(&mut self) -> Result<(), SinkError> {
+        if let Some(c) = &mut self.checkpoint {
+            c.maybe_save(self.trainer, false).map_err(|e| SinkError(e.to_string()))?;
+        }
+        Ok(())
+    }
+}
+
+impl ChunkSink for MlpSink<'_> {
+    type Partial = MlpPartial;
+
+    fn begin(&mut self, meta: &ChunkMeta) -> MlpPartial {
+        MlpPartial { data: vec![0.0; meta.horizon * meta.worlds * meta.dim], quarantined: false, finite_samples: 0 }
+    }
+
+    fn add(&mut self, part: &mut MlpPartial, meta: &ChunkMeta, step_begin: usize, num_steps: usize, obs: &[f32]) -> Result<AddOutcome, SinkError> {
+        let per_step = meta.worlds * meta.dim;
+        if obs.len() != num_steps * per_step || step_begin + num_steps > meta.horizon {
+            return Err(SinkError(format!(
+                "{:?} batch of job {} steps {step_begin}..{}: wrong observation size, {} values, expected {num_steps} steps x {} worlds x dim {} = {}",
+                meta.role,
+                meta.job,
+                step_begin + num_steps,
+                obs.len(),
+                meta.worlds,
+                meta.dim,
+                num_steps * per_step
+            )));
+        }
+        if obs.iter().any(|x| !x.is_finite()) {
+            // The rollouts of this chunk now miss these steps: none of them can enter the
+            // per-rollout buffer, so the whole chunk is quarantined at commit.
+            part.quarantined = true;
+            return Ok(AddOutcome::NonFinite);
+        }
+        part.data[step_begin * per_step..(step_begin + num_steps) * per_step].copy_from_slice(obs);
+        part.finite_samples += (num_steps * meta.worlds) as u64;
+        Ok(AddOutcome::Accepted)
+    }
+
+    fn commit(&mut self, part: MlpPartial, meta: &ChunkMeta) -> Result<(), SinkError> {
+        if part.quarantined {
+            if meta.role == Role::Target {
+                self.quarantined_rollouts += meta.worlds as u64;
+                self.quarantined_finite += part.finite_samples;
+            }
+            return Ok(());
+        }
+        let r = match meta.role {
+            Role::Target => self.trainer.add_target_chunk(meta.job, meta.rollout_begin, meta.worlds, &part.data).map(|_| ()),
+            Role::Source => self.trainer.add_source_chunk(meta.job, meta.rollout_begin, meta.worlds, &part.data),
+        };
+        r.map_err(|e| SinkError(e.to_string()))?;
+        // Committed chunks are what a resume skips: checkpoint them on the same schedule.
+        self.maybe_checkpoint()
+    }
+
+    fn idle(&mut self) -> Result<(), SinkError> {
+        if self.idle_budget.is_zero() {
+            return Ok(()); // --idle-ms 0: train only after sampling
+        }
+        self.trainer.step_some(StepBudget::time(self.idle_budget)).map_err(|e| SinkError(e.to_string()))?;
+        self.maybe_checkpoint()
+    }
+}
+
+/// Keeps the target observations of held-out verification chunks.
+struct VerifySink {
+    obs: Vec<f32>,
+    dim: usize,
+}
+
+impl ChunkSink for VerifySink {
+    type Partial = (Vec<f32>, bool);
+    fn begin(&mut self, meta: &ChunkMeta) -> Self::Partial {
+        (vec![0.0; meta.horizon * meta.worlds * meta.dim], false)
+    }
+    fn add(&mut self, part: &mut Self::Partial, meta: &ChunkMeta, step_begin: usize, num_steps: usize, obs: &[f32]) -> Result<AddOutcome, SinkError> {
+        let per_step = meta.worlds * meta.dim;
+        if obs.len() != num_steps * per_step {
+            return Err(SinkError(format!("verification batch: {} values, expected {}", obs.len(), num_steps * per_step)));
+        }
+        if obs.iter().any(|x| !x.is_finite()) {
+            part.1 = true;
+            return Ok(AddOutcome::NonFinite);
+        }
+        part.0[step_begin * per_step..(step_begin + num_steps) * per_step].copy_from_slice(obs);
+        Ok(AddOutcome::Accepted)
+    }
+    fn commit(&mut self, part: Self::Partial, meta: &ChunkMeta) -> Result<(), SinkError> {
+        if !part.1 && meta.dim == self.dim {
+            self.obs.extend_from_slice(&part.0);
+        }
+        Ok(())
+    }
+}
+
+/// A cheap fingerprint of the action sequences, so a resume can check it regenerated the
+/// very sequences the checkpoint was sampled with.
+fn fingerprint(seqs: &[Vec<f32>]) -> String {
+    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
+    for s in seqs {
+        for x in s {
+            h = (h ^ u64::from(x.to_bits())).wrapping_mul(0x0000_0100_0000_01B3);
+        }
+        h = h.rotate_left(7) ^ s.len() as u64;
+    }
+    format!("{h:016x}")
+}
+
+fn covered(ranges: &[(u64, u64)], begin: u64, end: u64) -> bool {
+    ranges.iter().any(|&(b, e)| b <= begin && end <= e) || {
+        // Several adjacent ranges may cover one chunk.
+        let mut at = begin;
+        for &(b, e) in ranges {
+            if b <= at && at < e {
+                at = e;
+            }
+        }
+        at >= end
+    }
+}
+
+/// The ground truth as a function, where the task has one with a closed form.
+fn truth_fn(spec: &TaskSpec) -> Option<(String, Box<dyn Fn(&[f64]) -> Vec<f64>>)> {
+    if let Some(gt) = &spec.ground_truth_undo {
+        let (a, b, rows, cols) = (gt.dense_a(), gt.bias.clone(), gt.rows, gt.cols);
+        return Some((
+            "linear".into(),
+            Box::new(move |x: &[f64]| (0..rows).map(|i| (0..cols).map(|j| a[i * cols + j] * x[j]).sum::<f64>() + b[i]).collect()),
+        ));
+    }
+    match &spec.ground_truth {
+        Some(t @ NonlinearTruth::Polar { .. }) => {
+            let t = t.clone();
+            Some(("polar".into(), Box::new(move |x: &[f64]| t.true_undo(x).unwrap_or_default())))
+        }
+        _ => None,
+    }
+}
+
+fn verify(trainer: &Trainer, obs: &[f32], d_t: usize, d_s: usize, truth: &(String, Box<dyn Fn(&[f64]) -> Vec<f64>>)) -> Result<Verification, CalibrateError> {
+    let y = trainer.lift(obs).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+    let n = obs.len() / d_t;
+    let mut truths: Vec<Vec<f64>> = Vec::with_capacity(n);
+    for x in obs.chunks(d_t) {
+        let x64: Vec<f64> = x.iter().map(|&v| f64::from(v)).collect();
+        truths.push((truth.1)(&x64));
+    }
+    let mut mean = vec![0.0; d_s];
+    for t in &truths {
+        for c in 0..d_s {
+            mean[c] += t[c] / n as f64;
+        }
+    }
+    let (mut se, mut sv, mut max) = (0.0f64, 0.0f64, 0.0f64);
+    let mut per = vec![0.0f64; d_s];
+    for (i, t) in truths.iter().enumerate() {
+        for c in 0..d_s {
+            let e = f64::from(y[i * d_s + c]) - t[c];
+            se += e * e;
+            per[c] += e * e;
+            sv += (t[c] - mean[c]).powi(2);
+            max = max.max(e.abs());
+        }
+    }
+    let cells = (n * d_s).max(1) as f64;
+    Ok(Verification {
+        samples: n as u64,
+        rms: (se / cells).sqrt(),
+        max_abs: max,
+        relative_rms: if sv > 0.0 { (se / sv).sqrt() } else { f64::NAN },
+        rms_per_component: per.iter().map(|p| (p / n.max(1) as f64).sqrt()).collect(),
+        truth: truth.0.clone(),
+    })
+}
+
+/// Runs a LUMOS calibration end to end and writes the MLP map to `cfg.base.out`.
+pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn Progress) -> Result<MlpCalibrationReport, CalibrateError> {
+    cfg.validate()?;
+    let base = &cfg.base;
+    let device = cfg.device.resolve().map_err(|e| CalibrateError::Config(e.to_string()))?;
+    if device == Device::Cpu {
+        lumos_mlp::tch::set_num_threads(cfg.train_threads.max(1) as i32);
+    }
+    // Checked before the simulators start: a bad checkpoint is an instant one-line error.
+    let resumed = match &cfg.resume {
+        Some(p) => Some(checkpoint::load(p, device).map_err(|e| CalibrateError::Config(e.to_string()))?),
+        None => None,
+    };
+    if base.actions == ActionPlan::Source {
+        let source = match (&base.target_env, &base.source) {
+            (Some(_), Some(s)) => s.clone(),
+            _ => TaskSpec::load(&project.tasks_dir(), &base.task)?.source,
+        };
+        let policy = project.models().join(&source).join("policy.pt");
+        if !policy.exists() {
+            return Err(CalibrateError::Actions(format!(
+                "--actions source needs a trained source policy at {} (train one, or use --actions random)",
+                policy.display()
+            )));
+        }
+    }
+    let mut session = Session::start_with_run_id(project, &base.session(), base.run_id.as_deref(), progress)?;
+    let (d_t, d_s) = (session.d_t(), session.d_s());
+    let task = session.task().clone();
+    // The paper: horizon d_T for the Polar tasks, 5 for the pixel task.
+    let horizon = base.horizon.unwrap_or(if task.spec.as_ref().is_some_and(|s| s.family == "pixel") { 5 } else { d_t });
+    let sequences = match base.actions {
+        ActionPlan::Random => random_sequences(base.seed, base.sequences, horizon, session.act_low(), session.act_high()),
+        ActionPlan::Source => {
+            progress.phase("source policy rollouts");
+            session.policy_sequences(base.sequences, horizon)?
+        }
+    };
+    let per_sim = (base.rollouts.max(base.source_rollouts) as usize).div_ceil(base.sims);
+    let plan = SamplingPlan {
+        sequences,
+        horizon,
+        rollouts: base.rollouts,
+        source_rollouts: base.source_rollouts,
+        first_rollout: 0,
+        chunk_worlds: default_chunk_worlds(horizon, d_t.max(d_s), per_sim, base.chunk_worlds),
+    };
+    let run_meta = serde_json::json!({
+        "task": task.label,
+        "seed": base.seed,
+        "actions": match base.actions { ActionPlan::Random => "random", ActionPlan::Source => "source" },
+        "horizon": horizon,
+        "sequences": base.sequences,
+        "rollouts": base.rollouts,
+        "source_rollouts": base.source_rollouts,
+        "chunk_worlds": plan.chunk_worlds,
+        "sequences_fingerprint": fingerprint(&plan.sequences),
+    });
+    let mut trainer = match resumed {
+        Some(t) => {
+            if t.run_meta() != &run_meta {
+                return Err(CalibrateError::Config(format!(
+                    "--resume {}: the checkpoint belongs to another run ({}), this run is {}",
+                    cfg.resume.as_ref().map(|p| p.display().to_string()).unwrap_or_default(),
+                    t.run_meta(),
+                    run_meta
+                )));
+            }
+            let mut t = t;
+            // The one setting a resume may change: how long to train.
+            t.set_schedule(cfg.epochs, cfg.final_epochs).map_err(|e| CalibrateError::Config(e.to_string()))?;
+            t
+        }
+        None => {
+            let mut tc = TrainerConfig::paper(d_t, d_s, horizon, base.sequences, base.rollouts, paper_hidden(&task.label));
+            if let Some(h) = &cfg.hidden {
+                tc.hidden = h.clone();
+            }
+            tc.activation = cfg.activation;
+            tc.lr = cfg.lr;
+            tc.weight_decay = cfg.weight_decay;
+            tc.epochs = cfg.epochs;
+            tc.final_epochs = cfg.final_epochs;
+            tc.batch_sequences = cfg.batch_sequences;
+            tc.buffer_bytes = cfg.buffer_bytes;
+            tc.seed = base.seed;
+            tc.input_norm = cfg.input_norm;
+            tc.output_norm = cfg.output_norm;
+            let mut t = Trainer::new(tc, device).map_err(|e| CalibrateError::Config(e.to_string()))?;
+            t.set_run_meta(run_meta);
+            t
+        }
+    };
+    let quota = trainer.buffer().quota_per_sequence();
+    if (quota as u64) < base.rollouts {
+        eprintln!(
+            "lumos: note: --buffer-mb {} holds {quota} of {} target rollouts per sequence; the others are sampled, counted and dropped (a uniform subsample is kept; see docs/MLP.md)",
+            cfg.buffer_bytes >> 20,
+            base.rollouts
+        );
+    }
+
+    // --- sampling, with gradient steps in the gaps; only chunks not in a checkpoint.
+    let todo: Vec<ChunkSpec> = plan
+        .chunks()
+        .into_iter()
+        .filter(|c| {
+            let (b, e) = (c.rollout_begin, c.rollout_begin + u64::from(c.worlds));
+            let done = match c.role {
+                Role::Target => covered(trainer.buffer().committed(c.job), b, e),
+                Role::Source => covered(trainer.source_committed(c.job), b, e),
+            };
+            !done
+        })
+        .collect();
+    let steps0 = trainer.state().steps;
+    let samples0 = trainer.target_samples();
+    let epochs0 = trainer.state().epochs;
+    let ckpt = cfg.checkpoint.clone().map(|p| Checkpointing::new(p, cfg.checkpoint_every, cfg.checkpoint_interval, trainer.state().epochs));
+    let (outcome, quarantined_rollouts, quarantined_finite, mut ckpt) = {
+        let mut sink = MlpSink::new(&mut trainer, cfg.idle_budget, ckpt);
+        let outcome = if todo.is_empty() { Default::default() } else { session.sample_chunks(&plan.sequences, horizon, &todo, &mut sink, progress)? };
+        (outcome, sink.quarantined_rollouts, sink.quarantined_finite, sink.checkpoint)
+    };
+    if let Some(c) = &mut ckpt {
+        // Sampling is the expensive part: never lose it to a crash during training.
+        c.maybe_save(&trainer, true).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+    }
+    let sampling_done = Instant::now();
+    let steps_during = trainer.state().steps - steps0;
+    let epochs_during = trainer.state().epochs - epochs0;
+    // Every accepted target observation of this process is in the trainer (kept, or
+    // dropped by the cap and counted) or in a quarantined chunk.
+    let ingested = trainer.target_samples() - samples0;
+    if outcome.target.accumulated != ingested + quarantined_finite {
+        return Err(CalibrateError::Accounting(format!(
+            "target: sampler accumulated {}, trainer ingested {ingested}, quarantined finite {quarantined_finite}",
+            outcome.target.accumulated
+        )));
+    }
+
+    // --- train to the end of the schedule.
+    progress.phase("training");
+    let mut last_report = Instant::now();
+    let every_steps = if cfg.batch_sequences == 0 { 10 } else { 50 };
+    trainer
+        .train_to_end(every_steps, |t| {
+            if let Some(c) = &mut ckpt {
+                c.maybe_save(t, false)?;
+            }
+            if last_report.elapsed() > Duration::from_millis(500) {
+                last_report = Instant::now();
+                progress.phase(&format!("training {:.0}/{} epochs, loss {:.3e}", t.state().epochs, t.config().epochs, t.state().losses.last().copied().unwrap_or(f32::NAN)));
+            }
+            Ok(true)
+        })
+        .map_err(|e| CalibrateError::Fit(e.to_string()))?;
+    if let Some(c) = &mut ckpt {
+        c.maybe_save(&trainer, true).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+    }
+    let training_after_s = sampling_done.elapsed().as_secs_f64();
+
+    // --- verification on held-out rollouts, only now that training is done.
+    let truth = task.spec.as_ref().and_then(truth_fn);
+    let (verification, verify_samples) = match (&truth, cfg.verify_rollouts) {
+        (Some(truth), n) if n > 0 => {
+            progress.phase("verification");
+            let vseqs = 8usize.min(n as usize).max(1);
+            let per = n.div_ceil(vseqs as u64);
+            let seqs = random_sequences(base.seed ^ 0x7E57_0000_0000_0000, vseqs, horizon, session.act_low(), session.act_high());
+            // Rollout indices far above any training rollout: fresh initial states.
+            let first = 1u64 << 40;
+            let chunks: Vec<ChunkSpec> = (0..vseqs).map(|job| ChunkSpec { job, role: Role::Target, rollout_begin: first, worlds: per as u32 }).collect();
+            let mut vs = VerifySink { obs: Vec::new(), dim: d_t };
+            let o = session.sample_chunks(&seqs, horizon, &chunks, &mut vs, progress)?;
+            (Some(verify(&trainer, &vs.obs, d_t, d_s, truth)?), o.target.accumulated)
+        }
+        _ => (None, 0),
+    };
+    drop(session);
+
+    let st = trainer.state().clone();
+    let buf = trainer.buffer();
+    let kept = buf.kept_total();
+    let report = MlpCalibrationReport {
+        task: task.label.clone(),
+        source: task.source.clone(),
+        method: "mlp".into(),
+        d_t,
+        d_s,
+        horizon,
+        sequences: base.sequences,
+        actions: match base.actions { ActionPlan::Random => "random", ActionPlan::Source => "source" }.into(),
+        rollouts: base.rollouts,
+        source_rollouts: base.source_rollouts,
+        target_samples: trainer.target_samples(),
+        target_rollouts: buf.committed_total(),
+        target_rollouts_kept: kept,
+        target_rollouts_dropped_by_cap: buf.dropped_rollouts(),
+        target_rollouts_quarantined: quarantined_rollouts,
+        target_samples_quarantined_finite: quarantined_finite,
+        source_samples: trainer.source_rollouts() * horizon as u64,
+        buffer_quota: buf.quota_per_sequence(),
+        buffer_bytes: buf.bytes(),
+        hidden: trainer.config().hidden.clone(),
+        activation: trainer.config().activation.name().into(),
+        lr: trainer.config().lr,
+        weight_decay: trainer.config().weight_decay,
+        batch_sequences: trainer.config().batch_sequences,
+        device: match device {
+            Device::Cpu => "cpu".into(),
+            d => format!("{d:?}").to_lowercase(),
+        },
+        epochs: st.epochs,
+        steps: st.steps,
+        epochs_during_sampling: epochs_during,
+        steps_during_sampling: steps_during,
+        loss: trainer.loss_summary(),
+        final_loss: trainer.full_loss().map_err(|e| CalibrateError::Fit(e.to_string()))?,
+        train_rollouts_per_s: kept as f64 * st.epochs / st.train_seconds.max(1e-9),
+        epochs_per_s: st.epochs / st.train_seconds.max(1e-9),
+        ingest_rollouts_per_s: outcome.target.rollouts as f64 / outcome.sampling_s.max(1e-9),
+        train_compute_s: st.train_seconds,
+        sampling_s: outcome.sampling_s,
+        training_after_sampling_s: training_after_s,
+        verification,
+        verification_target_samples: verify_samples,
+        dead_simulators: outcome.dead,
+        target: outcome.target,
+        source_accounting: outcome.source,
+        resumed_from: cfg.resume.as_ref().map(|p| p.display().to_string()),
+        checkpoint: cfg.checkpoint.as_ref().map(|p| p.display().to_string()),
+        checkpoints_written: ckpt.as_ref().map_or(0, |c| c.written),
+        sims: base.sims,
+        seed: base.seed,
+        out: base.out.display().to_string(),
+    };
+    let map = trainer
+        .to_map(&task.label, &task.source, serde_json::to_value(&report).unwrap_or_default())
+        .map_err(|e| CalibrateError::Fit(e.to_string()))?;
+    map.save(&base.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;
+    debug_assert_eq!(map.d_t(), d_t);
+    Ok(report)
+}

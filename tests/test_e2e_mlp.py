@@ -1,0 +1,211 @@
+"""End-to-end LUMOS (`lumos calibrate --method mlp`): the real binary, real simulator
+processes, real iceoryx2 shared memory, real MuJoCo and real tch training. Nothing is
+mocked.
+
+Run with `LUMOS_BIN=target/release/lumos .venv/bin/python -m pytest -q tests/test_e2e_mlp.py`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(os.environ.get("LUMOS_BIN", ROOT / "target/release/lumos"))
+sys.path.insert(0, str(ROOT / "sim_bridge"))
+
+
+def lumos(*args: str, env: dict | None = None, timeout: float = 900) -> subprocess.CompletedProcess:
+    if not BIN.exists():
+        pytest.fail(f"{BIN} not built (run `make build`)")
+    return subprocess.run([str(BIN), *args], capture_output=True, text=True, timeout=timeout,
+                          env=dict(os.environ, **(env or {})), cwd=ROOT)
+
+
+def calibrate_json(*args: str) -> dict:
+    res = lumos("calibrate", *args, "--json")
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
+def one_line_error(res: subprocess.CompletedProcess) -> str:
+    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
+    lines = [l for l in res.stderr.splitlines() if l.strip() and not l.startswith("lumos: note:")]
+    assert len(lines) == 1, res.stderr
+    assert "panicked" not in res.stderr and "Traceback" not in res.stderr
+    assert lines[0].startswith("lumos: error: ")
+    return lines[0]
+
+
+def assert_balanced(report: dict) -> None:
+    for role in ("target", "source_accounting"):
+        acc = report[role]
+        rejected = sum(acc["rejected"].values())
+        assert acc["received"] == acc["accumulated"] + rejected + acc["discarded"], (role, acc)
+        assert acc["sent"] == acc["accumulated"] + acc["rejected"]["nonfinite"], (role, acc)
+
+
+# --- the map file, evaluated independently of the runtime --------------------------------
+
+def lift_mlp(m: dict, x: np.ndarray) -> np.ndarray:
+    """The documented evaluation of a `kind = "mlp"` map file (runtime/stats map_file.rs)."""
+    h = x.astype(np.float64)
+    if m["input_norm"]:
+        h = (h - np.array(m["input_norm"]["mean"])) / np.array(m["input_norm"]["std"])
+    layers = m["layers"]
+    for i, layer in enumerate(layers):
+        h = h @ np.array(layer["w"]).T + np.array(layer["b"])
+        if i + 1 < len(layers):
+            h = np.maximum(h, 0) if m["activation"] == "relu" else np.tanh(h)
+    if m["output_norm"]:
+        h = np.array(m["output_norm"]["mean"]) + np.array(m["output_norm"]["std"]) * h
+    return h
+
+
+def lift_lin(m: dict, x: np.ndarray) -> np.ndarray:
+    y = x.astype(np.float64) @ np.array(m["a"]).T
+    return y + np.array(m["b"]) if m["affine"] else y
+
+
+def held_out_target_obs(task: str, horizon: int, n_seq: int = 6, n_roll: int = 16, seed: int = 999) -> np.ndarray:
+    """Fresh target rollouts under random actions (the distribution the map was trained on)."""
+    from lumos_bridge.tasks import make_simulator
+    sim = make_simulator(task, "target", 1)
+    rng = np.random.default_rng(seed)
+    out = []
+    for j in range(n_seq):
+        acts = rng.uniform(sim.act_low, sim.act_high, size=(horizon - 1, sim.act_dim))
+        obs = sim.open_loop(acts, [(seed, 1, 10_000 + j, r) for r in range(n_roll)], horizon)
+        out.append(obs.reshape(-1, obs.shape[-1]))
+    return np.concatenate(out)
+
+
+MLP_SMALL = ["--method", "mlp", "--sequences", "48", "--rollouts", "8", "--source-rollouts", "32",
+             "--horizon", "12", "--hidden", "64", "--epochs", "1500", "--final-epochs", "1500",
+             "--idle-ms", "0", "--device", "cpu"]
+
+
+def test_mlp_and_faer_agree_on_a_linear_target(tmp_path):
+    """rotated-swimmer is affine: LUMOS (MLP) and LUMOS-LIN (faer) must lift target
+    observations alike. Tolerance: RMS difference below 0.1 of the lifted observations'
+    own RMS spread (measured: see docs/MLP.md)."""
+    lin = calibrate_json("--task", "rotated-swimmer", "--method", "lin", "--sequences", "16",
+                         "--rollouts", "256", "--horizon", "24", "--out", str(tmp_path / "lin.json"))
+    mlp = calibrate_json("--task", "rotated-swimmer", *MLP_SMALL, "--out", str(tmp_path / "mlp.json"))
+    assert mlp["method"] == "mlp" and lin["method"] == "lin"
+    assert_balanced(mlp)
+    assert mlp["target_samples"] == 48 * 8 * 12 == mlp["target"]["accumulated"]
+    assert mlp["target_rollouts_kept"] == 48 * 8 and mlp["target_rollouts_dropped_by_cap"] == 0
+    m_lin = json.loads((tmp_path / "lin.json").read_text())
+    m_mlp = json.loads((tmp_path / "mlp.json").read_text())
+    assert m_mlp["kind"] == "mlp" and m_mlp["d_t"] == 8 and m_mlp["d_s"] == 8
+    x = held_out_target_obs("rotated-swimmer", 12)
+    y_lin, y_mlp = lift_lin(m_lin, x), lift_mlp(m_mlp, x)
+    spread = np.sqrt(((y_lin - y_lin.mean(0)) ** 2).mean())
+    rel = np.sqrt(((y_lin - y_mlp) ** 2).mean()) / spread
+    print(f"relative RMS difference MLP vs LIN: {rel:.4f}; runtime verification: {mlp['verification']}")
+    assert rel < 0.1, rel
+    # The runtime's own held-out verification against the ground truth agrees.
+    assert mlp["verification"]["truth"] == "linear" and mlp["verification"]["relative_rms"] < 0.1
+
+
+def test_nan_batches_are_quarantined_and_counted(tmp_path):
+    r = calibrate_json("--target-env", "lumos_bridge.examples.nan_target:make_env", "--source", "halfcheetah",
+                       "--method", "mlp", "--sequences", "2", "--rollouts", "64", "--source-rollouts", "16",
+                       "--chunk-worlds", "8", "--horizon", "12", "--epochs", "20", "--hidden", "16",
+                       "--device", "cpu", "--out", str(tmp_path / "nan.json"))
+    t = r["target"]
+    assert t["rejected"]["nonfinite"] > 0
+    assert t["accumulated"] + t["rejected"]["nonfinite"] == t["sent"] == 2 * 64 * 12
+    # Chunks with a NaN batch are quarantined whole: their rollouts are counted, not used.
+    assert r["target_rollouts_quarantined"] > 0
+    assert r["target_samples"] + r["target_samples_quarantined_finite"] == t["accumulated"]
+    assert r["target_rollouts"] + r["target_rollouts_quarantined"] == 2 * 64
+    assert r["verification"] is None
+    assert_balanced(r)
+
+
+def test_resume_continues_exactly(tmp_path):
+    common = ["--task", "rotated-swimmer", "--method", "mlp", "--sequences", "6", "--rollouts", "4",
+              "--source-rollouts", "8", "--horizon", "9", "--hidden", "16", "--idle-ms", "0",
+              "--device", "cpu", "--verify-rollouts", "0"]
+    straight = calibrate_json(*common, "--epochs", "120", "--final-epochs", "0", "--out", str(tmp_path / "a.json"))
+    ck = tmp_path / "ck.bin"
+    first = calibrate_json(*common, "--epochs", "50", "--final-epochs", "0", "--checkpoint", str(ck),
+                           "--out", str(tmp_path / "b1.json"))
+    assert first["epochs"] == 50 and ck.exists()
+    resumed = calibrate_json(*common, "--epochs", "120", "--final-epochs", "0", "--resume", str(ck),
+                             "--out", str(tmp_path / "b2.json"))
+    # Nothing was sampled again: the checkpoint held every chunk.
+    assert resumed["target"]["accumulated"] == 0 and resumed["target_samples"] == straight["target_samples"]
+    assert resumed["epochs"] == 120 and resumed["resumed_from"] == str(ck)
+    a = json.loads((tmp_path / "a.json").read_text())
+    b = json.loads((tmp_path / "b2.json").read_text())
+    assert a["layers"] == b["layers"], "resumed training must end on the very weights of a straight run"
+    assert a["input_norm"] == b["input_norm"] and a["output_norm"] == b["output_norm"]
+
+
+@pytest.mark.parametrize("content,needle", [
+    (b"", "not a lumos MLP checkpoint"),
+    (b"LUMOSMLP\x01\x00\x00\x00\x00\x00\x00\x00\xff\xff\x00\x00\x00\x00\x00\x00{", "truncated"),
+])
+def test_corrupt_checkpoint_is_a_one_line_error(tmp_path, content, needle):
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(content)
+    line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--resume", str(bad),
+                                "--device", "cpu"))
+    assert needle in line and "bad.bin" in line, line
+
+
+def test_flipped_byte_in_a_real_checkpoint(tmp_path):
+    ck = tmp_path / "ck.bin"
+    calibrate_json("--task", "rotated-swimmer", "--method", "mlp", "--sequences", "2", "--rollouts", "2",
+                   "--horizon", "5", "--epochs", "5", "--hidden", "8", "--device", "cpu", "--verify-rollouts", "0",
+                   "--checkpoint", str(ck), "--out", str(tmp_path / "m.json"))
+    data = bytearray(ck.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    ck.write_bytes(bytes(data))
+    line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--sequences", "2",
+                                "--rollouts", "2", "--horizon", "5", "--resume", str(ck), "--device", "cpu"))
+    assert "checksum mismatch" in line and "ck.bin" in line
+
+
+def test_buffer_cap_subsamples_and_counts(tmp_path):
+    # One rollout of each of 4 sequences: 4 x 256 steps x 8 dims x 4 bytes = 32 KiB, so
+    # 1 MiB holds 32 of the 64 planned rollouts per sequence.
+    r = calibrate_json("--task", "rotated-swimmer", "--method", "mlp", "--sequences", "4", "--rollouts", "64",
+                       "--source-rollouts", "8", "--horizon", "256", "--hidden", "8", "--epochs", "3",
+                       "--buffer-mb", "1", "--device", "cpu", "--verify-rollouts", "0",
+                       "--out", str(tmp_path / "cap.json"))
+    quota = (1 << 20) // (4 * 256 * 8 * 4)
+    assert r["buffer_quota"] == quota == 32
+    assert r["target_rollouts_kept"] == 4 * quota
+    assert r["target_rollouts_kept"] + r["target_rollouts_dropped_by_cap"] == r["target_rollouts"] == 4 * 64
+    assert r["target_samples"] == r["target"]["accumulated"] == 4 * 64 * 256
+
+
+def test_buffer_too_small_and_bad_flags():
+    line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--sequences", "500",
+                                "--horizon", "1000", "--buffer-mb", "1", "--device", "cpu"))
+    assert "raise --buffer-mb to at least" in line
+    line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--lr", "-1"))
+    assert "--lr" in line
+
+
+def test_obs_dim_mismatch_with_mlp(tmp_path):
+    import shutil
+    tasks = tmp_path / "tasks"
+    shutil.copytree(ROOT / "models/tasks", tasks)
+    spec = json.loads((tasks / "rotated-swimmer.json").read_text())
+    spec["obs_dim"] = 9
+    spec["ground_truth_undo"]["cols"] = 9
+    (tasks / "rotated-swimmer.json").write_text(json.dumps(spec))
+    line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--rollouts", "4",
+                                "--device", "cpu", env={"LUMOS_TASKS_DIR": str(tasks)}))
+    assert "obs_dim" in line
