@@ -194,7 +194,7 @@ def test_buffer_too_small_and_bad_flags():
     line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--sequences", "500",
                                 "--horizon", "1000", "--buffer-mb", "1", "--device", "cpu"))
     assert "raise --buffer-mb to at least" in line
-    line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--lr", "-1"))
+    line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--lr=-1", "--device", "cpu"))
     assert "--lr" in line
 
 
