@@ -23,13 +23,12 @@ The image (all of it is stored in the task file's `params.render`, and read from
   a graded change of edge pixels instead of an occasional one-pixel jump.
 * Supersampling (`supersample` k, default 1): render at (40 k) x (60 k) and average k x k
   blocks (exact integer sums). llvmpipe clamps MSAA to 4 samples (8 and 16 give the same
-  frames), so this is the only way to more coverage samples per pixel; k = 2 costs 2.8x
-  render time (411 vs 1156 frames/s) and did not clearly help a supervised map
-  (docs/TASKS.md), so the task uses k = 1.
+  frames), so this is the only way to more coverage samples per pixel; k = 2 costs ~3x
+  render time and did not clearly help a supervised map, so the task uses k = 1.
 * Tessellation: capsules with 12 slices and 6 stacks instead of MuJoCo's 28 / 16. Vertex
-  work, not pixels, is what a 40 x 60 frame costs on llvmpipe: measured 355 -> 1368
-  frames/s, while the 3-pixel-wide pole's silhouette changes by a fraction of a pixel
-  (mean |difference| 0.002 gray).
+  work, not pixels, is what a 40 x 60 frame costs on llvmpipe (~3x), while the 3-pixel-wide
+  pole's silhouette changes by a fraction of a pixel (mean |difference| 0.002 gray).
+  Measured: sim_bridge/scripts/bench_render.py --variants, docs/TASKS.md.
 * Gray = (0.299 R + 0.587 G + 0.114 B) / 255 in [0, 1], computed elementwise in float64
   (deterministic, no BLAS reduction order).
 

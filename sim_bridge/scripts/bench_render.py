@@ -14,12 +14,14 @@ All in one process and one run, interleaved repeat by repeat, medians over `--re
                  the out-of-the-box cost of a 40x60 frame.
 - batched:       `lumos_bridge.pixel.PixelRenderer.render` of the whole batch (one GL
                  context, scene and buffers reused, kinematics only, batch gray conversion).
+- variants:      (--variants) the batched renderer with one task setting changed: stock
+                 28x16 tessellation, MSAA off, 2x2 supersampling (what each choice costs).
 - open_loop:     `PixelCartPoleSimulator.open_loop` (physics + horizon + 1 frames per
                  rollout): target observations per second as the calibration sees them.
 
 Frames are of random states (cart x in [-0.8, 0.8], pole angle in [-0.2, 0.2]).
 
-    MUJOCO_GL=osmesa python sim_bridge/scripts/bench_render.py --worlds 256 --repeats 5
+    python sim_bridge/scripts/bench_render.py --worlds 256 --repeats 5 --variants
 """
 
 from __future__ import annotations
@@ -49,13 +51,25 @@ class Args:
     worlds: int = 256      # frames per batch
     repeats: int = 5
     horizon: int = 6       # open_loop rollout length (the paper's pixel sequences: 5 actions)
+    variants: bool = False  # also time the batched renderer with other task settings
     out: str = ""          # write JSON results here
+
+
+#: the task's render settings changed one at a time (what each choice costs or saves)
+VARIANTS = {
+    "tessellation_28x16": {"quality": {"numslices": 28, "numstacks": 16}},
+    "msaa_off": {"msaa_samples": 0},
+    "supersample_2": {"supersample": 2},
+}
 
 
 def parse_args(argv=None) -> Args:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     for f in dataclasses.fields(Args):
-        p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
+        if isinstance(f.default, bool):
+            p.add_argument(f"--{f.name.replace('_', '-')}", action="store_true")
+        else:
+            p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
     return Args(**vars(p.parse_args(argv)))
 
 
@@ -117,6 +131,12 @@ def main(argv=None) -> dict:
     rng = np.random.default_rng(0)
     qpos = np.stack([rng.uniform(-0.8, 0.8, a.worlds), rng.uniform(-0.2, 0.2, a.worlds)], 1)
     ours = pixel.PixelRenderer(render)
+    variants = {}
+    for name, change in (VARIANTS.items() if a.variants else ()):
+        v = json.loads(json.dumps(render))
+        for key, val in change.items():
+            v[key] = {**v[key], **val} if isinstance(val, dict) else val
+        variants[name] = pixel.PixelRenderer(v)
     loops = {"renderer_loop": make_renderer(False, render), "stock_loop": make_renderer(True, render)}
     sim = make_simulator("pixelcartpole", "target", 1)
     acts = rng.uniform(-3, 3, (a.horizon - 1, 1))
@@ -128,9 +148,11 @@ def main(argv=None) -> dict:
     max_diff = float(np.abs(same - loop_frames).max())
     identical = max_diff < 1e-12
     run_loop(loops["stock_loop"], qpos[:8], w)
+    # how much each variant changes the picture: mean |gray difference| per pixel
+    picture_change = {k: float(np.abs(r.render(qpos) - same).mean()) for k, r in variants.items()}
     sim.open_loop(acts, seeds[:8], a.horizon)
     times: dict[str, list[float]] = {k: [] for k in ("batched", "renderer_loop", "stock_loop",
-                                                     "open_loop")}
+                                                     "open_loop", *variants)}
     for rep in range(a.repeats):
         t = time.perf_counter()
         ours.render(qpos)
@@ -142,6 +164,10 @@ def main(argv=None) -> dict:
         t = time.perf_counter()
         sim.open_loop(acts, seeds, a.horizon)
         times["open_loop"].append(time.perf_counter() - t)
+        for name, r in variants.items():
+            t = time.perf_counter()
+            r.render(qpos)
+            times[name].append(time.perf_counter() - t)
         print(f"repeat {rep + 1}/{a.repeats}: batched {a.worlds / times['batched'][-1]:.0f} "
               f"frames/s, renderer loop {a.worlds / times['renderer_loop'][-1]:.0f}, stock "
               f"{a.worlds / times['stock_loop'][-1]:.0f}", file=sys.stderr, flush=True)
@@ -159,11 +185,15 @@ def main(argv=None) -> dict:
         "open_loop_frames_per_s": a.worlds * (a.horizon + 1) / med["open_loop"],
         "load_average": os.getloadavg(),
     }
+    res["variants_frames_per_s"] = {k: a.worlds / med[k] for k in variants}
+    res["variants_mean_abs_gray_change"] = picture_change
     res["ratio_vs_renderer_loop"] = med["renderer_loop"] / med["batched"]
     res["ratio_vs_stock_loop"] = med["stock_loop"] / med["batched"]
     for name, (r, *_rest) in loops.items():
         r.close()
     ours.close()
+    for r in variants.values():
+        r.close()
     sim.close()
     print(f"pixelcartpole rendering, {a.worlds} frames per batch, medians of {a.repeats}:")
     print(f"  batched (lumos)        {res['batched_frames_per_s']:8.0f} frames/s")
@@ -173,6 +203,9 @@ def main(argv=None) -> dict:
           f"lumos {res['ratio_vs_stock_loop']:.2f}x")
     print(f"  open_loop (physics + render) {res['open_loop_obs_per_s']:8.0f} target obs/s "
           f"({res['open_loop_frames_per_s']:.0f} frames/s)")
+    for k, v in res["variants_frames_per_s"].items():
+        print(f"  batched, {k:22s} {v:8.0f} frames/s   ({v / res['batched_frames_per_s']:.2f}x "
+              f"the task's settings; mean |gray change| {picture_change[k]:.4f})")
     if a.out:
         Path(a.out).write_text(json.dumps(res, indent=2) + "\n")
     return res
