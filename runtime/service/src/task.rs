@@ -81,10 +81,14 @@ pub enum NonlinearTruth {
 }
 
 impl NonlinearTruth {
-    /// φ_S of one target observation where the undo has a closed form (polar), else `None`.
+    /// φ_S of one target observation where the undo has a closed form (polar), else `None`
+    /// (pixel, or an observation too short for the pairs).
     pub fn true_undo(&self, obs_t: &[f64]) -> Option<Vec<f64>> {
         match self {
             Self::Polar { pairs, .. } => {
+                if pairs.iter().any(|&(i, j)| i.max(j) >= obs_t.len()) {
+                    return None;
+                }
                 let mut x = obs_t.to_vec();
                 for &(i, j) in pairs {
                     let (r, theta) = (obs_t[i], obs_t[j]);
@@ -216,7 +220,8 @@ mod tests {
         assert!(matches!(ant.ground_truth, Some(NonlinearTruth::Polar { ref pairs, .. }) if pairs == &vec![(16, 17)]));
         let pixel = TaskSpec::load(&tasks_dir(), "pixelcartpole").unwrap();
         assert_eq!((pixel.obs_dim, pixel.source_obs_dim, pixel.family.as_str()), (2400, 2, "pixel"));
-        assert!(pixel.ground_truth.unwrap().true_undo(&vec![0.0; 2400]).is_none());
+        assert!(pixel.ground_truth.unwrap().true_undo(&[0.0; 2400]).is_none());
+        assert!(truth.true_undo(&[1.0; 12]).is_none(), "too short for pair (11, 12)");
         let rotated = TaskSpec::load(&tasks_dir(), "rotated-swimmer").unwrap();
         assert!(rotated.ground_truth_undo.is_some() && rotated.ground_truth.is_none());
     }
