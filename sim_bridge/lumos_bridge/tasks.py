@@ -642,10 +642,11 @@ def make_simulator(task: str, role: str, nthreads: int, target_env: str | None =
     info = task_info(task)
     if source is not None and source != info["source"]:
         raise TaskError(f"task '{task}' has source '{info['source']}', not '{source}'")
+    if info["family"] == "pixel" and backend != "cpu":
+        # both roles: a simulator process serves both, so fail before building a warp source
+        raise TaskError(f"backend '{backend}' is not supported for pixel tasks ('{task}' "
+                        f"renders offscreen on the CPU): use backend 'cpu'")
     if info["family"] == "pixel" and role == "target":
-        if backend != "cpu":
-            raise TaskError(f"backend '{backend}' is not supported for pixel tasks ('{task}' "
-                            f"renders offscreen on the CPU): use backend 'cpu'")
         from .pixel import PixelCartPoleSimulator
 
         return PixelCartPoleSimulator(nthreads, task=task, render=info["params"]["render"])

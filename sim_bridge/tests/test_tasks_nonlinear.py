@@ -227,9 +227,10 @@ def test_bad_nonlinear_calls(tmp_path, monkeypatch):
     with pytest.raises(TaskError) as e:
         true_undo("polar-ant", np.zeros((3, 17)))
     assert "(3, 17), expected (..., 105)" in one_line(e)
-    with pytest.raises(TaskError) as e:
-        make_simulator("pixelcartpole", "target", 1, backend="warp")
-    assert "not supported for pixel tasks" in one_line(e)
+    for role in ("target", "source"):  # at once, before any warp model is built
+        with pytest.raises(TaskError) as e:
+            make_simulator("pixelcartpole", role, 1, backend="warp")
+        assert "not supported for pixel tasks" in one_line(e)
     with pytest.raises(TaskError) as e:
         tasks.make_transform(tasks.task_info("pixelcartpole"))
     assert "not an observation transform" in one_line(e)
