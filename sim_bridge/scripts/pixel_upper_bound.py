@@ -2,7 +2,8 @@
 
 A diagnostic of the TASK, not a method: it cheats on purpose (supervised, with the true
 source observation of every rendered state, which LUMOS never sees), so what it reaches
-bounds what any undo map of the same size can reach from these pixels.
+is roughly the best (in mean squared error) an undo map of the same size can do from these
+pixels; not a strict bound on the return.
 
 1. Roll out the shipped masked-InvertedPendulum policy with Gaussian action noise on the
    pixel target (closed loop, auto-reset): target observations and, from
