@@ -11,7 +11,7 @@
 use std::path::Path;
 
 use lumos_kernels::{Activation, Linear};
-use lumos_stats::map_file::UndoMap;
+use lumos_stats::map_file::{AnyUndoMap, MlpUndoMap, UndoMap};
 
 /// Errors of loading an undo map for deployment.
 #[derive(Debug, thiserror::Error)]
@@ -157,21 +157,133 @@ impl Undo for MlpUndo {
     }
 }
 
-/// Loads `path` for deployment on `task` (`d_t → d_s`); `task = None` skips the name check
-/// (a user's own target, whose label the caller checks itself).
+/// The native evaluation of an `mlp` map file: the input and output normalisations are
+/// folded into the first and last layers, so a lift is the layers' gemvs and nothing else.
+pub fn mlp_from_map(map: &MlpUndoMap) -> Result<MlpUndo, String> {
+    let act = match map.activation.as_str() {
+        "relu" => Activation::Relu,
+        "tanh" => Activation::Tanh,
+        other => return Err(format!("field `activation` is \"{other}\", expected \"relu\" or \"tanh\"")),
+    };
+    let n = map.layers.len();
+    if n == 0 {
+        return Err("field `layers` is empty".into());
+    }
+    let mut out = Vec::with_capacity(n);
+    for (k, layer) in map.layers.iter().enumerate() {
+        let rows = layer.w.len();
+        let cols = layer.w.first().map_or(0, Vec::len);
+        if layer.b.len() != rows || layer.w.iter().any(|r| r.len() != cols) {
+            return Err(format!("field `layers[{k}]` is not a {rows}x{cols} matrix with {rows} biases"));
+        }
+        let mut w: Vec<f64> = layer.w.iter().flatten().copied().collect();
+        let mut b = layer.b.clone();
+        if k == 0 {
+            if let Some(nm) = &map.input_norm {
+                // W ((x - m) / s) + b = (W / s) x + (b - W (m / s))
+                for i in 0..rows {
+                    for j in 0..cols {
+                        let wij = w[i * cols + j] / nm.std[j];
+                        b[i] -= wij * nm.mean[j];
+                        w[i * cols + j] = wij;
+                    }
+                }
+            }
+        }
+        if k == n - 1 {
+            if let Some(nm) = &map.output_norm {
+                // m + s (W h + b)
+                for i in 0..rows {
+                    for j in 0..cols {
+                        w[i * cols + j] *= nm.std[i];
+                    }
+                    b[i] = nm.mean[i] + nm.std[i] * b[i];
+                }
+            }
+        }
+        let lin = Linear::from_fn(rows, cols, |i, j| w[i * cols + j] as f32, |i| b[i] as f32);
+        out.push((lin, if k == n - 1 { Activation::Identity } else { act }));
+    }
+    Ok(MlpUndo::new(out))
+}
+
+/// Loads `path` (either kind) for deployment on `task` (`d_t → d_s`); `task = None` skips
+/// the name check (a user's own target, whose label the caller checks itself).
 pub fn load_undo(path: &Path, task: Option<&str>, d_t: usize, d_s: usize) -> Result<Box<dyn Undo>, UndoError> {
     let p = path.display().to_string();
-    let map = UndoMap::load(path).map_err(|e| UndoError::File(e.to_string()))?;
+    let any = AnyUndoMap::load(path).map_err(|e| UndoError::File(e.to_string()))?;
+    let (m_task, m_dt, m_ds) = {
+        let u = any.as_undo();
+        (u.task().to_string(), u.d_t(), u.d_s())
+    };
     if let Some(t) = task {
-        if map.task != t {
-            return Err(UndoError::Incompatible { path: p, message: format!("field `task` is \"{}\", expected \"{t}\" (calibrate this task first: lumos calibrate --task {t})", map.task) });
+        if m_task != t {
+            return Err(UndoError::Incompatible { path: p, message: format!("field `task` is \"{m_task}\", expected \"{t}\" (calibrate this task first: lumos calibrate --task {t})") });
         }
     }
-    if map.d_t != d_t {
-        return Err(UndoError::Incompatible { path: p, message: format!("field `d_t` is {}, expected {d_t} (the target's observation dimension)", map.d_t) });
+    if m_dt != d_t {
+        return Err(UndoError::Incompatible { path: p, message: format!("field `d_t` is {m_dt}, expected {d_t} (the target's observation dimension)") });
     }
-    if map.d_s != d_s {
-        return Err(UndoError::Incompatible { path: p, message: format!("field `d_s` is {}, expected {d_s} (the source policy's observation dimension)", map.d_s) });
+    if m_ds != d_s {
+        return Err(UndoError::Incompatible { path: p, message: format!("field `d_s` is {m_ds}, expected {d_s} (the source policy's observation dimension)") });
     }
-    Ok(Box::new(LinearUndo::from_map(&map)))
+    Ok(match &any {
+        AnyUndoMap::Linear(m) => Box::new(LinearUndo::from_map(m)),
+        AnyUndoMap::Mlp(m) => Box::new(mlp_from_map(m).map_err(|message| UndoError::Shape { path: p, message })?),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lumos_stats::map_file::{MlpLayer, MlpTraining, Normalisation, Undo as MapUndo};
+
+    fn lcg(seed: &mut u64) -> f64 {
+        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((*seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+    }
+
+    #[test]
+    fn native_mlp_lift_equals_the_map_files_own_f64_evaluation() {
+        // The folded-normalisation fast path must compute what the map file documents.
+        let mut seed = 7u64;
+        let (dt, h, ds) = (17usize, 32usize, 17usize);
+        let layer = |o: usize, i: usize, seed: &mut u64| MlpLayer { w: (0..o).map(|_| (0..i).map(|_| lcg(seed) * 0.3).collect()).collect(), b: (0..o).map(|_| lcg(seed) * 0.1).collect() };
+        let layers = vec![layer(h, dt, &mut seed), layer(ds, h, &mut seed)];
+        let norm = |d: usize, seed: &mut u64| Normalisation { mean: (0..d).map(|_| lcg(seed)).collect(), std: (0..d).map(|_| 0.5 + lcg(seed).abs()).collect() };
+        for act in ["relu", "tanh"] {
+            let training = MlpTraining { epochs: 1.0, steps: 1, sequences: 1, final_loss: 0.0, lr: 1e-3, weight_decay: 0.0 };
+            let map = MlpUndoMap::new("t", "s", act, Some(norm(dt, &mut seed)), Some(norm(ds, &mut seed)), layers.clone(), training, 0, serde_json::Value::Null);
+            let mut fast = mlp_from_map(&map).unwrap();
+            let n = 5;
+            let x: Vec<f32> = (0..n * dt).map(|_| (lcg(&mut seed) * 3.0) as f32).collect();
+            let mut y = vec![0f32; n * ds];
+            fast.lift(&x, n, &mut y);
+            for r in 0..n {
+                let xr: Vec<f64> = x[r * dt..(r + 1) * dt].iter().map(|v| *v as f64).collect();
+                let want = MapUndo::lift(&map, &xr).unwrap();
+                for j in 0..ds {
+                    assert!((y[r * ds + j] as f64 - want[j]).abs() < 1e-4 * (1.0 + want[j].abs()), "{act} row {r} comp {j}: {} vs {}", y[r * ds + j], want[j]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn linear_lift_equals_matvec() {
+        let mut seed = 3u64;
+        let (ds, dt) = (8usize, 80usize);
+        let a: Vec<f32> = (0..ds * dt).map(|_| lcg(&mut seed) as f32).collect();
+        let b: Vec<f32> = (0..ds).map(|_| lcg(&mut seed) as f32).collect();
+        let mut u = LinearUndo::new(ds, dt, &a, &b).unwrap();
+        let x: Vec<f32> = (0..2 * dt).map(|_| lcg(&mut seed) as f32).collect();
+        let mut y = vec![0f32; 2 * ds];
+        u.lift(&x, 2, &mut y);
+        for r in 0..2 {
+            for i in 0..ds {
+                let want: f64 = b[i] as f64 + (0..dt).map(|j| a[i * dt + j] as f64 * x[r * dt + j] as f64).sum::<f64>();
+                assert!((y[r * ds + i] as f64 - want).abs() < 1e-4, "{} vs {want}", y[r * ds + i]);
+            }
+        }
+    }
 }

@@ -1,0 +1,233 @@
+#!/usr/bin/env python
+"""Deployment-loop latency: `lumos deploy` (iceoryx2, Rust runtime and policy process)
+against the same loop over Unix domain sockets written the straightforward way (pickle,
+one Python process per hop, numpy for U, the TorchScript policy from Python), in one run.
+
+    .venv/bin/python sim_bridge/scripts/bench_deploy.py --task rotated-halfcheetah --repeats 3
+
+Both loops: simulator process -> undo process (U^ applied) -> policy process -> simulator,
+one world, the same map, policy and seeds. Whole loop = simulator publishes its observation
+-> simulator holds the actions (physics excluded), timed in the simulator. Runtime hop =
+observation received -> lifted observation sent, timed in the undo process. Medians over
+repeats of each run's percentiles; ratio = socket / lumos.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pickle
+import platform
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from multiprocessing import Process
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "sim_bridge"))
+
+
+@dataclass
+class Args:
+    task: str = "rotated-halfcheetah"
+    undo: str | None = None
+    """map file (default models/maps/paper-budget/<task>.json)"""
+    steps: int = 3000
+    """loop steps per run (episodes of --episode-steps)"""
+    episode_steps: int = 1000
+    repeats: int = 3
+    modes: str = "spin,polite"
+    """lumos wait modes to run"""
+    out: str | None = None
+
+
+def parse_args() -> Args:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(Args):
+        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default) if f.default is not None else str,
+                       default=f.default)
+    return Args(**vars(p.parse_args()))
+
+
+def pct(x: np.ndarray) -> dict:
+    return {"count": int(x.size), "p50_us": float(np.percentile(x, 50)), "p99_us": float(np.percentile(x, 99)),
+            "p999_us": float(np.percentile(x, 99.9)), "max_us": float(x.max())}
+
+
+# --- the socket baseline ------------------------------------------------------------------
+def send_msg(sock: socket.socket, obj) -> None:
+    data = pickle.dumps(obj)
+    sock.sendall(struct.pack("<I", len(data)) + data)
+
+
+def recv_exact(sock: socket.socket, n: int) -> bytes:
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = sock.recv(n - len(buf))
+        if not chunk:
+            raise EOFError
+        buf += chunk
+    return bytes(buf)
+
+
+def recv_msg(sock: socket.socket):
+    (n,) = struct.unpack("<I", recv_exact(sock, 4))
+    return pickle.loads(recv_exact(sock, n))
+
+
+def serve_undo(path_in: str, path_out: str, a: np.ndarray, b: np.ndarray, result: str) -> None:
+    srv = socket.socket(socket.AF_UNIX)
+    srv.bind(path_in)
+    srv.listen(1)
+    out = socket.socket(socket.AF_UNIX)
+    while True:
+        try:
+            out.connect(path_out)
+            break
+        except OSError:
+            time.sleep(0.01)
+    conn, _ = srv.accept()
+    hops = []
+    try:
+        while True:
+            obs = recv_msg(conn)
+            if obs is None:
+                break
+            t0 = time.perf_counter_ns()
+            send_msg(out, a @ obs + b)
+            hops.append((time.perf_counter_ns() - t0) / 1e3)
+    except EOFError:
+        pass
+    send_msg(out, None)
+    np.save(result, np.asarray(hops))
+
+
+def serve_policy(path_in: str, path_out: str, source: str, low, high) -> None:
+    from lumos_bridge.policy import SourcePolicy
+
+    pol = SourcePolicy(source, np.asarray(low), np.asarray(high))
+    srv = socket.socket(socket.AF_UNIX)
+    srv.bind(path_in)
+    srv.listen(1)
+    out = socket.socket(socket.AF_UNIX)
+    while True:
+        try:
+            out.connect(path_out)
+            break
+        except OSError:
+            time.sleep(0.01)
+    conn, _ = srv.accept()
+    while True:
+        x = recv_msg(conn)
+        if x is None:
+            send_msg(out, None)
+            break
+        send_msg(out, pol.act(x[None, :])[0])
+
+
+def socket_loop(task: str, a: np.ndarray, b: np.ndarray, steps: int, episode_steps: int, seed: int) -> dict:
+    from lumos_bridge.tasks import make_simulator
+
+    sim = make_simulator(task, "target", 1)
+    sim.max_episode_steps = episode_steps
+    if hasattr(sim, "base"):
+        sim.base.max_episode_steps = episode_steps
+    d = tempfile.mkdtemp()
+    p_undo, p_pol, p_sim = (os.path.join(d, n) for n in ("undo", "policy", "sim"))
+    hop_file = os.path.join(d, "hops.npy")
+    srv = socket.socket(socket.AF_UNIX)
+    srv.bind(p_sim)
+    srv.listen(1)
+    src = json.loads((ROOT / "models/tasks" / f"{task}.json").read_text())["source"]
+    procs = [Process(target=serve_policy, args=(p_pol, p_sim, src, sim.act_low, sim.act_high)),
+             Process(target=serve_undo, args=(p_undo, p_pol, a, b, hop_file))]
+    for p in procs:
+        p.start()
+    conn, _ = srv.accept()  # the policy process connected to us
+    out = socket.socket(socket.AF_UNIX)
+    while True:
+        try:
+            out.connect(p_undo)
+            break
+        except OSError:
+            time.sleep(0.01)
+    obs = sim.reset([(seed, 7, 0)])
+    lat = np.empty(steps)
+    ret = 0.0
+    for t in range(steps):
+        t0 = time.perf_counter_ns()
+        send_msg(out, obs[0].astype(np.float32))
+        act = recv_msg(conn)
+        lat[t] = (time.perf_counter_ns() - t0) / 1e3
+        obs, r, term, trunc = sim.step(np.asarray(act)[None, :])
+        ret += float(r[0])
+    send_msg(out, None)
+    recv_msg(conn)
+    for p in procs:
+        p.join(timeout=10)
+    hops = np.load(hop_file)
+    sim.close()
+    return {"whole_loop": pct(lat), "runtime_hop": pct(hops), "return_sum": ret}
+
+
+# --- lumos ----------------------------------------------------------------------------------
+def lumos_loop(task: str, undo: str, steps: int, episode_steps: int, mode: str, seed: int) -> dict:
+    episodes = max(1, steps // episode_steps)
+    cmd = [str(ROOT / "target/release/lumos"), "deploy", "--task", task, "--undo", undo, "--rows", "lifted",
+           "--episodes", str(episodes), "--max-episode-steps", str(episode_steps), "--wait", mode,
+           "--seed", str(seed), "--json"]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if res.returncode != 0:
+        raise SystemExit(f"lumos deploy failed: {res.stderr.strip()}")
+    row = json.loads(res.stdout)["rows"][0]
+    return {"whole_loop": row["whole_loop"], "runtime_hop": row["runtime_hop"], "return_mean": row["return_mean"]}
+
+
+def median_of(runs: list[dict], key: str, field: str) -> float:
+    return float(np.median([r[key][field] for r in runs]))
+
+
+def main() -> None:
+    args = parse_args()
+    undo = args.undo or str(ROOT / "models/maps/paper-budget" / f"{args.task}.json")
+    m = json.loads(Path(undo).read_text())
+    a = np.asarray(m["a"], np.float32)
+    b = np.asarray(m["b"] if m.get("b") is not None else np.zeros(a.shape[0]), np.float32)
+    results: dict = {"socket": []}
+    modes = [x for x in args.modes.split(",") if x]
+    for mode in modes:
+        results[f"lumos_{mode}"] = []
+    t0 = time.time()
+    for rep in range(args.repeats):
+        for mode in modes:
+            results[f"lumos_{mode}"].append(lumos_loop(args.task, undo, args.steps, args.episode_steps, mode, rep))
+        results["socket"].append(socket_loop(args.task, a, b, args.steps, args.episode_steps, rep))
+        print(f"[{time.time() - t0:.0f} s] repeat {rep + 1}/{args.repeats} done", flush=True)
+    summary = {}
+    for name, runs in results.items():
+        summary[name] = {k: {f: median_of(runs, k, f) for f in ("p50_us", "p99_us", "p999_us", "max_us")}
+                         for k in ("whole_loop", "runtime_hop")}
+    for mode in modes:
+        s, l = summary["socket"], summary[f"lumos_{mode}"]
+        summary[f"ratio_socket_over_lumos_{mode}"] = {
+            k: {f: s[k][f] / l[k][f] for f in ("p50_us", "p99_us")} for k in ("whole_loop", "runtime_hop")}
+    out = {"task": args.task, "undo": undo, "steps": args.steps, "repeats": args.repeats,
+           "machine": f"{platform.node()} {os.cpu_count()} cpus, load {os.getloadavg()}",
+           "command": " ".join(sys.argv), "summary": summary, "runs": results}
+    text = json.dumps(out, indent=1)
+    if args.out:
+        Path(args.out).write_text(text)
+    print(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":
+    main()
