@@ -39,6 +39,27 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 //!
+//! # The native path
+//!
+//! [`NativePolicy`] runs the same policy without libtorch in the step: the MLP's weights
+//! are read once from the frozen `policy.pt` ([`NativeMlp::from_torchscript`]), run by
+//! `lumos_kernels` (packed AVX2+FMA gemv with fused bias and ReLU/Tanh), with the same
+//! normalisation and clipping code as [`Policy`] and no allocation per step.
+//! [`NativePolicy::load`] (or [`Policy::native`]) checks it against the tch module on probe
+//! observations before handing it out; `tests/native.rs` holds the shipped policies to
+//! 1e-5. Non-MLP models are refused with [`NativeLoadError::UnsupportedArchitecture`] and
+//! stay on [`Policy`]. About 10x faster than tch for one HalfCheetah observation
+//! (`docs/BENCHMARKS.md`, "Deployment kernels").
+//!
+//! ```no_run
+//! use lumos_policy::NativePolicy;
+//! let mut policy = NativePolicy::load(std::path::Path::new("models/halfcheetah"))?;
+//! let obs = vec![0.0f32; policy.obs_dim()];
+//! let mut action = vec![0.0f32; policy.act_dim()];
+//! policy.act(&obs, &mut action)?; // &mut self: the hidden buffers are the policy's own
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
 //! # Finding libtorch at run time
 //!
 //! `tch` links the shared libraries of the PyPI `torch` wheel (build with
