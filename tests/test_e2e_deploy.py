@@ -168,3 +168,20 @@ def test_a_users_own_target_deploys_like_a_builtin(tmp_path):
     assert res.returncode == 0, res.stderr
     r = json.loads(res.stdout)
     assert r["task"].startswith("user:") and r["ratio_lifted_over_source"] >= 0.9, r
+
+
+def test_an_mlp_map_deploys_through_the_same_trait(tmp_path):
+    # LUMOS (--method mlp) on the affine rotated-swimmer, a small budget; its map file loads
+    # in deploy like a linear one (kind "mlp", native SIMD evaluation) and lifts well enough
+    # for the source policy.
+    m = tmp_path / "mlp.json"
+    res = lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--sequences", "48",
+                "--rollouts", "8", "--source-rollouts", "32", "--horizon", "12", "--hidden", "64",
+                "--epochs", "1500", "--final-epochs", "1500", "--idle-ms", "0", "--device", "cpu",
+                "--out", str(m), "--json")
+    assert res.returncode == 0, res.stderr
+    r = deploy_json("--task", "rotated-swimmer", "--undo", str(m), "--episodes", "2",
+                    "--max-episode-steps", "300", "--rows", "source,lifted")
+    lifted = rows(r)["lifted"]
+    assert lifted["undo"].startswith("mlp 8->64->8"), lifted["undo"]
+    assert r["ratio_lifted_over_source"] >= 0.9, r
