@@ -315,12 +315,34 @@ def test_truncated_policy_file(tmp_path):
     assert not (tmp_path / "m.json").exists()
 
 
+def test_corrupt_or_truncated_undo_maps_are_refused(tmp_path):
+    # `lumos deploy` reads the map before any process starts: every damaged file is one
+    # line naming the file, and nothing runs.
+    text = (ROOT / "models/maps/matched-budget/rotated-swimmer.json").read_text()
+    m = json.loads(text)
+    cases = {
+        "truncated": text[: len(text) // 2],
+        "empty": "",
+        "binary": "\x00\x01\x02",
+        "short-row": json.dumps({**m, "a": [row[:-1] for row in m["a"]]}),
+        "wrong-type": json.dumps({**m, "d_t": "eight"}),
+        "other-task": json.dumps({**m, "task": "rotated-ant"}),
+    }
+    for name, data in cases.items():
+        p = tmp_path / f"{name}.json"
+        p.write_text(data)
+        res = lumos("deploy", "--task", "rotated-swimmer", "--undo", str(p), "--episodes", "1",
+                    "--rows", "lifted", "--wait", "polite", timeout=60)
+        line = one_line_error(res)
+        assert str(p) in line, (name, line)
+
+
 @pytest.mark.parametrize("text,needle", [
     ('{"task": "rotated-swimmer", "rollouts": 5', "EOF while parsing"),
     ('{"task": "rotated-swimmer", "rollouts": "many"}', "invalid type: string \"many\""),
     ('{"task": "rotated-swimmer", "checkpoint_every": -1}', "invalid value: integer `-1`"),
     ('{"task": "rotated-swimmer", "checkpoint_secs": 0}', "--checkpoint-secs must be in (0, 86400]"),
-    ('[1, 2]', "invalid type: sequence"),
+    ('[1, 2]', "invalid type: integer `1`"),
 ])
 def test_bad_config_files(tmp_path, text, needle):
     cfg = tmp_path / "c.json"
@@ -375,4 +397,7 @@ def test_stress_smoke(tmp_path):
     assert r["memory"]["runtime_peak_rss_kib"] > 0
     assert r["batch_ingest_us"]["count"] > 0 and r["chunk_roundtrip_ms"]["count"] > 0
     assert r["shared_memory"]["leftover_services"] == [] and r["shared_memory"]["leftover_sims"] == 0
+    d = r["deploy"]  # the closed loop ran alongside, on the first round's map
+    assert d["failures"] == [] and d["runs"] >= 1 and d["steps"] >= 1000, d
+    assert d["loop_p50_us"] > 0 and d["policy_peak_rss_kib"] > 0, d
     assert iox.files() == [], iox.files()

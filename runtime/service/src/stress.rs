@@ -12,8 +12,9 @@
 //! - A monitor thread samples `/proc` every 100 ms for the simulator processes (children
 //!   of this process running `lumos_bridge.sim`) and keeps their peak RSS (`VmHWM`).
 //!
-//! TODO(deploy): the issue asks for a deployment loop running at the same time; it is
-//! added here once the lead's `lumos_service::deploy` module exists.
+//! - With `deploy` on, a second thread runs the closed loop ([`crate::deploy::deploy`]: a
+//!   simulator, the runtime's Û and a policy process, polite waits) on the first round's
+//!   map, episode after episode, for as long as the calibrations run.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -25,6 +26,7 @@ use serde::Serialize;
 
 use crate::actions::ActionPlan;
 use crate::calibrate::{calibrate_probed, CalibrateConfig, CalibrateError, NoProgress};
+use crate::deploy::{deploy, DeployConfig, Engine, Rows, WaitMode};
 use crate::project::Project;
 use crate::sampler::{Accounting, Rejected};
 use crate::transport::services_with_prefix;
@@ -50,6 +52,8 @@ pub struct StressConfig {
     pub seed: u64,
     /// Directory for the rounds' maps.
     pub out_dir: PathBuf,
+    /// Run the deployment loop at the same time.
+    pub deploy: bool,
 }
 
 /// Errors of [`stress`].
@@ -131,6 +135,9 @@ pub struct Memory {
     pub runtime_rss_after_first_kib: u64,
     /// Runtime RSS after the last round.
     pub runtime_rss_end_kib: u64,
+    /// Runtime RSS after each round (a leak shows as a steady climb, allocator warm-up as
+    /// a plateau).
+    pub runtime_rss_by_round_kib: Vec<u64>,
     /// Largest peak RSS of any simulator process.
     pub sim_peak_rss_kib: u64,
     /// Mean over simulator processes of their peak RSS.
@@ -195,10 +202,40 @@ pub struct StressReport {
     pub memory: Memory,
     /// Shared memory and processes.
     pub shared_memory: SharedMemory,
-    /// Largest `undo_error_max` of a round (the maps stay meaningful under load).
+    /// Largest `undo_error_max` of a round (at the default budget H = d_T + 1 the Rotated
+    /// maps are exactly determined and poor, see docs/CALIBRATION.md; the figure is here to
+    /// show the fits ran, not their quality).
     pub worst_undo_error_max: Option<f64>,
-    /// The deployment loop under load: not run yet (needs `lumos_service::deploy`).
-    pub deploy: Option<String>,
+    /// The deployment loop run alongside (`None` when off).
+    pub deploy: Option<DeployLoad>,
+}
+
+/// What the deployment loop did while the calibrations ran.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct DeployLoad {
+    /// `lumos deploy` runs completed (each: a simulator and a policy process started, two
+    /// episodes stepped, both shut down).
+    pub runs: u64,
+    /// Runs that failed, with their one-line errors (must be empty).
+    pub failures: Vec<String>,
+    /// Episodes completed.
+    pub episodes: u64,
+    /// Closed-loop steps completed.
+    pub steps: u64,
+    /// Mean episode return of π_S∘Û over all episodes.
+    pub return_mean: f64,
+    /// Runtime hop (observation in → lifted out), median over runs of each run's p50, µs.
+    pub runtime_hop_p50_us: f64,
+    /// Runtime hop, worst run's p99, µs.
+    pub runtime_hop_p99_us: f64,
+    /// Whole loop (sim → runtime → policy → sim), median over runs of each run's p50, µs.
+    pub loop_p50_us: f64,
+    /// Whole loop, worst run's p99, µs.
+    pub loop_p99_us: f64,
+    /// Whole loop, largest step, µs.
+    pub loop_max_us: f64,
+    /// Peak RSS of a policy process, KiB.
+    pub policy_peak_rss_kib: u64,
 }
 
 fn status_kib(pid: &str, key: &str) -> Option<u64> {
@@ -207,8 +244,13 @@ fn status_kib(pid: &str, key: &str) -> Option<u64> {
     line[key.len()..].trim().trim_end_matches("kB").trim().parse().ok()
 }
 
-/// Simulator processes that are children of this process: pid → cmdline.
+/// Simulator processes that are children of this process.
 fn child_sims() -> Vec<u32> {
+    children_matching("lumos_bridge.sim")
+}
+
+/// Children of this process whose command line contains `needle`.
+fn children_matching(needle: &str) -> Vec<u32> {
     let me = std::process::id().to_string();
     let mut out = Vec::new();
     let Ok(dir) = std::fs::read_dir("/proc") else {
@@ -228,7 +270,7 @@ fn child_sims() -> Vec<u32> {
             continue;
         }
         let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-        if String::from_utf8_lossy(&cmd).contains("lumos_bridge.sim") {
+        if String::from_utf8_lossy(&cmd).contains(needle) {
             out.push(pid);
         }
     }
@@ -253,8 +295,9 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
     // Peak RSS of every simulator process seen, sampled from /proc.
     let stop = Arc::new(AtomicBool::new(false));
     let sim_peaks: Arc<Mutex<HashMap<u32, u64>>> = Arc::default();
+    let policy_peak = Arc::new(Mutex::new(0u64));
     let monitor = {
-        let (stop, peaks) = (Arc::clone(&stop), Arc::clone(&sim_peaks));
+        let (stop, peaks, policy_peak) = (Arc::clone(&stop), Arc::clone(&sim_peaks), Arc::clone(&policy_peak));
         std::thread::spawn(move || {
             while !stop.load(Ordering::Relaxed) {
                 for pid in child_sims() {
@@ -264,10 +307,18 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
                         *e = (*e).max(hwm);
                     }
                 }
+                for pid in children_matching("serve") {
+                    if let Some(hwm) = status_kib(&pid.to_string(), "VmHWM:") {
+                        let mut p = policy_peak.lock().unwrap_or_else(|e| e.into_inner());
+                        *p = (*p).max(hwm);
+                    }
+                }
                 std::thread::sleep(Duration::from_millis(100));
             }
         })
     };
+    let deploy_stop = Arc::new(AtomicBool::new(false));
+    let mut deploy_thread: Option<std::thread::JoinHandle<DeployAcc>> = None;
 
     let probe = LatencyProbe::default();
     let t0 = Instant::now();
@@ -276,6 +327,7 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
     let mut failures = Vec::new();
     let mut calibrations = 0u64;
     let mut rss_after_first = 0;
+    let mut rss_by_round = Vec::new();
     let mut stale = 0;
     let mut worst: Option<f64> = None;
     let mut round = 0u64;
@@ -325,11 +377,24 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
                 failures.push(format!("round {round}: {e}"));
             }
         }
+        rss_by_round.push(status_kib("self", "VmRSS:").unwrap_or(0));
         if round == 0 {
             rss_after_first = status_kib("self", "VmRSS:").unwrap_or(0);
+            if cfg.deploy {
+                // The loop runs on a copy of the first map: later rounds replace theirs.
+                let map = cfg.out_dir.join("deploy-map.json");
+                let copied = std::fs::copy(&c.out, &map);
+                let (project, stop, task) = (project.clone(), Arc::clone(&deploy_stop), cfg.task.clone());
+                deploy_thread = Some(std::thread::spawn(move || match copied {
+                    Ok(_) => deploy_loop(&project, &task, map, &stop),
+                    Err(e) => DeployAcc { failures: vec![format!("cannot copy the first map to {}: {e}", map.display())], ..DeployAcc::default() },
+                }));
+            }
         }
         round += 1;
     }
+    deploy_stop.store(true, Ordering::Relaxed);
+    let deploy_acc = deploy_thread.map(|t| t.join().unwrap_or_else(|_| DeployAcc { failures: vec!["deployment thread panicked".into()], ..DeployAcc::default() }));
     let elapsed = t0.elapsed().as_secs_f64();
     // Simulators exit on their shutdown job; give stragglers a moment before counting.
     let mut leftover_sims = child_sims().len();
@@ -378,14 +443,107 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
             runtime_peak_rss_kib: status_kib("self", "VmHWM:").unwrap_or(0),
             runtime_rss_after_first_kib: rss_after_first,
             runtime_rss_end_kib: status_kib("self", "VmRSS:").unwrap_or(0),
+            runtime_rss_by_round_kib: rss_by_round,
             sim_peak_rss_kib: peaks.values().copied().max().unwrap_or(0),
             sim_mean_peak_rss_kib: if peaks.is_empty() { 0 } else { peaks.values().sum::<u64>() / peaks.len() as u64 },
             sim_processes: peaks.len(),
         },
         shared_memory: SharedMemory { dev_shm_before: shm_before, dev_shm_after: dev_shm_count(), leftover_services, leftover_sims, stale_nodes_cleaned: stale },
         worst_undo_error_max: worst,
-        deploy: None,
+        deploy: deploy_acc.map(|a| a.finish(*policy_peak.lock().unwrap_or_else(|e| e.into_inner()))),
     })
+}
+
+#[derive(Debug, Default)]
+struct DeployAcc {
+    runs: u64,
+    failures: Vec<String>,
+    episodes: u64,
+    steps: u64,
+    return_sum: f64,
+    hop_p50: Vec<f64>,
+    hop_p99: f64,
+    loop_p50: Vec<f64>,
+    loop_p99: f64,
+    loop_max: f64,
+}
+
+impl DeployAcc {
+    fn finish(mut self, policy_peak_rss_kib: u64) -> DeployLoad {
+        let median = |v: &mut Vec<f64>| {
+            if v.is_empty() {
+                return 0.0;
+            }
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        DeployLoad {
+            runs: self.runs,
+            failures: self.failures,
+            episodes: self.episodes,
+            steps: self.steps,
+            return_mean: if self.episodes > 0 { self.return_sum / self.episodes as f64 } else { 0.0 },
+            runtime_hop_p50_us: median(&mut self.hop_p50),
+            runtime_hop_p99_us: self.hop_p99,
+            loop_p50_us: median(&mut self.loop_p50),
+            loop_p99_us: self.loop_p99,
+            loop_max_us: self.loop_max,
+            policy_peak_rss_kib,
+        }
+    }
+}
+
+/// Deployment runs of π_S∘Û on `task` with `map`, back to back until `stop`.
+fn deploy_loop(project: &Project, task: &str, map: PathBuf, stop: &AtomicBool) -> DeployAcc {
+    let cfg = DeployConfig {
+        task: task.to_string(),
+        target_env: None,
+        source: None,
+        undo: Some(map),
+        episodes: 2,
+        worlds: 1,
+        seed: 0,
+        // Polite: on 2 cores a spinning loop would take a core from the calibrations.
+        wait: WaitMode::Polite,
+        pin: false,
+        engine: Engine::Native,
+        rows: Rows { source: false, lifted: true, raw: false },
+        threads: 1,
+        max_episode_steps: 0,
+        stall_timeout: Duration::from_secs(60),
+    };
+    let mut acc = DeployAcc::default();
+    let mut seed = 0;
+    // At least one run, however short the stress: the loop is part of what is measured.
+    loop {
+        let run = DeployConfig { seed, ..cfg.clone() };
+        seed += 1;
+        match deploy(project, &run) {
+            Ok(r) => {
+                acc.runs += 1;
+                for row in &r.rows {
+                    acc.episodes += row.episodes as u64;
+                    acc.steps += row.steps;
+                    acc.return_sum += row.returns.iter().sum::<f64>();
+                    acc.hop_p50.push(row.runtime_hop.p50_us);
+                    acc.hop_p99 = acc.hop_p99.max(row.runtime_hop.p99_us);
+                    acc.loop_p50.push(row.whole_loop.p50_us);
+                    acc.loop_p99 = acc.loop_p99.max(row.whole_loop.p99_us);
+                    acc.loop_max = acc.loop_max.max(row.whole_loop.max_us);
+                }
+            }
+            Err(e) => {
+                acc.failures.push(format!("deploy run {}: {e}", seed - 1));
+                if acc.failures.len() >= 3 && acc.runs == 0 {
+                    break; // the loop cannot run on this setup; reported, not retried forever
+                }
+            }
+        }
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+    }
+    acc
 }
 
 #[cfg(test)]

@@ -38,6 +38,9 @@ pub struct Args {
     /// Directory for the rounds' maps (default: a temporary directory).
     #[arg(long)]
     out_dir: Option<PathBuf>,
+    /// Do not run the deployment loop (π_S∘Û in the closed loop) alongside the calibrations.
+    #[arg(long)]
+    no_deploy: bool,
     /// Python interpreter for the simulators (default: .venv/bin/python).
     #[arg(long)]
     python: Option<PathBuf>,
@@ -80,7 +83,13 @@ fn print_table(r: &StressReport) {
         ("simulator RSS", format!("peak {} KiB, mean peak {} KiB ({} processes)", r.memory.sim_peak_rss_kib, r.memory.sim_mean_peak_rss_kib, r.memory.sim_processes)),
         ("/dev/shm iox2_*", format!("{} before, {} after (whole machine)", r.shared_memory.dev_shm_before, r.shared_memory.dev_shm_after)),
         ("leftovers", format!("{} services, {} simulators ({})", r.shared_memory.leftover_services.len(), r.shared_memory.leftover_sims, ok(r.shared_memory.leftover_services.is_empty() && r.shared_memory.leftover_sims == 0))),
-        ("deploy loop", r.deploy.clone().unwrap_or_else(|| "not run (no deployment loop yet)".into())),
+        ("deploy loop", match &r.deploy {
+            None => "off (--no-deploy)".into(),
+            Some(d) => format!(
+                "{} runs ({} failed), {} episodes, {} steps, return {:.0}; loop p50 {:.0} us, p99 {:.0} us, max {:.0} us; runtime hop p50 {:.1} us, p99 {:.0} us; policy RSS {} KiB",
+                d.runs, d.failures.len(), d.episodes, d.steps, d.return_mean, d.loop_p50_us, d.loop_p99_us, d.loop_max_us, d.runtime_hop_p50_us, d.runtime_hop_p99_us, d.policy_peak_rss_kib
+            ),
+        }),
     ];
     for (k, v) in rows {
         println!("{k:>18}  {v}");
@@ -101,6 +110,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         threads_per_sim: args.threads,
         seed: args.seed,
         out_dir: out_dir.clone(),
+        deploy: !args.no_deploy,
     };
     let quiet = args.json;
     let report = stress(&project, &cfg, &|line| {
@@ -117,9 +127,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         print_table(&report);
     }
-    let clean = report.failures.is_empty() && report.dropped == 0 && report.shared_memory.leftover_services.is_empty() && report.shared_memory.leftover_sims == 0;
+    let deploy_failures = report.deploy.as_ref().map_or(0, |d| d.failures.len());
+    let clean = report.failures.is_empty() && deploy_failures == 0 && report.dropped == 0 && report.shared_memory.leftover_services.is_empty() && report.shared_memory.leftover_sims == 0;
     if !clean {
-        anyhow::bail!("stress run found problems: {} failed calibrations, {} dropped samples, {} leftover services, {} leftover simulators", report.failures.len(), report.dropped, report.shared_memory.leftover_services.len(), report.shared_memory.leftover_sims);
+        let first = report.failures.first().or(report.deploy.as_ref().and_then(|d| d.failures.first())).cloned().unwrap_or_default();
+        anyhow::bail!(
+            "stress run found problems: {} failed calibrations, {deploy_failures} failed deployments, {} dropped samples, {} leftover services, {} leftover simulators (first failure: {first})",
+            report.failures.len(), report.dropped, report.shared_memory.leftover_services.len(), report.shared_memory.leftover_sims
+        );
     }
     Ok(())
 }
