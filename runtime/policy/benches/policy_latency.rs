@@ -41,9 +41,12 @@ fn observations(p: &NativePolicy) -> Vec<f32> {
     out
 }
 
+/// One layer of [`NaiveMlp`]: rows, cols, row-major weights, bias, activation.
+type NaiveLayer = (usize, usize, Vec<f32>, Vec<f32>, Activation);
+
 /// The forward a researcher would write first: row-major weights, a dot product per row.
 struct NaiveMlp {
-    layers: Vec<(usize, usize, Vec<f32>, Vec<f32>, Activation)>,
+    layers: Vec<NaiveLayer>,
     mean: Vec<f32>,
     inv_std: Vec<f32>,
 }
