@@ -2,3 +2,4 @@ mod accumulate;
 mod fit;
 mod map_file;
 mod util;
+mod map_file_mlp;
