@@ -20,6 +20,9 @@ struct Cli {
 enum Command {
     /// Fit an undo map for a target task from matched open-loop feature sums.
     Calibrate(cmd::calibrate::Args),
+    /// Benchmarks, each against its baseline in the same run (fit, calibrate, deploy, render).
+    #[command(subcommand)]
+    Bench(cmd::bench::Cmd),
     /// Run the lifted policy π_S∘Û on the target task in the closed loop: returns and latency.
     Deploy(cmd::deploy::Args),
     /// Evaluate or serve a shipped source policy.
@@ -35,6 +38,7 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Calibrate(a) => cmd::calibrate::run(a),
+        Command::Bench(c) => cmd::bench::run(c),
         Command::Deploy(a) => cmd::deploy::run(a),
         Command::Policy(c) => cmd::policy::run(c),
         Command::Tasks(a) => cmd::tasks::run(a),

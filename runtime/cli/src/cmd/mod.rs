@@ -1,4 +1,5 @@
 //! One module per subcommand.
+pub mod bench;
 pub mod calibrate;
 pub mod calibrate_mlp;
 pub mod deploy;
