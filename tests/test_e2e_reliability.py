@@ -298,6 +298,34 @@ def test_foreign_simulator_joining_a_running_service_is_kept_out(tmp_path):
     assert_balanced(r)
 
 
+def test_policy_process_dying_during_deploy_stops_the_loop_safely(tmp_path):
+    # kill -9 of the policy process mid-episode: the loop must stop within a bounded time
+    # with one clear line, and leave no simulator behind.
+    proc = subprocess.Popen([str(BIN), "deploy", "--task", "rotated-swimmer",
+                             "--undo", str(ROOT / "models/maps/matched-budget/rotated-swimmer.json"),
+                             "--episodes", "200", "--rows", "lifted", "--wait", "polite"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+
+    def policy_pids():
+        out = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "policy serve"],
+                             capture_output=True, text=True).stdout.split()
+        return [int(p) for p in out]
+
+    policy = wait_for(policy_pids, 60, "the policy process")
+    sims = wait_for(lambda: children(proc.pid), 60, "the deploy simulator")
+    time.sleep(2.0)  # mid-episode
+    assert proc.poll() is None, "the deployment ended before the fault; nothing was tested"
+    t_kill = time.monotonic()
+    os.kill(policy[0], signal.SIGKILL)
+    out, err = proc.communicate(timeout=60)
+    stopped_after = time.monotonic() - t_kill
+    assert stopped_after < 35, stopped_after
+    res = subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+    line = one_line_error(res)
+    assert "polic" in line, line
+    wait_for(lambda: not any(alive(p) for p in sims), 15, "the deploy simulator to exit")
+
+
 # --- bad input ----------------------------------------------------------------------------
 
 def test_truncated_policy_file(tmp_path):
