@@ -122,7 +122,7 @@ def checkpoint_done(path: Path) -> int:
 
 # --- kill -9 of the runtime, resume from the checkpoint -----------------------------------
 
-CAL = ["--task", "rotated-halfcheetah", "--rollouts", "800", "--source-rollouts", "800",
+CAL = ["--task", "rotated-halfcheetah", "--rollouts", "1200", "--source-rollouts", "1200",
        "--horizon", "30", "--chunk-worlds", "20", "--seed", "4", "--threads", "1"]
 
 
@@ -142,11 +142,11 @@ def test_killed_runtime_resumes_from_its_checkpoint_without_losing_or_double_cou
                              "--checkpoint", str(ck), "--checkpoint-every", "3"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=iox.cwd)
     sims = wait_for(lambda: (lambda c: c if len(c) == 2 else None)(children(proc.pid)), 60, "2 simulators")
-    wait_for(lambda: checkpoint_done(ck) >= 12, 120, "a checkpoint with 12 chunks")
+    wait_for(lambda: checkpoint_done(ck) >= 12, 120, "a checkpoint with 12 chunks", step=0.01)
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=30)
     done_at_kill = checkpoint_done(ck)
-    total_chunks = 2 * 800 // 20
+    total_chunks = 2 * 1200 // 20
     assert done_at_kill < total_chunks, "the run finished before it was killed; nothing was tested"
     # The orphaned simulators watch their parent and exit by themselves.
     wait_for(lambda: not any(alive(p) for p in sims), 15, f"orphaned simulators {sims} to exit")
@@ -158,10 +158,10 @@ def test_killed_runtime_resumes_from_its_checkpoint_without_losing_or_double_cou
     carried = r["carried_over"]
     assert carried["chunks"] >= done_at_kill
     assert 0 < carried["target_samples"] < ref["target_samples"]
-    assert r["target_samples"] == ref["target_samples"] == 800 * 30
-    assert r["target"]["rollouts"] == 800
-    assert r["source_samples"] == ref["source_samples"] == 800 * 30
-    assert r["target"]["sent"] == 800 * 30
+    assert r["target_samples"] == ref["target_samples"] == 1200 * 30
+    assert r["target"]["rollouts"] == 1200
+    assert r["source_samples"] == ref["source_samples"] == 1200 * 30
+    assert r["target"]["sent"] == 1200 * 30
     assert_balanced(r)
     a = np.asarray(json.loads((tmp_path / "ref.json").read_text())["a"])
     b = np.asarray(json.loads(hurt.read_text())["a"])
@@ -276,12 +276,14 @@ def test_foreign_simulator_joining_a_running_service_is_kept_out(tmp_path):
     # service, once as a second sim 0 and once as an unknown sim id: it is refused at the
     # door with its own one-line error, and the run ends with exactly its own samples.
     run_id = f"rel{os.getpid()}foreign"
-    proc = subprocess.Popen([str(BIN), "calibrate", "--task", "rotated-swimmer", "--rollouts", "1500",
+    ck = tmp_path / "c.ckpt"
+    proc = subprocess.Popen([str(BIN), "calibrate", "--task", "rotated-swimmer", "--rollouts", "4000",
                              "--horizon", "40", "--chunk-worlds", "20", "--threads", "1", "--run-id", run_id,
-                             "--json", "--out", str(tmp_path / "a.json")],
+                             "--json", "--out", str(tmp_path / "a.json"), "--checkpoint", str(ck),
+                             "--checkpoint-every", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    wait_for(lambda: children(proc.pid), 60, "the runtime's simulator")
-    time.sleep(1.0)
+    # A first checkpoint means the handshake is over: the run's own simulator holds its slot.
+    wait_for(lambda: checkpoint_done(ck) >= 1, 120, "sampling to start", step=0.02)
     env = dict(os.environ, PYTHONPATH=str(ROOT / "sim_bridge"))
     for sim_id, why in (("0", "that slot is taken by a running simulator"), ("7", "the run has no such simulator slot")):
         intruder = subprocess.run([str(PYTHON), "-m", "lumos_bridge.sim", "--run-id", run_id, "--sim-id", sim_id,
@@ -294,7 +296,7 @@ def test_foreign_simulator_joining_a_running_service_is_kept_out(tmp_path):
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     r = json.loads(out)
-    assert r["target_samples"] == 1500 * 40 and r["dead_simulators"] == []
+    assert r["target_samples"] == 4000 * 40 and r["dead_simulators"] == []
     assert_balanced(r)
 
 

@@ -537,6 +537,12 @@ impl Session {
             if h.magic != MAGIC || h.version != WIRE_VERSION || (h.sim_id as usize) >= self.cfg.sims {
                 continue;
             }
+            // Only the processes this session spawned take part: a simulator started by hand
+            // on the run's services (which may have grabbed a slot before its owner
+            // subscribed) is ignored, and the slot's owner then exits with its own message.
+            if h.pid != 0 && h.pid != self.fleet.pid(h.sim_id as usize) {
+                continue;
+            }
             self.check_seq(&h)?;
             match BatchKind::from_raw(h.kind) {
                 Some(BatchKind::Hello) => {}
