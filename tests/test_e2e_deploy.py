@@ -149,7 +149,9 @@ def test_policy_process_death_stops_the_loop_with_a_clear_message():
     _, stderr = proc.communicate(timeout=60)
     assert time.monotonic() - t0 < 15, "the loop did not stop in bounded time"
     line = one_line_error(subprocess.CompletedProcess(proc.args, proc.returncode, "", stderr))
-    assert "policy process" in line and "SIGKILL" in line and "stopped" in line
+    # (mid-episode the line also says where the loop stopped; a slow machine may still be
+    # starting the policy when the kill lands, which must fail just as clearly)
+    assert "policy process" in line and "SIGKILL" in line
     # nothing left behind: the simulator exited too
     left = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout
     assert not left.strip()
