@@ -83,6 +83,15 @@ class Iox:
         return found
 
 
+@pytest.fixture
+def iox(tmp_path):
+    ns = Iox(tmp_path)
+    yield ns
+    # The namespace's persistent `.global_mgmt` segment goes with the test.
+    for p in Path("/dev/shm").glob(f"{ns.prefix}*.global_mgmt"):
+        p.unlink(missing_ok=True)
+
+
 def children(pid: int) -> list[int]:
     out = subprocess.run(["pgrep", "-P", str(pid), "-f", "lumos_bridge.sim"],
                          capture_output=True, text=True).stdout.split()
@@ -126,13 +135,12 @@ CAL = ["--task", "rotated-halfcheetah", "--rollouts", "1200", "--source-rollouts
        "--horizon", "30", "--chunk-worlds", "20", "--seed", "4", "--threads", "1"]
 
 
-def test_killed_runtime_resumes_from_its_checkpoint_without_losing_or_double_counting(tmp_path):
+def test_killed_runtime_resumes_from_its_checkpoint_without_losing_or_double_counting(tmp_path, iox):
     # Reference: a fault-free run. Then the same run is killed with SIGKILL once its
     # checkpoint holds some chunks, its simulators must exit on their own (and, being the
     # last users, remove the dead runtime's services), and a run with --resume — on other
     # --sims, so other chunks — must end with exactly the reference's samples and (to float
     # summation order) its map, leaving no shared-memory file behind.
-    iox = Iox(tmp_path)
     ref = ok_json(lumos("calibrate", *CAL, "--sims", "2", "--json", "--out", str(tmp_path / "ref.json"), cwd=iox.cwd))
     assert iox.files() == [], iox.files()
 
@@ -222,12 +230,11 @@ def test_corrupt_or_truncated_checkpoints_are_refused(tmp_path):
 
 # --- shared memory and run ids ------------------------------------------------------------
 
-def test_stale_shared_memory_of_a_crashed_run_is_cleaned_at_start(tmp_path):
+def test_stale_shared_memory_of_a_crashed_run_is_cleaned_at_start(tmp_path, iox):
     # The runtime and all its simulators die at once (kill -9 of the whole run, as an OOM
     # kill or a container stop would): nobody is left to clean up, so the run's nodes,
     # services and /dev/shm segments stay. The next run must remove them before it starts,
     # and finish leaving nothing of either run behind.
-    iox = Iox(tmp_path)
     args = ["calibrate", "--task", "rotated-swimmer", "--rollouts", "3000", "--horizon", "30",
             "--chunk-worlds", "20", "--threads", "1", "--sims", "2", "--json"]
     proc = subprocess.Popen([str(BIN), *args, "--out", str(tmp_path / "a.json")],
@@ -412,10 +419,9 @@ def test_stress_out_of_range_flags(flags, needle):
 
 # --- stress -------------------------------------------------------------------------------
 
-def test_stress_smoke(tmp_path):
+def test_stress_smoke(tmp_path, iox):
     # A short stress: 4 simulators, calibrations back to back for a few seconds. The long
     # run (10 minutes) is a command, recorded in docs/RELIABILITY.md, not a CI step.
-    iox = Iox(tmp_path)
     r = ok_json(lumos("stress", "--sims", "4", "--duration", "2s", "--task", "rotated-swimmer",
                       "--rollouts", "64", "--horizon", "12", "--chunk-worlds", "8", "--json",
                       "--out-dir", str(tmp_path / "maps"), cwd=iox.cwd))
