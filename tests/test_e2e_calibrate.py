@@ -198,8 +198,10 @@ def test_killed_simulator_is_replaced_without_losing_or_double_counting(tmp_path
     common = ["--task", "rotated-halfcheetah", "--rollouts", "1200", "--source-rollouts", "1200",
               "--horizon", "40", "--chunk-worlds", "40", "--seed", "4", "--json"]
     ref = calibrate_json(*common[:-1], "--sims", "3", "--threads", "1", "--out", str(tmp_path / "ref.json"))
+    ckpt = tmp_path / "hurt.ckpt"  # appears once the first chunk is in: sampling has begun
     proc = subprocess.Popen([str(BIN), "calibrate", *common, "--sims", "3", "--threads", "1",
-                             "--out", str(tmp_path / "hurt.json")],
+                             "--out", str(tmp_path / "hurt.json"), "--checkpoint", str(ckpt),
+                             "--checkpoint-every", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     victim = None
     deadline = time.monotonic() + 60
@@ -210,7 +212,11 @@ def test_killed_simulator_is_replaced_without_losing_or_double_counting(tmp_path
             victim = int(sorted(out)[1])
         time.sleep(0.05)
     assert victim is not None, "simulators did not start"
-    time.sleep(1.5)  # let it take chunks and send part of them
+    # Kill only once sampling is under way (every simulator then holds chunks): a fixed
+    # delay killed it during start-up on a loaded machine, which is a different fault.
+    while not ckpt.exists() and time.monotonic() < deadline + 120 and proc.poll() is None:
+        time.sleep(0.02)
+    assert ckpt.exists(), "no chunk completed"
     os.kill(victim, signal.SIGKILL)
     stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr
