@@ -7,7 +7,7 @@
 #   lumos calibrate --task polar-halfcheetah --method mlp --seed S --epochs 200 --final-epochs 100 --device cpu --checkpoint ck_sS.bin
 # and runtime/mlp/scripts/bench_torch.py; then run this script from the repo root there.
 set -u
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/../../.."  # the repo root
 TL=$(python3 -c 'import torch,os;print(os.path.dirname(torch.__file__))')/lib
 export LD_LIBRARY_PATH=$TL LD_PRELOAD=$TL/libtorch_cuda.so
 B=runs/mlp_gpu/bench_train
