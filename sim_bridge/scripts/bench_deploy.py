@@ -84,17 +84,27 @@ def recv_msg(sock: socket.socket):
     return pickle.loads(recv_exact(sock, n))
 
 
-def serve_undo(path_in: str, path_out: str, a: np.ndarray, b: np.ndarray, result: str) -> None:
+def listen(path: str) -> socket.socket:
     srv = socket.socket(socket.AF_UNIX)
-    srv.bind(path_in)
+    srv.bind(path)
     srv.listen(1)
+    return srv
+
+
+def connect(path: str) -> socket.socket:
+    """Connects to `path`, retrying until the process that listens there is up."""
     out = socket.socket(socket.AF_UNIX)
     while True:
         try:
-            out.connect(path_out)
-            break
+            out.connect(path)
+            return out
         except OSError:
             time.sleep(0.01)
+
+
+def serve_undo(path_in: str, path_out: str, a: np.ndarray, b: np.ndarray, result: str) -> None:
+    srv = listen(path_in)
+    out = connect(path_out)
     conn, _ = srv.accept()
     hops = []
     try:
@@ -115,16 +125,8 @@ def serve_policy(path_in: str, path_out: str, source: str, low, high) -> None:
     from lumos_bridge.policy import SourcePolicy
 
     pol = SourcePolicy(source, np.asarray(low), np.asarray(high))
-    srv = socket.socket(socket.AF_UNIX)
-    srv.bind(path_in)
-    srv.listen(1)
-    out = socket.socket(socket.AF_UNIX)
-    while True:
-        try:
-            out.connect(path_out)
-            break
-        except OSError:
-            time.sleep(0.01)
+    srv = listen(path_in)
+    out = connect(path_out)
     conn, _ = srv.accept()
     while True:
         x = recv_msg(conn)
@@ -144,22 +146,14 @@ def socket_loop(task: str, a: np.ndarray, b: np.ndarray, steps: int, episode_ste
     d = tempfile.mkdtemp()
     p_undo, p_pol, p_sim = (os.path.join(d, n) for n in ("undo", "policy", "sim"))
     hop_file = os.path.join(d, "hops.npy")
-    srv = socket.socket(socket.AF_UNIX)
-    srv.bind(p_sim)
-    srv.listen(1)
+    srv = listen(p_sim)
     src = json.loads((ROOT / "models/tasks" / f"{task}.json").read_text())["source"]
     procs = [Process(target=serve_policy, args=(p_pol, p_sim, src, sim.act_low, sim.act_high)),
              Process(target=serve_undo, args=(p_undo, p_pol, a, b, hop_file))]
     for p in procs:
         p.start()
     conn, _ = srv.accept()  # the policy process connected to us
-    out = socket.socket(socket.AF_UNIX)
-    while True:
-        try:
-            out.connect(p_undo)
-            break
-        except OSError:
-            time.sleep(0.01)
+    out = connect(p_undo)
     obs = sim.reset([(seed, 7, 0)])
     lat = np.empty(steps)
     ret = 0.0
