@@ -213,6 +213,8 @@ class ProgressCallback(BaseCallback):
     def _on_training_start(self) -> None:
         self.t0 = time.time()
         self.start_steps = self.num_timesteps
+        # a resumed run starts mid-way: log on the next multiple, not once per step until caught up
+        self.next_log = (self.num_timesteps // self.log_every + 1) * self.log_every
 
     def steps_per_s(self) -> float:
         return (self.num_timesteps - self.start_steps) / max(time.time() - self.t0, 1e-9)
