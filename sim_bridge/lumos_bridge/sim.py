@@ -9,7 +9,8 @@ Protocol (contract in `wire.py`, mirrored in `runtime/wire`):
   1. open the run's observation service (created by the runtime) and this simulator's job
      service; publish a HELLO batch (dimensions + action bounds);
   2. for every OPEN_LOOP job chunk: simulate `num_worlds` rollouts, publish the observations
-     as OBS batches of at most MAX_BATCH_ELEMS floats, written straight into the loaned
+     as OBS batches of whole steps (grouped up to PREFERRED_BATCH_ELEMS floats, one step at
+     most MAX_BATCH_ELEMS), written straight into the loaned
      shared-memory sample, then a CHUNK_DONE batch; a failure becomes an ERROR batch;
   3. on SHUTDOWN (or when the runtime process disappears) publish BYE and exit.
 
@@ -66,6 +67,16 @@ def parse_args(argv: list[str] | None = None) -> Args:
                    help="print env steps/s to stderr every N seconds (0: never)")
     ns = p.parse_args(argv)
     return Args(**vars(ns))
+
+
+def _steps_per_batch(n: int, d: int) -> int:
+    """Steps of an n-world, d-dim chunk per OBS batch: grouped up to PREFERRED_BATCH_ELEMS;
+    a single step above MAX_BATCH_ELEMS cannot be sent (the runtime sizes chunks below it)."""
+    if n * d > wire.MAX_BATCH_ELEMS:
+        raise ValueError(f"one step of {n} worlds x {d} floats exceeds the batch limit of "
+                         f"{wire.MAX_BATCH_ELEMS} floats: use chunks of at most "
+                         f"{wire.MAX_BATCH_ELEMS // max(d, 1)} worlds")
+    return max(1, wire.PREFERRED_BATCH_ELEMS // max(n * d, 1))
 
 
 class FatalError(Exception):
@@ -182,7 +193,7 @@ class SimProcess:
     def _send_obs(self, job, obs: np.ndarray) -> None:
         """Publishes obs (horizon, n, d) in step slices, written straight into shared memory."""
         horizon, n, d = obs.shape
-        steps_per_batch = max(1, wire.MAX_BATCH_ELEMS // max(n * d, 1))
+        steps_per_batch = _steps_per_batch(n, d)
         for s in range(0, horizon, steps_per_batch):
             k = min(steps_per_batch, horizon - s)
             header = self._header(wire.BATCH_OBS, job.role, job,
@@ -192,7 +203,7 @@ class SimProcess:
     def _send_obs_streamed(self, job, base, linear, actions: np.ndarray) -> None:
         """Publishes a chunk from a backend with `iter_open_loop` (the warp backend): each env
         step's float32 rows go straight into the loaned sample (after the target's linear
-        map, in float32, when `linear` = (R^T, c)), up to MAX_BATCH_ELEMS floats per sample;
+        map, in float32, when `linear` = (R^T, c)), up to PREFERRED_BATCH_ELEMS floats per sample;
         no (horizon, n, d) array is assembled. If the simulator raises (e.g. a contact
         overflow), the partly written sample is dropped unsent and the error propagates."""
         n, horizon = int(job.num_worlds), int(job.horizon)
@@ -200,7 +211,7 @@ class SimProcess:
         seeds = np.empty((n, 4), np.uint64)
         seeds[:, 0], seeds[:, 1], seeds[:, 2] = job.seed, job.role, job.job_id
         seeds[:, 3] = np.arange(job.rollout_begin, job.rollout_begin + n, dtype=np.uint64)
-        steps_per_batch = max(1, wire.MAX_BATCH_ELEMS // max(n * d, 1))
+        steps_per_batch = _steps_per_batch(n, d)
         sample = view = None
         s0 = 0
         for t, rows in base.iter_open_loop(actions, seeds, horizon):

@@ -176,7 +176,7 @@ def socket_loop(task: str, a: np.ndarray, b: np.ndarray, steps: int, episode_ste
 # --- lumos ----------------------------------------------------------------------------------
 def lumos_loop(task: str, undo: str, steps: int, episode_steps: int, mode: str, seed: int) -> dict:
     episodes = max(1, steps // episode_steps)
-    cmd = [str(ROOT / "target/release/lumos"), "deploy", "--task", task, "--undo", undo, "--rows", "lifted",
+    cmd = [os.environ.get("LUMOS_BIN", str(ROOT / "target/release/lumos")), "deploy", "--task", task, "--undo", undo, "--rows", "lifted",
            "--episodes", str(episodes), "--max-episode-steps", str(episode_steps), "--wait", mode,
            "--seed", str(seed), "--json"]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)

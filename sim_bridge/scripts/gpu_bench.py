@@ -23,7 +23,7 @@ medians reported:
 * cpu_e2e: the same calibration on the CPU backend, --cpu-sims simulator processes of
   --cpu-threads-per-sim MuJoCo threads (16 cores: 16 x 1), default chunks.
 Horizons (flags): HalfCheetah 15 steps x 2 sequences (30 equations for 18 unknowns per row),
-Ant 8 x 14 (112 for 106); see docs/WARP.md for why (the runtime's chunk caps).
+Ant 8 x 14 (112 for 106): short horizons keep one repeat within --e2e-seconds.
 
 Measured per model (default halfcheetah, ant) and nworld (default 1024 4096 8192 16384
 32768), open loop, one uniform-random action sequence for all worlds, seeded reset states:
@@ -72,11 +72,13 @@ E2E_TASKS = {"halfcheetah": ("rotated-halfcheetah", 15, 2, 17), "ant": ("rotated
 
 
 def runtime_chunk_cap(horizon: int, dim: int) -> int:
-    """The largest chunk `lumos calibrate` accepts today (runtime/service/src/calibrate.rs:
-    8 Mi floats per chunk, one env step of a chunk within one MAX_BATCH_ELEMS sample)."""
+    """The largest warp chunk `lumos calibrate` accepts (runtime/service/src/sampler.rs
+    `default_chunk_worlds`): one env step of a chunk within one MAX_BATCH_ELEMS sample; the
+    streamed warp path has no per-chunk memory cap (`horizon` is kept for the message)."""
     from lumos_bridge import wire
 
-    return min((8 << 20) // (horizon * dim), wire.MAX_BATCH_ELEMS // dim)
+    del horizon
+    return wire.MAX_BATCH_ELEMS // dim
 
 
 def log(*a):

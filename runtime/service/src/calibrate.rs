@@ -484,7 +484,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
         rollouts: cfg.rollouts,
         source_rollouts: cfg.source_rollouts,
         first_rollout: 0,
-        chunk_worlds: default_chunk_worlds(horizon, d_t.max(d_s), per_sim, cfg.chunk_worlds),
+        chunk_worlds: default_chunk_worlds(horizon, d_t.max(d_s), per_sim, cfg.chunk_worlds, cfg.backend == "warp"),
     };
     let mut sink = LinSink::new(cfg.sequences, horizon, d_t, d_s);
     let (state, todo, carried) = match resumed {

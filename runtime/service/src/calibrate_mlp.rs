@@ -523,7 +523,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         rollouts: base.rollouts,
         source_rollouts: base.source_rollouts,
         first_rollout: 0,
-        chunk_worlds: default_chunk_worlds(horizon, d_t.max(d_s), per_sim, base.chunk_worlds),
+        chunk_worlds: default_chunk_worlds(horizon, d_t.max(d_s), per_sim, base.chunk_worlds, base.backend == "warp"),
     };
     let run_meta = serde_json::json!({
         "task": task.label,

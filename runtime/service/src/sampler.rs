@@ -315,13 +315,23 @@ pub struct SamplingOutcome {
     pub dead: Vec<String>,
 }
 
-/// Default rollouts per chunk for observations of `max_dim` over `horizon` steps: at most
-/// 256, a chunk's observations within 8 Mi floats, one step within one batch, and every
+/// Default rollouts per chunk for observations of `max_dim` over `horizon` steps.
+///
+/// Always: one env step of a chunk within one batch (`MAX_BATCH_ELEMS`) and every
 /// simulator busy (`per_sim` rollouts of the role with most rollouts per simulator).
-pub fn default_chunk_worlds(horizon: usize, max_dim: usize, per_sim: usize, requested: Option<usize>) -> usize {
-    let by_memory = (8usize << 20) / (horizon * max_dim).max(1);
+/// `streamed` backends (warp) publish each env step straight from the device, so a chunk is
+/// one GPU batch and its default is the largest chunk allowed; the CPU backend builds a
+/// float64 (horizon, n, d) array per chunk, so its chunks stay within 8 Mi floats and 256
+/// rollouts.
+pub fn default_chunk_worlds(horizon: usize, max_dim: usize, per_sim: usize, requested: Option<usize>, streamed: bool) -> usize {
     let by_batch = MAX_BATCH_ELEMS / max_dim.max(1);
-    requested.unwrap_or(256).min(by_memory.max(1)).min(by_batch.max(1)).min(per_sim.max(1)).max(1)
+    let want = if streamed {
+        requested.unwrap_or(usize::MAX)
+    } else {
+        let by_memory = (8usize << 20) / (horizon * max_dim).max(1);
+        requested.unwrap_or(256).min(by_memory.max(1))
+    };
+    want.min(by_batch.max(1)).min(per_sim.max(1)).max(1)
 }
 
 struct SimInfo {
@@ -844,5 +854,29 @@ impl Drop for Session {
             let _ = self.transport.send_job(sim, h, &[]);
         }
         self.fleet.wait_or_kill(Duration::from_secs(5));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cpu_chunks_stay_within_memory_and_256() {
+        // HalfCheetah, H = 17: 256 by default, the request honoured below the caps.
+        assert_eq!(default_chunk_worlds(17, 17, 10_000, None, false), 256);
+        assert_eq!(default_chunk_worlds(17, 17, 10_000, Some(1000), false), 1000);
+        // Fusion Ant: the (H, n, d) array caps it (8 Mi / (1050 × 1050) = 7).
+        assert_eq!(default_chunk_worlds(1050, 1050, 10_000, None, false), 7);
+        // Never more than a simulator's share.
+        assert_eq!(default_chunk_worlds(17, 17, 40, None, false), 40);
+    }
+
+    #[test]
+    fn streamed_chunks_are_one_gpu_batch() {
+        // Ant (d = 105) at 32768 worlds: one env step is 3.4 Mi floats, within MAX_BATCH_ELEMS.
+        assert_eq!(default_chunk_worlds(105, 105, 32_768, None, true), 32_768);
+        assert_eq!(default_chunk_worlds(105, 105, 1 << 20, None, true), MAX_BATCH_ELEMS / 105);
+        assert_eq!(default_chunk_worlds(8, 105, 1 << 20, Some(4096), true), 4096);
     }
 }

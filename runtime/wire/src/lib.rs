@@ -280,9 +280,14 @@ impl ServiceNames {
     }
 }
 
-/// Largest payload of one observation batch in `f32` elements (4 MiB); simulators split
-/// a chunk into step slices no larger than this.
-pub const MAX_BATCH_ELEMS: usize = 1 << 20;
+/// Largest payload of one observation batch in `f32` elements (16 MiB): one env step of a
+/// chunk must fit, which bounds a chunk's worlds at `MAX_BATCH_ELEMS / obs_dim` (GPU chunks
+/// of Ant, d = 105, need 32768 × 105 = 3.4 Mi).
+pub const MAX_BATCH_ELEMS: usize = 1 << 22;
+/// Simulators group consecutive steps of a chunk into one batch up to this many `f32`
+/// elements (4 MiB): large enough to amortise a send, small enough that the CPU backend's
+/// samples stay a few MiB (iceoryx2 segments grow by powers of two only when a batch needs it).
+pub const PREFERRED_BATCH_ELEMS: usize = 1 << 20;
 /// Subscriber buffer of the observation service, in batches.
 pub const OBS_BUFFER: usize = 16;
 /// `sim_id` of the policy process in the headers it publishes.
