@@ -79,7 +79,7 @@ class Args:
     """output directory; default runs/scratch/<task>-s<seed>"""
     eval_every: int = 25_000
     """env steps between evaluations (each also writes the checkpoint)"""
-    eval_episodes: int = 10
+    eval_episodes: int = 5
     eval_seed: int = 0
     """initial states of `lumos deploy --seed <eval-seed>`"""
     max_minutes: float = 0.0

@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# Scratch-PPO baselines of the sample-efficiency experiment: every task x seed in parallel,
+# one core each, for at most MINUTES minutes per call. Call it again with the same OUTDIR to
+# continue (every run resumes from its own checkpoint; finished runs exit at once).
+#
+#   bash sim_bridge/scripts/scratch_all.sh OUTDIR MINUTES
+#   TASKS="rotated-swimmer" SEEDS="0 1" STEPS=1000000 bash sim_bridge/scripts/scratch_all.sh runs/scratch 9
+#
+# Runs go to OUTDIR/<task>-s<seed>/ (curve.json, checkpoint, log.txt). Run i is pinned to core
+# i mod (number of cores) with one BLAS/OpenMP/torch thread, so 15 runs on 16 cores don't
+# oversubscribe. A run ends on its own at MINUTES minutes (saving first), so no kill is needed.
+set -euo pipefail
+if [ $# -ne 2 ]; then echo "usage: $0 OUTDIR MINUTES" >&2; exit 2; fi
+outdir=$1 minutes=$2
+case $minutes in ''|*[!0-9.]*) echo "scratch_all: MINUTES must be a number, got '$minutes'" >&2; exit 2;; esac
+cd "$(dirname "$0")/../.."
+python=${LUMOS_PYTHON:-.venv/bin/python}
+tasks=${TASKS:-rotated-swimmer rotated-halfcheetah fusion-halfcheetah polar-halfcheetah pixelcartpole}
+seeds=${SEEDS:-0 1 2}
+steps=${STEPS:-1000000}
+eval_every=${EVAL_EVERY:-25000}
+cores=$(nproc)
+mkdir -p "$outdir"
+i=0
+pids=()
+names=()
+for t in $tasks; do
+  for s in $seeds; do
+    run="$outdir/$t-s$s"
+    mkdir -p "$run"
+    core=$((i % cores))
+    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \
+      taskset -c "$core" "$python" sim_bridge/scripts/scratch_ppo.py --task "$t" --seed "$s" \
+        --total-timesteps "$steps" --eval-every "$eval_every" --out "$run" --resume \
+        --max-minutes "$minutes" >> "$run/log.txt" 2>&1 &
+    pids+=($!)
+    names+=("$t-s$s")
+    i=$((i + 1))
+  done
+done
+echo "scratch_all: ${#pids[@]} runs on $cores cores, up to $minutes min each -> $outdir"
+fail=0
+for k in "${!pids[@]}"; do
+  if ! wait "${pids[$k]}"; then echo "scratch_all: ${names[$k]} failed: $(tail -1 "$outdir/${names[$k]}/log.txt")" >&2; fail=1; fi
+done
+"$python" - "$outdir" <<'PY'
+import json, sys, pathlib
+for p in sorted(pathlib.Path(sys.argv[1]).glob("*/curve.json")):
+    c = json.loads(p.read_text())
+    last = c["points"][-1] if c["points"] else None
+    best = max((q["return_mean"] for q in c["points"]), default=float("nan"))
+    print(f"{p.parent.name:28s} {c['status']:8s} steps {c['steps']:>8d}  last {last['return_mean'] if last else float('nan'):9.1f}"
+          f"  best {best:9.1f}  wall {c['wall_s'] / 60:6.1f} min")
+PY
+exit $fail
