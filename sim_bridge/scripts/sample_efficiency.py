@@ -262,7 +262,8 @@ def summarize_task(task: str, recs: list[dict], curves: list[dict]) -> dict:
         res["scratch"]["steps_to_95"] = hit["steps"] if hit else (full[-1]["steps"] if full else 0)
         res["scratch"]["best_mean_return"] = max(p["return_mean"] for p in full) if full else None
     L, S = res["lumos"], res["scratch"]
-    if L.get("reached") and "reached" in S and L["samples_to_95"] > 0:
+    # a lower bound from a curve that never left step 0 says nothing: no ratio then
+    if L.get("reached") and "reached" in S and L["samples_to_95"] > 0 and S["steps_to_95"] > 0:
         res["ratio"] = S["steps_to_95"] / L["samples_to_95"]
         res["ratio_is_lower_bound"] = not S["reached"]
     else:

@@ -1,0 +1,291 @@
+#!/usr/bin/env python
+"""docs/RESULTS.md and its PNG plots, from the committed result JSONs only.
+
+    .venv/bin/python sim_bridge/scripts/make_results.py
+
+Every table is printed from a file under docs/results/ and names the command that wrote
+that file and the machine it ran on (from the file where it records them). A section whose
+file is missing says so and gives the command to make it; nothing here measures or invents
+a number. Plots go to docs/results/plots/. Rerun after any result file changes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display
+import matplotlib.pyplot as plt  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import sample_efficiency as se  # noqa: E402
+
+# Commands of result files that do not record their own (written before they did).
+KNOWN_COMMANDS = {
+    "bench/calibrate_halfcheetah.json":
+        "python sim_bridge/scripts/bench_calibrate.py --task halfcheetah --rollouts 2048 --repeats 5 "
+        "--out docs/results/bench/calibrate_halfcheetah.json  (PPO trainings paused)",
+    "bench/fit.json": "target/release/lumos bench fit --json > docs/results/bench/fit.json",
+}
+KNOWN_MACHINES = {
+    "bench/calibrate_halfcheetah.json": "the project's 2-core x86-64 VM (AMD EPYC), quiet (docs/BENCHMARKS.md)",
+    "bench/fit.json": "the project's 2-core x86-64 VM (AMD EPYC), loaded: two PPO trainings, other helpers' jobs",
+}
+
+
+def load(results: Path, rel: str) -> dict | None:
+    p = results / rel
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def fmt(x: float | None, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    if abs(x) >= 1000:
+        return f"{x:,.0f}"
+    return f"{x:.{digits}g}"
+
+
+def table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+class Doc:
+    def __init__(self, results: Path, plots: Path, out: Path):
+        self.results, self.plots, self.out = results, plots, out
+        self.parts: list[str] = []
+        plots.mkdir(parents=True, exist_ok=True)
+
+    def add(self, text: str) -> None:
+        self.parts.append(text.rstrip() + "\n")
+
+    def provenance(self, rel: str, obj: dict | None) -> None:
+        cmd = (obj or {}).get("command") or KNOWN_COMMANDS.get(rel, "(not recorded)")
+        mach = (obj or {}).get("machine") or KNOWN_MACHINES.get(rel, "(not recorded)")
+        if isinstance(mach, dict):
+            mach = ", ".join(f"{k} {v}" for k, v in mach.items())
+        self.add(f"File `docs/results/{rel}`. Command: `{cmd}`. Machine: {mach}.")
+
+    def missing(self, rel: str, cmd: str) -> None:
+        self.add(f"*Not measured yet* (no `docs/results/{rel}`). Command: `{cmd}`.")
+
+    def figure(self, fig, name: str, caption: str) -> None:
+        path = self.plots / name
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        rel = path.relative_to(self.out.parent)
+        self.add(f"![{caption}]({rel.as_posix()})")
+
+
+# --------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------
+def calibration_throughput(doc: Doc) -> None:
+    doc.add("## 1. Calibration throughput: lumos vs raw `mujoco.rollout` and Gymnasium vector envs")
+    files = sorted(glob.glob(str(doc.results / "bench" / "calibrate_*.json")))
+    if not files:
+        doc.missing("bench/calibrate_<task>.json", "target/release/lumos bench calibrate --json")
+        return
+    for f in files:
+        rel = str(Path(f).relative_to(doc.results))
+        d = json.loads(Path(f).read_text())
+        med = d["median_steps_per_s"]
+        names = {"raw": "raw `mujoco.rollout` (states only)", "lumos": "**lumos end to end**",
+                 "sync": "Gymnasium `SyncVectorEnv`", "asyn": "Gymnasium `AsyncVectorEnv`"}
+        rows = [[names[k], fmt(med[k]), f"{med[k] / med['raw']:.2f}"] for k in ("raw", "lumos", "sync", "asyn")]
+        doc.add(f"Task {d['target_task']} (source {d['task']}), horizon {d['horizon']}, {d['rollouts_per_role']} "
+                f"rollouts per role, {d['worlds']} worlds per chunk, {d['threads']} MuJoCo threads, medians of "
+                f"{d['repeats']} repeats.")
+        doc.add(table(["path", "env steps/s", "ratio to raw"], rows))
+        doc.add(f"lumos / Sync = **{d['ratio_lumos_to_sync_vector']:.1f}x**, lumos / Async = "
+                f"**{d['ratio_lumos_to_async_vector']:.1f}x**, lumos / raw = {d['ratio_lumos_to_raw']:.2f}.")
+        doc.provenance(rel, d)
+        fig, ax = plt.subplots(figsize=(6, 2.6))
+        keys = ["raw", "lumos", "sync", "asyn"]
+        ax.barh([n.replace("*", "").replace("`", "") for n in (names[k] for k in keys)], [med[k] for k in keys],
+                color=["0.6", "C0", "C1", "C2"])
+        ax.invert_yaxis()
+        ax.set_xlabel("env steps/s")
+        ax.set_title(f"calibration throughput, {d['target_task']}")
+        doc.figure(fig, f"calibrate_{d['task']}.png", "calibration throughput")
+    scaling = load(doc.results, "bench/scaling.json")
+    doc.add("### Scaling with simulator processes and worlds per process")
+    if scaling is None:
+        doc.missing("bench/scaling.json", "python sim_bridge/scripts/bench_calibrate.py --scaling --out docs/results/bench/scaling.json")
+    else:
+        rows = [[str(r["sims"]), str(r["worlds"]), fmt(r["steps_per_s"]), f"{r['steps_per_s'] / scaling['rows'][0]['steps_per_s']:.2f}"]
+                for r in scaling["rows"]]
+        doc.add(table(["sim processes", "worlds per chunk", "lumos env steps/s", "vs first row"], rows))
+        doc.provenance("bench/scaling.json", scaling)
+
+
+def ingest(doc: Doc) -> None:
+    doc.add("## 2. Runtime ingest alone")
+    d = load(doc.results, "bench/ingest.json")
+    if d is None:
+        doc.missing("bench/ingest.json", "target/release/lumos bench ingest --json > docs/results/bench/ingest.json")
+        return
+    rows = [[r["what"], fmt(r["gb_per_s"]), fmt(r.get("fraction_of_memcpy"))] for r in d["rows"]]
+    doc.add(table(["path", "GB/s", "fraction of memcpy"], rows))
+    doc.provenance("bench/ingest.json", d)
+
+
+def deploy_latency(doc: Doc) -> None:
+    doc.add("## 3. Deployment latency: lumos vs a Unix-socket loop")
+    rel = "deploy/latency-light.json"
+    d = load(doc.results, rel)
+    if d is None:
+        doc.missing(rel, "target/release/lumos bench deploy --json")
+        return
+    s = d["summary"]
+    labels = {"socket": "socket baseline", "lumos_spin": "lumos `--wait spin`", "lumos_polite": "lumos `--wait polite`"}
+    rows = []
+    for k, lab in labels.items():
+        if k in s:
+            w, h = s[k]["whole_loop"], s[k]["runtime_hop"]
+            rows.append([lab, fmt(w["p50_us"]), fmt(w["p99_us"]), fmt(h["p50_us"]), fmt(h["p99_us"])])
+    doc.add(f"Task {d['task']}, {d['steps']} steps, medians of {d['repeats']} runs' percentiles, µs.")
+    doc.add(table(["loop", "whole loop p50", "p99", "runtime hop p50", "p99"], rows))
+    for k in ("ratio_socket_over_lumos_spin", "ratio_socket_over_lumos_polite"):
+        if k in s:
+            doc.add(f"- {k.replace('_', ' ')}: whole loop p50 {s[k]['whole_loop']['p50_us']:.1f}x, "
+                    f"p99 {s[k]['whole_loop']['p99_us']:.2f}x; hop p50 {s[k]['runtime_hop']['p50_us']:.1f}x.")
+    doc.provenance(rel, d)
+    fig, ax = plt.subplots(figsize=(6, 2.8))
+    ks = [k for k in labels if k in s]
+    x = range(len(ks))
+    ax.bar([i - 0.2 for i in x], [s[k]["whole_loop"]["p50_us"] for k in ks], 0.4, label="whole loop p50")
+    ax.bar([i + 0.2 for i in x], [s[k]["runtime_hop"]["p50_us"] for k in ks], 0.4, label="runtime hop p50")
+    ax.set_xticks(list(x), [labels[k].replace("`", "") for k in ks])
+    ax.set_yscale("log")
+    ax.set_ylabel("µs")
+    ax.legend()
+    doc.figure(fig, "deploy_latency.png", "deployment latency")
+
+
+def fit_time(doc: Doc) -> None:
+    doc.add("## 4. LUMOS-LIN fit time")
+    rel = "bench/fit.json"
+    d = load(doc.results, rel)
+    if d is None:
+        doc.missing(rel, KNOWN_COMMANDS[rel])
+    else:
+        rows = [[str(r["d_t"]), str(r["d_s"]), str(r["equations"]), fmt(r["lumos_fit_ms"]),
+                 fmt(r["numpy_lstsq_ms"]), f"{r['ratio_numpy_over_lumos']:.2f}"] for r in d["rows"]]
+        doc.add(table(["d_T", "d_S", "equations", "lumos fit ms (faer SVD)", "numpy lstsq ms", "numpy / lumos"], rows))
+        doc.provenance(rel, d)
+    doc.add("MLP (LUMOS) training speed in epochs/s: docs/MLP.md (`bench_train`; 1.8-2.1 epochs/s on "
+            "PolarHalfCheetah on this VM's CPU).")
+
+
+def sample_efficiency(doc: Doc) -> None:
+    doc.add("## 5. Sample efficiency: target samples to 95 % of the source return")
+    rel = "sample_efficiency/summary.json"
+    d = load(doc.results, rel)
+    if d is None:
+        doc.missing(rel, "python sim_bridge/scripts/sample_efficiency.py summarize --lumos "
+                         "docs/results/sample_efficiency --scratch docs/results/sample_efficiency/scratch "
+                         "--out docs/results/sample_efficiency/summary.json")
+        return
+    doc.add("LUMOS: `lumos calibrate` at each target budget and seed, then `lumos deploy` (10 episodes, "
+            "the same 10 initial states for every budget). Scratch PPO: `scratch_ppo.py` with the zoo "
+            "settings of the source task, deterministic evaluation on the first 5 of those initial states. "
+            "Samples to 95 %: the smallest budget (LUMOS) or first evaluation step (PPO) whose mean over "
+            "seeds reaches 0.95 × the source return; '>' marks a method that never reached it in what it ran, "
+            "so a ratio with '>' is a lower bound.")
+    rows = []
+    for task, r in d["tasks"].items():
+        L, S = r["lumos"], r["scratch"]
+        lum = (("" if L.get("reached") else ">") + f"{L['samples_to_95']:,}") if "reached" in L else "n/a"
+        scr = (("" if S.get("reached") else ">") + f"{S['steps_to_95']:,}") if "reached" in S else "not run"
+        ratio = "n/a" if r["ratio"] is None else (">" if r["ratio_is_lower_bound"] else "") + f"{r['ratio']:.0f}x"
+        rows.append([task, L.get("method") or "", fmt(r["source_return"], 4), fmt(r["threshold"], 4), lum,
+                     f"{len(L['seeds'])}", scr, f"{S['runs']} ({', '.join(str(x) for x in S['steps_by_seed'])} steps)",
+                     fmt(S.get("best_mean_return"), 4), ratio])
+    doc.add(table(["task", "LUMOS method", "source return", "95 % bar", "LUMOS samples", "LUMOS seeds",
+                   "scratch PPO samples", "scratch runs (steps run)", "PPO best seed-mean", "ratio"], rows))
+    doc.add(f"File `docs/results/{rel}`. Command: `python sim_bridge/scripts/{d['command']}`.")
+    for task, r in d["tasks"].items():
+        doc.add(f"### {task}")
+        lc = r["lumos"]["curve"]
+        recs = se.load_lumos(doc.results / "sample_efficiency" / task)
+        if recs:
+            cmd = recs[0]["commands"]["calibrate"]
+            doc.add(f"Per budget (LUMOS; one record per seed in `docs/results/sample_efficiency/{task}/`; "
+                    f"e.g. `{cmd}` then `{recs[0]['commands']['deploy']}`; machine: "
+                    f"{recs[0]['machine']['cpu']}, {recs[0]['machine']['cores']} cores, "
+                    f"load {recs[0]['machine']['load_avg_1m']:.1f}). Sweep: `python sim_bridge/scripts/"
+                    f"sample_efficiency.py run --task {task} --out docs/results/sample_efficiency`.")
+        doc.add(table(["target samples", "seeds", "lifted return (seed mean)", "min", "max", "lifted / source"],
+                      [[f"{p['samples']:,}", str(len(p["seeds"])), fmt(p["lifted_mean"], 4), fmt(p["lifted_min"], 4),
+                        fmt(p["lifted_max"], 4), f"{p['ratio_mean']:.3f}"] for p in lc]))
+        sc = r["scratch"]["curve"]
+        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        if sc:
+            xs = [max(p["steps"], 1) for p in sc]
+            ax.plot(xs, [p["return_mean"] for p in sc], "-", color="C1", label=f"PPO from scratch ({r['scratch']['runs']} seeds)")
+            ax.fill_between(xs, [p["return_min"] for p in sc], [p["return_max"] for p in sc], color="C1", alpha=0.2)
+        if lc:
+            xs = [p["samples"] for p in lc]
+            ax.errorbar(xs, [p["lifted_mean"] for p in lc],
+                        yerr=[[p["lifted_mean"] - p["lifted_min"] for p in lc], [p["lifted_max"] - p["lifted_mean"] for p in lc]],
+                        fmt="o-", color="C0", capsize=3, label=f"π_S∘Û, LUMOS ({r['lumos']['method']})")
+        if r["source_return"] is not None:
+            ax.axhline(r["source_return"], color="0.4", lw=1, label="π_S on source")
+            ax.axhline(r["threshold"], color="0.4", lw=1, ls="--", label="95 %")
+        ax.set_xscale("log")
+        ax.set_xlabel("target samples (env steps)")
+        ax.set_ylabel("average return on the target")
+        ax.set_title(task)
+        ax.legend(fontsize=8, loc="best")
+        doc.figure(fig, f"sample_efficiency_{task}.png", f"sample efficiency {task}")
+
+
+def action_sequences(doc: Doc) -> None:
+    doc.add("## 6. Action sequences: source-anchored vs random (Fig. 7)")
+    files = sorted(glob.glob(str(doc.results / "source_anchored" / "*.json")))
+    if not files:
+        doc.missing("source_anchored/<task>*.json", "lumos calibrate --actions source ... --json")
+        return
+    rows = []
+    for f in files:
+        r = json.loads(Path(f).read_text())
+        rows.append([r["task"], r["actions"], str(r["seed"]), f"{r['target_samples']:,}", str(r["horizon"]),
+                     fmt(r["undo_error_max"]), fmt(r["lambda_min"]), fmt(r["condition_number"])])
+    doc.add(table(["task", "actions", "seed", "target samples", "H", "‖Û−U*‖_max", "λ_min(Σ)", "cond(Σ)"], rows))
+    doc.add("Files `docs/results/source_anchored/`. Command: `lumos calibrate --task rotated-swimmer --actions "
+            "source|random --rollouts 1000 --source-rollouts 5000 --horizon 40 --seed S --json` "
+            "(docs/CALIBRATION.md). Machine: the project's 2-core VM. The paper's Fig. 7 tasks (LUMOS-LIN on "
+            "RotatedAnt, LUMOS on a Polar task) are not measured yet.")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--results", default=str(REPO / "docs" / "results"))
+    p.add_argument("--out", default=str(REPO / "docs" / "RESULTS.md"))
+    p.add_argument("--plots", default=None, help="default: <results>/plots")
+    ns = p.parse_args(argv)
+    results, out = Path(ns.results), Path(ns.out)
+    doc = Doc(results, Path(ns.plots) if ns.plots else results / "plots", out)
+    doc.add("# Results\n\nGenerated by `.venv/bin/python sim_bridge/scripts/make_results.py` from the JSON "
+            "files under `docs/results/`; do not edit by hand. Each table names the command that "
+            "wrote its file and the machine it ran on. Discussion: docs/BENCHMARKS.md, "
+            "docs/CALIBRATION.md, docs/DEPLOY.md, docs/MLP.md.")
+    for section in (calibration_throughput, ingest, deploy_latency, fit_time, sample_efficiency, action_sequences):
+        section(doc)
+    out.write_text("\n".join(doc.parts))
+    print(f"wrote {out} and {len(list(doc.plots.glob('*.png')))} plots in {doc.plots}")
+
+
+if __name__ == "__main__":
+    main()
