@@ -6,8 +6,8 @@
 #   bash sim_bridge/scripts/scratch_all.sh OUTDIR MINUTES
 #   TASKS="rotated-swimmer" SEEDS="0 1" STEPS=1000000 bash sim_bridge/scripts/scratch_all.sh runs/scratch 9
 #
-# Runs go to OUTDIR/<task>-s<seed>/ (curve.json, checkpoint, log.txt). Run i is pinned to core
-# i mod (number of cores) with one BLAS/OpenMP/torch thread, so 15 runs on 16 cores don't
+# Runs go to OUTDIR/<task>-s<seed>/ (curve.json, checkpoint, log.txt). Run i is pinned to the
+# i-th (mod count) CPU of the script's own affinity with one BLAS/OpenMP/torch thread, so 15 runs on 16 cores don't
 # oversubscribe. A run ends on its own at MINUTES minutes (saving first), so no kill is needed.
 set -euo pipefail
 if [ $# -ne 2 ]; then echo "usage: $0 OUTDIR MINUTES" >&2; exit 2; fi
@@ -19,7 +19,9 @@ tasks=${TASKS:-rotated-swimmer rotated-halfcheetah fusion-halfcheetah polar-half
 seeds=${SEEDS:-0 1 2}
 steps=${STEPS:-1000000}
 eval_every=${EVAL_EVERY:-25000}
-cores=$(nproc)
+# the CPUs this script may use (e.g. `taskset -c 2-13 bash scratch_all.sh ...`), not 0..nproc-1
+cpus=($("$python" -c 'import os; print(*sorted(os.sched_getaffinity(0)))'))
+cores=${#cpus[@]}
 mkdir -p "$outdir"
 i=0
 pids=()
@@ -28,7 +30,7 @@ for t in $tasks; do
   for s in $seeds; do
     run="$outdir/$t-s$s"
     mkdir -p "$run"
-    core=$((i % cores))
+    core=${cpus[$((i % cores))]}
     OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \
       taskset -c "$core" "$python" sim_bridge/scripts/scratch_ppo.py --task "$t" --seed "$s" \
         --total-timesteps "$steps" --eval-every "$eval_every" --out "$run" --resume \
