@@ -14,6 +14,14 @@ An "env step" is one observation of one rollout (horizon H gives H per rollout: 
 H - 1 stepped states) for raw and lumos; one vector-env step per world for Gymnasium.
 
     python sim_bridge/scripts/bench_calibrate.py --task halfcheetah --rollouts 4096 --repeats 3
+
+Scaling mode (`--sims-list 1,2,4 [--worlds-list 64,256,1024]`): lumos alone over the grid
+of simulator processes x worlds per chunk, the same total MuJoCo threads (`--threads`,
+split evenly over the processes, at least 1 each), with raw mujoco.rollout at `--threads`
+in the same run as the reference; medians of `--repeats`.
+
+    python sim_bridge/scripts/bench_calibrate.py --task halfcheetah --threads 4 \
+        --sims-list 1,2,4 --worlds-list 64,256,1024 --out docs/results/bench/scaling.json
 """
 
 from __future__ import annotations
@@ -44,6 +52,8 @@ class Args:
     repeats: int = 3
     vector_steps: int = 3000           # steps per Gymnasium vector-env measurement
     out: str = ""                      # write JSON results here
+    sims_list: str = ""                # scaling mode: simulator process counts, e.g. 1,2,4
+    worlds_list: str = ""              # scaling mode: worlds per chunk, e.g. 64,256,1024
 
 
 GYM_IDS = {"halfcheetah": "HalfCheetah-v5", "swimmer": "Swimmer-v5", "walker2d": "Walker2d-v5",
@@ -85,10 +95,11 @@ def bench_raw(a: Args, horizon: int) -> float:
     return a.rollouts * horizon / dt
 
 
-def bench_lumos(a: Args) -> dict:
+def bench_lumos(a: Args, sims: int = 1, worlds: int | None = None, threads: int | None = None) -> dict:
     binary = os.environ.get("LUMOS_BIN", str(ROOT / "target/release/lumos"))
     cmd = [binary, "calibrate", "--task", TARGETS[a.task], "--rollouts", str(a.rollouts),
-           "--chunk-worlds", str(a.worlds), "--threads", str(a.threads), "--sims", "1",
+           "--chunk-worlds", str(worlds or a.worlds), "--threads", str(threads or a.threads),
+           "--sims", str(sims),
            "--out", "/tmp/lumos-bench-map.json", "--json"]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
@@ -112,11 +123,61 @@ def bench_vector(a: Args, asynchronous: bool) -> float:
     return (a.vector_steps // n) * n / dt
 
 
+def int_list(text: str, flag: str) -> list[int]:
+    try:
+        xs = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise SystemExit(f"bench_calibrate: {flag} must be comma-separated integers, got '{text}'") from None
+    if not xs or min(xs) < 1:
+        raise SystemExit(f"bench_calibrate: {flag} must list positive integers, got '{text}'")
+    return xs
+
+
+def machine() -> str:
+    cpu = ""
+    try:
+        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                   if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{platform.machine()} {cpu} {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
+
+
+def scaling(a: Args, command: str) -> None:
+    sims_list = int_list(a.sims_list or "1", "--sims-list")
+    worlds_list = int_list(a.worlds_list or str(a.worlds), "--worlds-list")
+    rows = []
+    raw = []
+    for sims in sims_list:
+        for worlds in worlds_list:
+            per = max(1, a.threads // sims)  # same cores in all: threads split over processes
+            runs = [bench_lumos(a, sims, worlds, per)["env_steps_per_s"] for _ in range(a.repeats)]
+            rows.append({"sims": sims, "worlds": worlds, "threads_per_sim": per,
+                         "steps_per_s": statistics.median(runs), "runs": runs})
+            print(f"sims {sims} worlds {worlds} threads/sim {per}: {rows[-1]['steps_per_s']:.0f} env steps/s", flush=True)
+    horizon = bench_lumos(a, 1, a.worlds, a.threads)["horizon"]
+    raw = [bench_raw(a, horizon) for _ in range(a.repeats)]
+    med_raw = statistics.median(raw)
+    for r in rows:
+        r["ratio_to_raw"] = r["steps_per_s"] / med_raw
+    result = {"bench": "calibrate-scaling", "task": a.task, "target_task": TARGETS[a.task],
+              "rollouts_per_role": a.rollouts, "total_threads": a.threads, "repeats": a.repeats,
+              "raw_steps_per_s": med_raw, "raw_runs": raw, "rows": rows,
+              "command": command, "machine": machine()}
+    print(json.dumps(result, indent=2))
+    if a.out:
+        Path(a.out).write_text(json.dumps(result, indent=2) + "\n")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     for f in dataclasses.fields(Args):
         p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
     a = Args(**vars(p.parse_args()))
+    command = " ".join(["python", "sim_bridge/scripts/bench_calibrate.py", *sys.argv[1:]])
+    if a.sims_list or a.worlds_list:
+        scaling(a, command)
+        return
     raw, lumos, lumos_target, sync, asyn = [], [], [], [], []
     for i in range(a.repeats):
         rep = bench_lumos(a)
@@ -133,7 +194,7 @@ def main() -> None:
     result = {
         "task": a.task, "target_task": TARGETS[a.task], "horizon": horizon,
         "rollouts_per_role": a.rollouts, "worlds": a.worlds, "threads": a.threads,
-        "repeats": a.repeats, "machine": f"{platform.machine()} {os.cpu_count()} cores",
+        "repeats": a.repeats, "machine": machine(), "command": command,
         "median_steps_per_s": med,
         "ratio_lumos_to_raw": med["lumos"] / med["raw"],
         "ratio_lumos_to_sync_vector": med["lumos"] / med["sync"],

@@ -123,9 +123,13 @@ def calibration_throughput(doc: Doc) -> None:
     if scaling is None:
         doc.missing("bench/scaling.json", "python sim_bridge/scripts/bench_calibrate.py --scaling --out docs/results/bench/scaling.json")
     else:
-        rows = [[str(r["sims"]), str(r["worlds"]), fmt(r["steps_per_s"]), f"{r['steps_per_s'] / scaling['rows'][0]['steps_per_s']:.2f}"]
-                for r in scaling["rows"]]
-        doc.add(table(["sim processes", "worlds per chunk", "lumos env steps/s", "vs first row"], rows))
+        rows = [[str(r["sims"]), str(r["worlds"]), str(r["threads_per_sim"]), fmt(r["steps_per_s"]),
+                 f"{r['ratio_to_raw']:.2f}"] for r in scaling["rows"]]
+        doc.add(f"{scaling['target_task']}, {scaling['rollouts_per_role']} rollouts per role, "
+                f"{scaling['total_threads']} MuJoCo threads in all; raw `mujoco.rollout` at the same threads: "
+                f"{fmt(scaling['raw_steps_per_s'])} env steps/s.")
+        doc.add(table(["sim processes", "worlds per chunk", "threads per process", "lumos env steps/s",
+                       "ratio to raw"], rows))
         doc.provenance("bench/scaling.json", scaling)
 
 
