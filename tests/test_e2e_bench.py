@@ -26,3 +26,23 @@ def test_bench_rejects_zero_repeats():
     res = subprocess.run([str(BIN), "bench", "fit", "--repeats", "0"], capture_output=True, text=True,
                          cwd=ROOT, timeout=60)
     assert res.returncode == 2 and res.stderr.startswith("lumos: error: ") and "--repeats" in res.stderr
+
+
+def test_bench_ingest_reports_all_three_paths_on_the_same_bytes():
+    # small batches, many of them: the iceoryx2 path must deliver every one in order (the
+    # bench fails on a gap), which is what the handshake before the first send is for
+    for _ in range(3):
+        res = subprocess.run([str(BIN), "bench", "ingest", "--steps", "2", "--worlds", "4", "--batches", "500",
+                              "--repeats", "1", "--json"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+        assert res.returncode == 0, res.stderr
+        r = json.loads(res.stdout)
+        assert r["batch_floats"] == 2 * 4 * 17 and r["batches"] == 500
+        assert [row["fraction_of_memcpy"] for row in r["rows"]][0] == 1.0
+        for row in r["rows"]:
+            assert row["gb_per_s"] > 0
+
+
+def test_bench_ingest_refuses_a_batch_over_the_wire_limit():
+    res = subprocess.run([str(BIN), "bench", "ingest", "--worlds", "100000"], capture_output=True, text=True,
+                         cwd=ROOT, timeout=60)
+    assert res.returncode == 2 and "MAX_BATCH_ELEMS" in res.stderr and res.stderr.count("\n") == 1

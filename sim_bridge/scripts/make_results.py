@@ -35,6 +35,11 @@ KNOWN_COMMANDS = {
         "--out docs/results/bench/calibrate_halfcheetah.json  (PPO trainings paused)",
     "bench/fit.json": "target/release/lumos bench fit --json > docs/results/bench/fit.json",
 }
+NOTES = {
+    "bench/ingest.json": "Measured at load average 13 (the 2-core VM shared with two PPO trainings and other "
+                         "helpers' builds): the two-thread transport row is mostly scheduling; rerun on a quiet "
+                         "machine before quoting it.",
+}
 KNOWN_MACHINES = {
     "bench/calibrate_halfcheetah.json": "the project's 2-core x86-64 VM (AMD EPYC), quiet (docs/BENCHMARKS.md)",
     "bench/fit.json": "the project's 2-core x86-64 VM (AMD EPYC), loaded: two PPO trainings, other helpers' jobs",
@@ -140,8 +145,16 @@ def ingest(doc: Doc) -> None:
         doc.missing("bench/ingest.json", "target/release/lumos bench ingest --json > docs/results/bench/ingest.json")
         return
     rows = [[r["what"], fmt(r["gb_per_s"]), fmt(r.get("fraction_of_memcpy"))] for r in d["rows"]]
+    doc.add(f"Batches of {d['batch_floats']:,} floats ({d['batch_bytes'] / 1024:.0f} KB), {d['batches']} per "
+            f"measurement, medians of {d['repeats']} repeats.")
     doc.add(table(["path", "GB/s", "fraction of memcpy"], rows))
+    obs = next((r["observations_per_s"] for r in d["rows"] if "observations_per_s" in r), None)
+    if obs:
+        doc.add(f"The transport path ingests {obs / 1e6:.1f}M observations/s, against the ~38k env steps/s "
+                f"the simulators produce in section 1: ingest is not what limits calibration.")
     doc.provenance("bench/ingest.json", d)
+    if "bench/ingest.json" in NOTES:
+        doc.add(NOTES["bench/ingest.json"])
 
 
 def deploy_latency(doc: Doc) -> None:

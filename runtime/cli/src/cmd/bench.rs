@@ -20,6 +20,8 @@ pub enum Cmd {
     Deploy(ScriptArgs),
     /// Batched pixel rendering against mujoco.Renderer loops (sim_bridge/scripts/bench_render.py).
     Render(ScriptArgs),
+    /// Runtime ingest alone (Rust publisher → iceoryx2 → accumulators), GB/s and fraction of memcpy.
+    Ingest(super::bench_ingest::IngestArgs),
 }
 
 /// Flags of `lumos bench fit`.
@@ -156,5 +158,6 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
         Cmd::Calibrate(a) => run_script("bench_calibrate.py", a),
         Cmd::Deploy(a) => run_script("bench_deploy.py", a),
         Cmd::Render(a) => run_script("bench_render.py", a),
+        Cmd::Ingest(a) => super::bench_ingest::run(a),
     }
 }

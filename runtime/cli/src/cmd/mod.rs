@@ -1,5 +1,6 @@
 //! One module per subcommand.
 pub mod bench;
+pub mod bench_ingest;
 pub mod calibrate;
 pub mod calibrate_mlp;
 pub mod deploy;
