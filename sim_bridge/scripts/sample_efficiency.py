@@ -58,7 +58,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                            rollouts=[1, 2, 5, 20, 100]),
     # two random sequences of H 90 gave the best HalfCheetah maps (docs/DEPLOY.md)
     "rotated-halfcheetah": dict(method="lin", horizon=90, sequences=2, source_rollouts=2000,
-                                rollouts=[5, 10, 25, 50, 100, 250, 500]),
+                                rollouts=[5, 10, 25, 50, 100, 250, 500, 1000, 2500]),
     "fusion-halfcheetah": dict(method="lin", horizon=171, sequences=2, source_rollouts=2000,
                                rollouts=[10, 25, 50, 100, 250, 500, 2500]),
     "rotated-walker2d": dict(method="lin", horizon=90, sequences=2, source_rollouts=2000,
