@@ -227,11 +227,15 @@ def sample_efficiency(doc: Doc) -> None:
         scr = (("" if S.get("reached") else ">") + f"{S['steps_to_95']:,}") if "reached" in S else "not run"
         ratio = "n/a" if r["ratio"] is None else (">" if r["ratio_is_lower_bound"] else "") + f"{r['ratio']:.0f}x"
         rows.append([task, L.get("method") or "", fmt(r["source_return"], 4), fmt(r["threshold"], 4), lum,
-                     f"{len(L['seeds'])}", scr, f"{S['runs']} ({', '.join(str(x) for x in S['steps_by_seed'])} steps)",
+                     f"{len(L['seeds'])}", scr,
+                     f"{S['runs']} ({', '.join(f'{x:,}' for x in S['steps_by_seed'])} steps)" if S["runs"] else "0",
                      fmt(S.get("best_mean_return"), 4), ratio])
     doc.add(table(["task", "LUMOS method", "source return", "95 % bar", "LUMOS samples", "LUMOS seeds",
                    "scratch PPO samples", "scratch runs (steps run)", "PPO best seed-mean", "ratio"], rows))
-    doc.add(f"File `docs/results/{rel}`. Command: `python sim_bridge/scripts/{d['command']}`.")
+    doc.add(f"File `docs/results/{rel}`. Command: `python sim_bridge/scripts/{d['command']}`. Scratch curves: "
+            "`bash sim_bridge/scripts/scratch_all.sh OUTDIR MINUTES` (repeat to continue), then each "
+            "`OUTDIR/<task>-s<seed>/curve.json` copied to `docs/results/sample_efficiency/scratch/<task>-s<seed>/`; "
+            "their machine and commands are in each curve's `invocations`.")
     for task, r in d["tasks"].items():
         doc.add(f"### {task}")
         lc = r["lumos"]["curve"]
@@ -248,10 +252,13 @@ def sample_efficiency(doc: Doc) -> None:
                         fmt(p["lifted_max"], 4), f"{p['ratio_mean']:.3f}"] for p in lc]))
         sc = r["scratch"]["curve"]
         fig, ax = plt.subplots(figsize=(6.4, 3.6))
-        if sc:
-            xs = [max(p["steps"], 1) for p in sc]
-            ax.plot(xs, [p["return_mean"] for p in sc], "-", color="C1", label=f"PPO from scratch ({r['scratch']['runs']} seeds)")
-            ax.fill_between(xs, [p["return_min"] for p in sc], [p["return_max"] for p in sc], color="C1", alpha=0.2)
+        sc_log = [p for p in sc if p["steps"] > 0]  # the step-0 evaluation has no place on a log axis
+        if sc_log:
+            xs = [p["steps"] for p in sc_log]
+            n = r["scratch"]["runs"]
+            ax.plot(xs, [p["return_mean"] for p in sc_log], "-", color="C1",
+                    label=f"PPO from scratch ({n} seed{'s' if n != 1 else ''})")
+            ax.fill_between(xs, [p["return_min"] for p in sc_log], [p["return_max"] for p in sc_log], color="C1", alpha=0.2)
         if lc:
             xs = [p["samples"] for p in lc]
             ax.errorbar(xs, [p["lifted_mean"] for p in lc],
@@ -264,7 +271,7 @@ def sample_efficiency(doc: Doc) -> None:
         ax.set_xlabel("target samples (env steps)")
         ax.set_ylabel("average return on the target")
         ax.set_title(task)
-        ax.legend(fontsize=8, loc="best")
+        ax.legend(fontsize=8, loc="lower right")
         doc.figure(fig, f"sample_efficiency_{task}.png", f"sample efficiency {task}")
 
 
