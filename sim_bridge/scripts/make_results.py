@@ -250,6 +250,21 @@ def sample_efficiency(doc: Doc) -> None:
         doc.add(table(["target samples", "seeds", "lifted return (seed mean)", "min", "max", "lifted / source"],
                       [[f"{p['samples']:,}", str(len(p["seeds"])), fmt(p["lifted_mean"], 4), fmt(p["lifted_min"], 4),
                         fmt(p["lifted_max"], 4), f"{p['ratio_mean']:.3f}"] for p in lc]))
+        if recs and lc and r["source_return"]:
+            top = lc[-1]["samples"]
+            eps = [x for q in recs if q["target_samples"] == top for x in q["lifted_returns"]]
+            low = sum(x < 0.5 * r["source_return"] for x in eps)
+            errs = [q["calibrate"]["undo_error_max"] for q in recs if q["target_samples"] == top]
+            errs = [e for e in errs if e is not None]
+            doc.add(f"At the largest budget ({top:,} samples) {low} of {len(eps)} lifted episodes score below half "
+                    f"the source return" + (f"; ‖Û−U*‖_max there: {', '.join(fmt(e) for e in errs)}." if errs else "."))
+        raw = load(doc.results, f"deploy/paper-budget-{task}.json")
+        raw_row = next((x for x in (raw or {}).get("rows", []) if x["row"] == "raw"), None)
+        src_row = next((x for x in (raw or {}).get("rows", []) if x["row"] == "source"), None)
+        if raw_row and src_row:
+            doc.add(f"Without any undo map, π_S fed the raw target observations scores {raw_row['return_mean']:.1f} "
+                    f"({raw_row['return_mean'] / src_row['return_mean']:.2f} of the source; "
+                    f"`docs/results/deploy/paper-budget-{task}.json`): the floor a map must beat on this task.")
         sc = r["scratch"]["curve"]
         fig, ax = plt.subplots(figsize=(6.4, 3.6))
         sc_log = [p for p in sc if p["steps"] > 0]  # the step-0 evaluation has no place on a log axis
