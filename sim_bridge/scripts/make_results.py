@@ -35,6 +35,11 @@ KNOWN_COMMANDS = {
         "--out docs/results/bench/calibrate_halfcheetah.json  (PPO trainings paused)",
     "bench/fit.json": "target/release/lumos bench fit --json > docs/results/bench/fit.json",
 }
+NOTES = {
+    "bench/ingest.json": "Measured at load average 13 (the 2-core VM shared with two PPO trainings and other "
+                         "helpers' builds): the two-thread transport row is mostly scheduling; rerun on a quiet "
+                         "machine before quoting it.",
+}
 KNOWN_MACHINES = {
     "bench/calibrate_halfcheetah.json": "the project's 2-core x86-64 VM (AMD EPYC), quiet (docs/BENCHMARKS.md)",
     "bench/fit.json": "the project's 2-core x86-64 VM (AMD EPYC), loaded: two PPO trainings, other helpers' jobs",
@@ -123,9 +128,13 @@ def calibration_throughput(doc: Doc) -> None:
     if scaling is None:
         doc.missing("bench/scaling.json", "python sim_bridge/scripts/bench_calibrate.py --scaling --out docs/results/bench/scaling.json")
     else:
-        rows = [[str(r["sims"]), str(r["worlds"]), fmt(r["steps_per_s"]), f"{r['steps_per_s'] / scaling['rows'][0]['steps_per_s']:.2f}"]
-                for r in scaling["rows"]]
-        doc.add(table(["sim processes", "worlds per chunk", "lumos env steps/s", "vs first row"], rows))
+        rows = [[str(r["sims"]), str(r["worlds"]), str(r["threads_per_sim"]), fmt(r["steps_per_s"]),
+                 f"{r['ratio_to_raw']:.2f}"] for r in scaling["rows"]]
+        doc.add(f"{scaling['target_task']}, {scaling['rollouts_per_role']} rollouts per role, "
+                f"{scaling['total_threads']} MuJoCo threads in all; raw `mujoco.rollout` at the same threads: "
+                f"{fmt(scaling['raw_steps_per_s'])} env steps/s.")
+        doc.add(table(["sim processes", "worlds per chunk", "threads per process", "lumos env steps/s",
+                       "ratio to raw"], rows))
         doc.provenance("bench/scaling.json", scaling)
 
 
@@ -136,8 +145,16 @@ def ingest(doc: Doc) -> None:
         doc.missing("bench/ingest.json", "target/release/lumos bench ingest --json > docs/results/bench/ingest.json")
         return
     rows = [[r["what"], fmt(r["gb_per_s"]), fmt(r.get("fraction_of_memcpy"))] for r in d["rows"]]
+    doc.add(f"Batches of {d['batch_floats']:,} floats ({d['batch_bytes'] / 1024:.0f} KB), {d['batches']} per "
+            f"measurement, medians of {d['repeats']} repeats.")
     doc.add(table(["path", "GB/s", "fraction of memcpy"], rows))
+    obs = next((r["observations_per_s"] for r in d["rows"] if "observations_per_s" in r), None)
+    if obs:
+        doc.add(f"The transport path ingests {obs / 1e6:.1f}M observations/s, against the ~38k env steps/s "
+                f"the simulators produce in section 1: ingest is not what limits calibration.")
     doc.provenance("bench/ingest.json", d)
+    if "bench/ingest.json" in NOTES:
+        doc.add(NOTES["bench/ingest.json"])
 
 
 def deploy_latency(doc: Doc) -> None:
@@ -210,11 +227,15 @@ def sample_efficiency(doc: Doc) -> None:
         scr = (("" if S.get("reached") else ">") + f"{S['steps_to_95']:,}") if "reached" in S else "not run"
         ratio = "n/a" if r["ratio"] is None else (">" if r["ratio_is_lower_bound"] else "") + f"{r['ratio']:.0f}x"
         rows.append([task, L.get("method") or "", fmt(r["source_return"], 4), fmt(r["threshold"], 4), lum,
-                     f"{len(L['seeds'])}", scr, f"{S['runs']} ({', '.join(str(x) for x in S['steps_by_seed'])} steps)",
+                     f"{len(L['seeds'])}", scr,
+                     f"{S['runs']} ({', '.join(f'{x:,}' for x in S['steps_by_seed'])} steps)" if S["runs"] else "0",
                      fmt(S.get("best_mean_return"), 4), ratio])
     doc.add(table(["task", "LUMOS method", "source return", "95 % bar", "LUMOS samples", "LUMOS seeds",
                    "scratch PPO samples", "scratch runs (steps run)", "PPO best seed-mean", "ratio"], rows))
-    doc.add(f"File `docs/results/{rel}`. Command: `python sim_bridge/scripts/{d['command']}`.")
+    doc.add(f"File `docs/results/{rel}`. Command: `python sim_bridge/scripts/{d['command']}`. Scratch curves: "
+            "`bash sim_bridge/scripts/scratch_all.sh OUTDIR MINUTES` (repeat to continue), then each "
+            "`OUTDIR/<task>-s<seed>/curve.json` copied to `docs/results/sample_efficiency/scratch/<task>-s<seed>/`; "
+            "their machine and commands are in each curve's `invocations`.")
     for task, r in d["tasks"].items():
         doc.add(f"### {task}")
         lc = r["lumos"]["curve"]
@@ -229,12 +250,30 @@ def sample_efficiency(doc: Doc) -> None:
         doc.add(table(["target samples", "seeds", "lifted return (seed mean)", "min", "max", "lifted / source"],
                       [[f"{p['samples']:,}", str(len(p["seeds"])), fmt(p["lifted_mean"], 4), fmt(p["lifted_min"], 4),
                         fmt(p["lifted_max"], 4), f"{p['ratio_mean']:.3f}"] for p in lc]))
+        if recs and lc and r["source_return"]:
+            top = lc[-1]["samples"]
+            eps = [x for q in recs if q["target_samples"] == top for x in q["lifted_returns"]]
+            low = sum(x < 0.5 * r["source_return"] for x in eps)
+            errs = [q["calibrate"]["undo_error_max"] for q in recs if q["target_samples"] == top]
+            errs = [e for e in errs if e is not None]
+            doc.add(f"At the largest budget ({top:,} samples) {low} of {len(eps)} lifted episodes score below half "
+                    f"the source return" + (f"; ‖Û−U*‖_max there: {', '.join(fmt(e) for e in errs)}." if errs else "."))
+        raw = load(doc.results, f"deploy/paper-budget-{task}.json")
+        raw_row = next((x for x in (raw or {}).get("rows", []) if x["row"] == "raw"), None)
+        src_row = next((x for x in (raw or {}).get("rows", []) if x["row"] == "source"), None)
+        if raw_row and src_row:
+            doc.add(f"Without any undo map, π_S fed the raw target observations scores {raw_row['return_mean']:.1f} "
+                    f"({raw_row['return_mean'] / src_row['return_mean']:.2f} of the source; "
+                    f"`docs/results/deploy/paper-budget-{task}.json`): the floor a map must beat on this task.")
         sc = r["scratch"]["curve"]
         fig, ax = plt.subplots(figsize=(6.4, 3.6))
-        if sc:
-            xs = [max(p["steps"], 1) for p in sc]
-            ax.plot(xs, [p["return_mean"] for p in sc], "-", color="C1", label=f"PPO from scratch ({r['scratch']['runs']} seeds)")
-            ax.fill_between(xs, [p["return_min"] for p in sc], [p["return_max"] for p in sc], color="C1", alpha=0.2)
+        sc_log = [p for p in sc if p["steps"] > 0]  # the step-0 evaluation has no place on a log axis
+        if sc_log:
+            xs = [p["steps"] for p in sc_log]
+            n = r["scratch"]["runs"]
+            ax.plot(xs, [p["return_mean"] for p in sc_log], "-", color="C1",
+                    label=f"PPO from scratch ({n} seed{'s' if n != 1 else ''})")
+            ax.fill_between(xs, [p["return_min"] for p in sc_log], [p["return_max"] for p in sc_log], color="C1", alpha=0.2)
         if lc:
             xs = [p["samples"] for p in lc]
             ax.errorbar(xs, [p["lifted_mean"] for p in lc],
@@ -247,7 +286,7 @@ def sample_efficiency(doc: Doc) -> None:
         ax.set_xlabel("target samples (env steps)")
         ax.set_ylabel("average return on the target")
         ax.set_title(task)
-        ax.legend(fontsize=8, loc="best")
+        ax.legend(fontsize=8, loc="lower right")
         doc.figure(fig, f"sample_efficiency_{task}.png", f"sample efficiency {task}")
 
 
