@@ -294,3 +294,63 @@ def test_unknown_config_key(tmp_path):
 def test_out_of_range_flags(flags, needle):
     line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", *flags))
     assert needle in line
+
+
+# --- anytime calibration (--tolerance) ----------------------------------------------------
+
+def test_anytime_stops_early_with_a_bound_that_covers_the_error(tmp_path):
+    # Budget 2000 rollouts of 40 steps, looks every 200 (20 groups of 10 rollouts), seed 1.
+    # Tolerance 0.6 is reached before the budget on this seed; the ground truth is read only
+    # to score the bound.
+    out = tmp_path / "map.json"
+    r = calibrate_json("--task", "rotated-swimmer", "--rollouts", "2000",
+                       "--source-rollouts", "10000", "--horizon", "40", "--seed", "1",
+                       "--tolerance", "0.6", "--out", str(out))
+    a = r["anytime"]
+    assert a["stopped_early"] is True, a
+    assert a["bound"] <= 0.6 < a["looks"][0]["bound"], a
+    assert a["target_samples_budget"] == 2000 * 40
+    # exactly the looks' samples, counted once
+    assert a["target_samples_used"] == r["target_samples"] == a["looks_made"] * 200 * 40
+    assert a["target_samples_used"] < a["target_samples_budget"]
+    assert r["target"]["rollouts"] == a["looks_made"] * 200
+    assert a["looks_planned"] == 10 and a["groups"] == 20
+    assert a["true_error"] == r["undo_error_max"] and a["covered"] is True, a
+    assert [l["target_rollouts_per_sequence"] for l in a["looks"]] == [200 * (i + 1) for i in range(a["looks_made"])]
+    assert_balanced(r)
+    saved = json.loads(out.read_text())
+    assert saved["target_samples"] == a["target_samples_used"]
+
+
+def test_anytime_at_tolerance_zero_spends_the_budget_and_fits_the_same_map(tmp_path):
+    # Rollout i has the same seed however the rollouts are chunked, so an anytime run that
+    # never stops fits the same statistics as a plain run (up to summation order).
+    common = ["--task", "rotated-swimmer", "--rollouts", "400", "--source-rollouts", "2000",
+              "--horizon", "40", "--seed", "3"]
+    plain = calibrate_json(*common, "--out", str(tmp_path / "plain.json"))
+    r = calibrate_json(*common, "--tolerance", "0", "--groups", "10", "--check-every", "100",
+                       "--out", str(tmp_path / "any.json"))
+    a = r["anytime"]
+    assert a["stopped_early"] is False and a["looks_made"] == a["looks_planned"] == 4
+    assert a["target_samples_used"] == a["target_samples_budget"] == plain["target_samples"]
+    assert abs(r["undo_error_max"] - plain["undo_error_max"]) < 1e-9 * plain["undo_error_max"]
+    # the bound shrinks as the looks add rollouts
+    b = [l["bound"] for l in a["looks"]]
+    assert b[-1] < b[0], b
+    assert "anytime" not in plain
+
+
+@pytest.mark.parametrize("flags,needle", [
+    (["--confidence", "0.9"], "need --tolerance"),
+    (["--tolerance", "-1"], "--tolerance must be a finite number >= 0"),
+    (["--tolerance", "0.1", "--confidence", "1"], "--confidence must be in (0, 1)"),
+    (["--tolerance", "0.1", "--groups", "1"], "--groups must be in 2..=1000"),
+    (["--tolerance", "0.1", "--rollouts", "5"], "at least --groups (20) target"),
+    (["--tolerance", "0.1", "--check-every", "0"], "--check-every must be at least 1"),
+    (["--tolerance", "0.1", "--checkpoint", "/tmp/x.ck"], "cannot be combined with --checkpoint"),
+    (["--tolerance", "0.1", "--method", "mlp"], "--method lin only"),
+])
+def test_anytime_flags_out_of_range(flags, needle, tmp_path):
+    res = lumos("calibrate", "--task", "rotated-swimmer", "--out", str(tmp_path / "m.json"), *flags)
+    line = one_line_error(res)
+    assert needle in line, line

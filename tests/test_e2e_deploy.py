@@ -187,3 +187,75 @@ def test_an_mlp_map_deploys_through_the_same_trait(tmp_path):
     lifted = rows(r)["lifted"]
     assert lifted["undo"].startswith("mlp 8->64->8"), lifted["undo"]
     assert r["ratio_lifted_over_source"] >= 0.9, r
+
+
+# --- drift monitor (--on-drift) -------------------------------------------------------------
+
+SWITCHING = "lumos_bridge.examples.switching_target:make_env"
+STATIONARY = "lumos_bridge.examples.switching_target:make_stationary"
+RS_MAP = ROOT / "models/maps/matched-budget/rotated-swimmer.json"
+
+
+def drift_deploy(target: str, *flags: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    # 2 worlds x 4 episodes of 300 steps: 1200 loop steps per row; the switching target
+    # changes its frame from 45 to 135 degrees after each world's second episode (step 600).
+    return lumos("deploy", "--target-env", target, "--source", "swimmer", "--undo", str(RS_MAP),
+                 "--rows", "source,lifted", "--episodes", "8", "--worlds", "2",
+                 "--max-episode-steps", "300", "--wait", "polite", "--json", *flags,
+                 env=dict({"LUMOS_SWITCH_AFTER": "2", "LUMOS_SWITCH_DEG": "135"}, **(env or {})))
+
+
+def test_drift_alarm_fires_after_the_switch_and_not_before():
+    # Default false-alarm setting: windows of 50 steps, 8 spreads, 2 windows in a row.
+    res = drift_deploy(SWITCHING, "--on-drift", "warn")
+    assert res.returncode == 0, res.stderr
+    r = json.loads(res.stdout)
+    d = r["drift"]
+    assert d["reference_windows"] == 24 and d["windows_checked"] == 24
+    assert d["alarm"] is not None, d
+    assert 600 <= d["alarm"]["step"] < 800, d["alarm"]
+    # every window before the switch stays under the level
+    assert max(d["statistics"][:12]) < d["config"]["threshold"], d["statistics"]
+    assert not d["stopped"] and rows(r)["lifted"]["episodes"] == 8
+    warnings = [l for l in res.stderr.splitlines() if "drift" in l]
+    assert len(warnings) == 1 and warnings[0].startswith("lumos: warning: drift: row lifted step"), res.stderr
+
+
+def test_no_drift_alarm_on_a_stationary_target():
+    res = drift_deploy(STATIONARY, "--on-drift", "warn")
+    assert res.returncode == 0, res.stderr
+    d = json.loads(res.stdout)["drift"]
+    assert d["alarm"] is None and d["windows_checked"] == 24, d
+    assert "drift" not in res.stderr
+
+
+def test_on_drift_recalibrate_stops_the_loop_and_names_the_command():
+    res = drift_deploy(SWITCHING, "--on-drift", "recalibrate")
+    assert res.returncode == 4, (res.returncode, res.stderr)
+    r = json.loads(res.stdout)
+    assert r["drift"]["stopped"] is True
+    lifted = rows(r)["lifted"]
+    assert lifted["steps"] < 1200 and lifted["episodes"] == 4  # the first 2 per world only
+    last = [l for l in res.stderr.splitlines() if l.strip()][-1]
+    assert last.startswith("lumos: deployment stopped at the drift alarm; recalibrate the map with: "
+                           f"lumos calibrate --target-env {SWITCHING} --source swimmer --out {RS_MAP}"), last
+
+
+def test_on_drift_stop_exits_with_its_own_status():
+    res = drift_deploy(SWITCHING, "--on-drift", "stop")
+    assert res.returncode == 3, (res.returncode, res.stderr)
+    assert json.loads(res.stdout)["drift"]["stopped"] is True
+
+
+@pytest.mark.parametrize("flags,needle", [
+    (["--drift-window", "10"], "need --on-drift"),
+    (["--on-drift", "warn", "--rows", "lifted"], "needs the rows source (its reference) and lifted"),
+    (["--on-drift", "warn", "--drift-window", "0"], "--drift-window must be in 1..=1000000"),
+    (["--on-drift", "warn", "--drift-threshold", "-2"], "--drift-threshold must be a positive number"),
+    (["--on-drift", "warn", "--drift-window", "1000"], "at least 8 are needed"),
+])
+def test_drift_flags_out_of_range(flags, needle):
+    res = lumos("deploy", "--task", "rotated-swimmer", "--undo", str(RS_MAP), "--episodes", "2",
+                "--max-episode-steps", "300", "--wait", "polite", *flags)
+    line = one_line_error(res)
+    assert needle in line, line

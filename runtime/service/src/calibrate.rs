@@ -75,6 +75,9 @@ pub struct CalibrateConfig {
     /// Continue the run a checkpoint describes: only the chunks it had not completed are
     /// sampled, with the same sequences and seeds.
     pub resume: Option<PathBuf>,
+    /// Stop sampling target rollouts once a confidence bound on the error is below a
+    /// tolerance (`--tolerance`; see [`crate::anytime`]).
+    pub anytime: Option<crate::anytime::AnytimeConfig>,
 }
 
 /// Errors of [`calibrate`].
@@ -289,6 +292,10 @@ pub struct CalibrationReport {
     pub checkpoints_written: u64,
     /// Dead nodes of crashed earlier runs whose shared memory was removed at start.
     pub stale_nodes_cleaned: u64,
+    /// Samples used against the budget, the confidence bound and its coverage (with
+    /// `--tolerance` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub anytime: Option<crate::anytime::AnytimeReport>,
 }
 
 /// The part of a resumed run's totals that came from its checkpoint.
@@ -409,6 +416,9 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
                 policy.display()
             )));
         }
+    }
+    if cfg.anytime.is_some() {
+        return crate::anytime::calibrate_anytime(project, cfg, progress);
     }
     // A resume is checked against the flags before any simulator starts, and against the
     // dimensions and sequences once they are known.
@@ -594,13 +604,14 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
         checkpoint: ck_path.map(|p| p.display().to_string()),
         checkpoints_written,
         stale_nodes_cleaned: stale.dead_nodes_cleaned,
+        anytime: None,
     };
     let map = UndoMap::from_fit(&task.label, &task.source, &fit, report.target_samples, serde_json::to_value(&report).unwrap_or_default());
     map.save(&cfg.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;
     Ok(report)
 }
 
-fn actions_name(a: ActionPlan) -> &'static str {
+pub(crate) fn actions_name(a: ActionPlan) -> &'static str {
     match a {
         ActionPlan::Random => "random",
         ActionPlan::Source => "source",

@@ -31,6 +31,7 @@ use lumos_wire::{task_hash, BatchHeader, BatchKind, JobKind, Role, ServiceNames,
 use serde::Serialize;
 
 use crate::calibrate::CalibrateError;
+use crate::drift::{DriftConfig, DriftMonitor, DriftReport, OnDrift, ReferenceBuilder};
 use crate::project::Project;
 use crate::sampler::{NoProgress, Session, SessionConfig};
 use crate::undo::{load_undo, IdentityUndo, Undo, UndoError};
@@ -106,6 +107,8 @@ pub struct DeployConfig {
     pub max_episode_steps: u64,
     /// Give up when the loop makes no progress for this long.
     pub stall_timeout: Duration,
+    /// Check the lifted row against the source row's statistics ([`crate::drift`]).
+    pub drift: Option<DriftConfig>,
 }
 
 /// Rows of a deployment.
@@ -175,6 +178,12 @@ impl DeployConfig {
         }
         if self.target_env.is_some() && self.source.is_none() {
             return bad("--target-env needs --source <registered source task>".into());
+        }
+        if let Some(d) = &self.drift {
+            d.validate().map_err(DeployError::Config)?;
+            if !(self.rows.source && self.rows.lifted) {
+                return bad("the drift monitor needs the rows source (its reference) and lifted".into());
+            }
         }
         Ok(())
     }
@@ -282,6 +291,9 @@ pub struct DeployReport {
     pub ratio_raw_over_source: Option<f64>,
     /// Why a requested row was skipped.
     pub skipped: Vec<String>,
+    /// The drift monitor of the lifted row (with `--drift` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub drift: Option<DriftReport>,
 }
 
 fn ipc<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> DeployError {
@@ -510,8 +522,24 @@ pub fn deploy(project: &Project, cfg: &DeployConfig) -> Result<DeployReport, Dep
     }
     let mut rows = Vec::new();
     let mut x_scratch = vec![0f32; cfg.worlds * d_t.max(d_s)];
+    let mut drift = DriftHook::None;
+    let mut drift_report = None;
     for (job, spec) in specs.iter_mut().enumerate() {
-        rows.push(run_row(&mut session, &ports, &mut policy, job as u64, spec, cfg, &mut x_scratch)?);
+        if drift_report.as_ref().is_some_and(|r: &DriftReport| r.stopped) {
+            skipped.push(format!("{}: the loop was stopped at the drift alarm", spec.name));
+            continue;
+        }
+        if let Some(dc) = &cfg.drift {
+            drift = match (spec.name, std::mem::replace(&mut drift, DriftHook::None)) {
+                ("source", _) => DriftHook::Reference(ReferenceBuilder::new(d_s, dc.window)),
+                ("lifted", DriftHook::Reference(b)) => DriftHook::Monitor(DriftMonitor::new(b.finish().map_err(DeployError::Config)?, *dc)),
+                _ => DriftHook::None,
+            };
+        }
+        rows.push(run_row(&mut session, &ports, &mut policy, job as u64, spec, cfg, &mut x_scratch, &mut drift)?);
+        if let DriftHook::Monitor(m) = &drift {
+            drift_report = Some(m.report().clone());
+        }
     }
     // Tell the policy process to exit; the session's drop shuts the simulator down.
     let mut bye = BatchHeader { magic: MAGIC, version: WIRE_VERSION, task_hash: task_hash(&task.sim_task), kind: BatchKind::Bye as u32, ..Default::default() };
@@ -548,7 +576,16 @@ pub fn deploy(project: &Project, cfg: &DeployConfig) -> Result<DeployReport, Dep
         ratio_raw_over_source: ratio(find("raw")),
         rows,
         skipped,
+        drift: drift_report,
     })
+}
+
+/// What the drift monitor does in a row: collect the reference (source row), check
+/// (lifted row), or nothing.
+enum DriftHook {
+    None,
+    Reference(ReferenceBuilder),
+    Monitor(DriftMonitor),
 }
 
 /// Default map file name of a configuration (`models/maps/<name>.json`), as `lumos calibrate` writes it.
@@ -590,7 +627,7 @@ fn wait_policy_hello(session: &mut Session, policy: &mut PolicyProc, d_s: usize,
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run_row(session: &mut Session, ports: &Ports, policy: &mut PolicyProc, job: u64, spec: &mut RowSpec, cfg: &DeployConfig, _scratch: &mut [f32]) -> Result<RowReport, DeployError> {
+fn run_row(session: &mut Session, ports: &Ports, policy: &mut PolicyProc, job: u64, spec: &mut RowSpec, cfg: &DeployConfig, _scratch: &mut [f32], drift: &mut DriftHook) -> Result<RowReport, DeployError> {
     let (d_in, d_out) = (spec.undo.d_t(), spec.undo.d_s());
     let episodes_per_world = cfg.episodes.div_ceil(cfg.worlds);
     let h = session.job_header(JobKind::Deploy, spec.role, 0, job as usize, job, cfg.max_episode_steps, cfg.worlds as u32, episodes_per_world as u32);
@@ -660,12 +697,34 @@ fn run_row(session: &mut Session, ports: &Ports, policy: &mut PolicyProc, job: u
                 let y = unsafe { std::slice::from_raw_parts_mut(buf.as_mut_ptr() as *mut f32, buf.len()) };
                 spec.undo.lift(payload, n, y);
                 let out = unsafe { out.assume_init() };
+                // Checked after the lifted step is handed on (the hop's latency excludes it),
+                // on the exact values the policy reads.
+                let alarm = match drift {
+                    DriftHook::None => None,
+                    DriftHook::Reference(b) => {
+                        b.add_step(out.payload());
+                        None
+                    }
+                    DriftHook::Monitor(m) => m.add_step(hd.step_begin as u64, out.payload()),
+                };
                 out.send().map_err(ipc("send lifted sample"))?;
                 if let Some(nt) = &ports.lifted_notifier {
                     nt.notify().map_err(ipc("notify policy"))?;
                 }
                 let _ = hop.record(t_in.elapsed().as_nanos() as u64);
                 last_step = hd.step_begin as u64;
+                if let (Some(a), DriftHook::Monitor(m)) = (alarm, &mut *drift) {
+                    let c = m.report().config;
+                    eprintln!(
+                        "lumos: warning: drift: row {} step {}: lifted observations left the source's statistics (component {} at {:.1} window spreads > {} for {} windows of {} steps); the map no longer undoes the target",
+                        spec.name, a.step, a.component, a.statistic, c.threshold, c.consecutive, c.window
+                    );
+                    if c.on_drift != OnDrift::Warn {
+                        m.set_stopped();
+                        stop_sim(session);
+                        break;
+                    }
+                }
             }
             Some(BatchKind::Latency) => {
                 for v in payload {

@@ -14,6 +14,8 @@
 //!   open-loop chunks out, batches into a [`sampler::ChunkSink`], every sample accounted for.
 //! - [`calibrate::calibrate`]: a whole LUMOS-LIN calibration — jobs out, batches in, every
 //!   sample accounted for, fit, verification, map file.
+//! - [`anytime::calibrate_anytime`]: LUMOS-LIN that stops sampling the target once a
+//!   jackknife confidence bound on the map's error is below a tolerance.
 //! - [`checkpoint::LinCheckpoint`]: the crash-safe checkpoint of a calibration's completed
 //!   chunks that `--resume` continues from.
 //! - [`stress::stress`]: calibrations back to back under load, with sample accounting,
@@ -21,8 +23,10 @@
 #![deny(missing_docs)]
 
 pub mod actions;
+pub mod anytime;
 pub mod calibrate;
 pub mod deploy;
+pub mod drift;
 pub mod calibrate_mlp;
 pub mod checkpoint;
 pub mod fleet;

@@ -355,6 +355,7 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
             checkpoint_every: None,
             checkpoint_interval: Duration::from_secs(30),
             resume: None,
+            anytime: None,
         };
         match calibrate_probed(project, &c, &NoProgress, Some(&probe)) {
             Ok(r) => {
@@ -511,6 +512,7 @@ fn deploy_loop(project: &Project, task: &str, map: PathBuf, stop: &AtomicBool) -
         threads: 1,
         max_episode_steps: 0,
         stall_timeout: Duration::from_secs(60),
+        drift: None,
     };
     let mut acc = DeployAcc::default();
     let mut seed = 0;

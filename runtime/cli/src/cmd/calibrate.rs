@@ -76,6 +76,8 @@ pub struct Args {
     json: bool,
     #[command(flatten)]
     mlp: super::calibrate_mlp::MlpArgs,
+    #[command(flatten)]
+    anytime: super::anytime::AnytimeArgs,
     /// iceoryx2 run id: services are `lumos/<run-id>/...`, so a simulator started by hand
     /// can join (default: unique to this process). A second runtime on a live id is refused.
     #[arg(long)]
@@ -190,6 +192,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         checkpoint_every: args.checkpoint_every.or(file.checkpoint_every),
         checkpoint_interval: Duration::from_secs_f64(checkpoint_secs),
         resume: args.resume.clone(),
+        anytime: args.anytime.config(&args.method)?,
     })
 }
 
@@ -219,6 +222,9 @@ fn print_table(r: &CalibrationReport) {
     }
     if let Some(c) = &r.checkpoint {
         rows.push(("checkpoint", format!("{c} ({} written)", r.checkpoints_written)));
+    }
+    if let Some(a) = &r.anytime {
+        rows.extend(super::anytime::table_rows(a));
     }
     for (k, v) in rows {
         println!("{k:>18}  {v}");

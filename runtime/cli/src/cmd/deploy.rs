@@ -58,6 +58,8 @@ pub struct Args {
     /// Print one JSON object on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub drift: super::drift::DriftArgs,
 }
 
 impl Args {
@@ -81,6 +83,7 @@ impl Args {
             threads: self.threads,
             max_episode_steps: self.max_episode_steps,
             stall_timeout: Duration::from_secs_f64(self.stall_timeout),
+            drift: self.drift.config()?,
         })
     }
 }
@@ -108,6 +111,9 @@ pub fn print_table(r: &DeployReport) {
     for s in &r.skipped {
         println!("skipped {s}");
     }
+    if let Some(d) = &r.drift {
+        println!("{}", super::drift::summary(d));
+    }
     for row in &r.rows {
         println!("{:<8} runtime hop {}", row.row, lat(&row.runtime_hop));
         println!("{:<8} whole loop  {}", "", lat(&row.whole_loop));
@@ -124,6 +130,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         print_table(&report);
+    }
+    if let Some(code) = super::drift::after_deploy(&args, &cfg, &report) {
+        std::process::exit(code);
     }
     Ok(())
 }

@@ -104,6 +104,7 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
                 threads: 1,
                 max_episode_steps: 0,
                 stall_timeout: Duration::from_secs(60),
+                drift: None,
             };
             let r = deploy(&project, &cfg).with_context(|| format!("failed to evaluate the {} policy", a.source))?;
             let row = &r.rows[0];

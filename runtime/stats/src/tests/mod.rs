@@ -1,4 +1,5 @@
 mod accumulate;
+mod bound;
 mod fit;
 mod map_file;
 mod util;

@@ -1,0 +1,386 @@
+//! Anytime LUMOS-LIN: sample target rollouts in looks, refit after each, and stop as soon
+//! as a confidence bound on the map's error is below the tolerance.
+//!
+//! - The rollouts of every sequence are dealt into `K` groups by chunk (chunk `c` of a
+//!   role goes to group `c mod K`); a group's statistics are independent of the others'
+//!   because rollouts are independent, whatever the correlation between the steps of one
+//!   rollout. The bound is the delete-one-group jackknife of `lumos_stats::bound`.
+//! - The source side (free samples) is sampled whole in the first look; the target side
+//!   `check_every` rollouts per sequence per look, `K` chunks each, so every group grows
+//!   alike.
+//! - The stopping rule looks at the bound up to `L` times (the looks the budget allows), so
+//!   each look's bound is computed at `delta / L`: by the union bound, the bound at
+//!   whichever look stops holds with probability `>= 1 - delta` (optional stopping would
+//!   otherwise pick the looks where the bound happened to be small).
+//! - The ground truth (built-in tasks) is compared with every look's fit only to report
+//!   it; the decision reads the bound alone.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
+use lumos_stats::bound::{jackknife_max_bound, MaxErrorBound};
+use lumos_stats::fit::{fit_lin, undo_error_max, Equations, LinFit, LinFitOptions};
+use lumos_stats::map_file::UndoMap;
+use lumos_wire::Role;
+use serde::Serialize;
+
+use crate::actions::{random_sequences, ActionPlan};
+use crate::calibrate::{actions_name, CalibrateConfig, CalibrateError, CalibrationReport};
+use crate::project::Project;
+use crate::sampler::{default_chunk_worlds, Accounting, AddOutcome, ChunkMeta, ChunkSink, ChunkSpec, Progress, Session, SinkError};
+use crate::task::GroundTruth as GroundTruthUndo;
+
+/// Settings of an anytime calibration (`--tolerance` and its companions).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AnytimeConfig {
+    /// Stop when the bound on `||U^ - U*||_max` is at most this (0: never stop early).
+    pub tolerance: f64,
+    /// Confidence `1 - delta` of the bound.
+    pub confidence: f64,
+    /// Groups `K` of the jackknife.
+    pub groups: usize,
+    /// Target rollouts per sequence added per look (`None`: a tenth of the budget).
+    pub check_every: Option<u64>,
+}
+
+impl AnytimeConfig {
+    /// Checks ranges and combinations with the rest of `cfg`.
+    pub fn validate(&self, cfg: &CalibrateConfig) -> Result<(), CalibrateError> {
+        let bad = |m: String| Err(CalibrateError::Config(m));
+        if !(self.tolerance.is_finite() && self.tolerance >= 0.0) {
+            return bad(format!("--tolerance must be a finite number >= 0, got {}", self.tolerance));
+        }
+        if !(self.confidence > 0.0 && self.confidence < 1.0) {
+            return bad(format!("--confidence must be in (0, 1), got {}", self.confidence));
+        }
+        if !(2..=1000).contains(&self.groups) {
+            return bad(format!("--groups must be in 2..=1000, got {}", self.groups));
+        }
+        if self.check_every == Some(0) {
+            return bad("--check-every must be at least 1".into());
+        }
+        if cfg.rollouts < self.groups as u64 || cfg.source_rollouts < self.groups as u64 {
+            return bad(format!(
+                "--tolerance needs at least --groups ({}) target and source rollouts per sequence, got {} and {}",
+                self.groups, cfg.rollouts, cfg.source_rollouts
+            ));
+        }
+        if cfg.checkpoint.is_some() || cfg.resume.is_some() {
+            return bad("--tolerance cannot be combined with --checkpoint or --resume (an anytime run is not checkpointed)".into());
+        }
+        if cfg.chunk_worlds.is_some() {
+            return bad("--chunk-worlds is set by --tolerance (target chunks are --check-every / --groups rollouts)".into());
+        }
+        Ok(())
+    }
+}
+
+/// The state of the fit after one look.
+#[derive(Debug, Clone, Serialize)]
+pub struct Look {
+    /// Target rollouts per sequence so far.
+    pub target_rollouts_per_sequence: u64,
+    /// Target samples so far.
+    pub target_samples: u64,
+    /// The bound at this look (at `delta / looks_planned`).
+    pub bound: f64,
+    /// Largest jackknife standard error of an entry.
+    pub se_max: f64,
+    /// `||U^ - U*||_max` on the identified directions, verification only.
+    pub true_error: Option<f64>,
+}
+
+/// What the anytime part of a calibration did (`anytime` in the report).
+#[derive(Debug, Clone, Serialize)]
+pub struct AnytimeReport {
+    /// The tolerance asked for.
+    pub tolerance: f64,
+    /// Confidence `1 - delta` of the bound.
+    pub confidence: f64,
+    /// Norm the bound is on.
+    pub norm: String,
+    /// Jackknife groups `K`.
+    pub groups: usize,
+    /// Target rollouts per sequence added per look.
+    pub check_every: u64,
+    /// Looks the budget allows (the union bound's `L`).
+    pub looks_planned: usize,
+    /// Looks made.
+    pub looks_made: usize,
+    /// Student-t quantile of the bound (`t_{K-1}(1 - delta / (2 m L))`).
+    pub quantile: f64,
+    /// Target samples used.
+    pub target_samples_used: u64,
+    /// Target samples of the full budget (`--rollouts` x sequences x horizon).
+    pub target_samples_budget: u64,
+    /// Stopped because the bound reached the tolerance before the budget was spent.
+    pub stopped_early: bool,
+    /// The bound of the final map.
+    pub bound: f64,
+    /// The final map's true error on the identified directions (ground truth only).
+    pub true_error: Option<f64>,
+    /// `true_error <= bound` (ground truth only).
+    pub covered: Option<bool>,
+    /// Every look, in order.
+    pub looks: Vec<Look>,
+}
+
+/// Per (group, sequence, role) accumulators; a chunk's group comes from its first rollout.
+struct GroupedSink {
+    groups: usize,
+    chunk_target: u64,
+    chunk_source: u64,
+    acc: HashMap<(usize, usize, Role), StepAccumulator>,
+}
+
+impl GroupedSink {
+    fn group_of(&self, role: Role, rollout_begin: u64) -> usize {
+        let chunk = if role == Role::Target { self.chunk_target } else { self.chunk_source };
+        ((rollout_begin / chunk) % self.groups as u64) as usize
+    }
+
+    /// The pooled accumulator of one sequence and role, leaving group `skip` out.
+    fn pooled(&self, job: usize, role: Role, horizon: usize, dim: usize, skip: Option<usize>) -> Result<StepAccumulator, CalibrateError> {
+        let mut out = StepAccumulator::new(horizon, dim);
+        for g in (0..self.groups).filter(|g| Some(*g) != skip) {
+            if let Some(a) = self.acc.get(&(g, job, role)) {
+                out.merge(a).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+            }
+        }
+        Ok(out)
+    }
+}
+
+impl ChunkSink for GroupedSink {
+    type Partial = StepAccumulator;
+    fn begin(&mut self, meta: &ChunkMeta) -> StepAccumulator {
+        StepAccumulator::new(meta.horizon, meta.dim)
+    }
+    fn add(&mut self, part: &mut StepAccumulator, meta: &ChunkMeta, step_begin: usize, num_steps: usize, obs: &[f32]) -> Result<AddOutcome, SinkError> {
+        match part.add_batch(step_begin, num_steps, meta.worlds, obs) {
+            Ok(BatchOutcome::Accepted { .. }) => Ok(AddOutcome::Accepted),
+            Ok(BatchOutcome::Rejected { .. }) => Ok(AddOutcome::NonFinite),
+            Err(e) => Err(SinkError(e.to_string())),
+        }
+    }
+    fn commit(&mut self, part: StepAccumulator, meta: &ChunkMeta) -> Result<(), SinkError> {
+        let g = self.group_of(meta.role, meta.rollout_begin);
+        let (h, d) = (part.horizon(), part.dim());
+        self.acc.entry((g, meta.job, meta.role)).or_insert_with(|| StepAccumulator::new(h, d)).merge(&part).map_err(|e| SinkError(e.to_string()))
+    }
+}
+
+struct Dims {
+    sequences: usize,
+    horizon: usize,
+    d_t: usize,
+    d_s: usize,
+}
+
+fn fit_pooled(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, skip: Option<usize>) -> Result<LinFit, CalibrateError> {
+    let mut eq = Equations::new(dims.d_s, dims.d_t, opts.affine);
+    let which = skip.map(|g| format!(" without group {g}")).unwrap_or_default();
+    for job in 0..dims.sequences {
+        let s = sink.pooled(job, Role::Source, dims.horizon, dims.d_s, skip)?;
+        let t = sink.pooled(job, Role::Target, dims.horizon, dims.d_t, skip)?;
+        let ps = s.feature_sums().map_err(|e| CalibrateError::Fit(format!("source job {job}{which}: {e}")))?;
+        let pt = t.feature_sums().map_err(|e| CalibrateError::Fit(format!("target job {job}{which}: {e}")))?;
+        eq.push_job(&ps, &pt).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+    }
+    fit_lin(&eq, opts).map_err(|e| CalibrateError::Fit(e.to_string()))
+}
+
+/// The full fit and its bound at failure probability `delta`.
+fn fit_and_bound(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, delta: f64) -> Result<(LinFit, MaxErrorBound), CalibrateError> {
+    let full = fit_pooled(sink, dims, opts, None)?;
+    let loo = (0..sink.groups).map(|g| fit_pooled(sink, dims, opts, Some(g))).collect::<Result<Vec<_>, _>>()?;
+    let bound = jackknife_max_bound(&full, &loo, delta).map_err(|e| CalibrateError::Fit(format!("confidence bound: {e}")))?;
+    Ok((full, bound))
+}
+
+fn true_error(fit: &LinFit, gt: Option<&GroundTruthUndo>) -> Result<Option<(f64, f64)>, CalibrateError> {
+    let Some(gt) = gt else { return Ok(None) };
+    let e = undo_error_max(&fit.a, fit.b.as_deref(), &gt.dense_a(), Some(&gt.bias), fit).map_err(|e| CalibrateError::Fit(format!("verification against the ground truth: {e}")))?;
+    Ok(Some((e.max_abs_identifiable, e.max_abs)))
+}
+
+/// Chunks of `role` covering rollouts `begin..end` of every sequence, `chunk` rollouts
+/// each, aligned to multiples of `chunk` so a chunk's group does not depend on the look.
+fn chunks(sequences: usize, role: Role, begin: u64, end: u64, chunk: u64) -> Vec<ChunkSpec> {
+    let mut out = Vec::new();
+    for job in 0..sequences {
+        let mut r = begin;
+        while r < end {
+            let n = (end - r).min(chunk - r % chunk);
+            out.push(ChunkSpec { job, role, rollout_begin: r, worlds: n as u32 });
+            r += n;
+        }
+    }
+    out
+}
+
+/// Runs an anytime LUMOS-LIN calibration (`cfg.anytime` must be set) and writes the map.
+pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progress) -> Result<CalibrationReport, CalibrateError> {
+    let any = cfg.anytime.ok_or_else(|| CalibrateError::Config("calibrate_anytime needs an anytime configuration".into()))?;
+    cfg.validate()?;
+    any.validate(cfg)?;
+    let mut session = Session::start_with_run_id(project, &cfg.session(), cfg.run_id.as_deref(), progress)?;
+    let (d_t, d_s) = (session.d_t(), session.d_s());
+    let run_id = session.run_id().to_string();
+    let stale = session.stale_cleanup();
+    let horizon = cfg.horizon.unwrap_or(d_t + usize::from(cfg.affine));
+    let sequences = match cfg.actions {
+        ActionPlan::Random => random_sequences(cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()),
+        ActionPlan::Source => {
+            progress.phase("source policy rollouts");
+            session.policy_sequences(cfg.sequences, horizon)?
+        }
+    };
+    let k = any.groups as u64;
+    let step_wanted = any.check_every.unwrap_or_else(|| cfg.rollouts.div_ceil(10));
+    // At least one chunk per group in the first look, however small the budget.
+    let chunk_target = (step_wanted / k).clamp(1, cfg.rollouts / k);
+    let check_every = chunk_target * k;
+    let looks_planned = cfg.rollouts.div_ceil(check_every) as usize;
+    let per_sim = (cfg.source_rollouts as usize).div_ceil(cfg.sims);
+    // Equal source groups: the fewest whole rounds of K chunks that respect the chunk cap.
+    let cap = default_chunk_worlds(horizon, d_s, per_sim, None) as u64;
+    let rounds = cfg.source_rollouts.div_ceil(k * cap).max(1);
+    let chunk_source = (cfg.source_rollouts / (k * rounds)).max(1);
+    let mut sink = GroupedSink { groups: any.groups, chunk_target, chunk_source, acc: HashMap::new() };
+    let dims = Dims { sequences: cfg.sequences, horizon, d_t, d_s };
+    let opts = LinFitOptions { affine: cfg.affine, ridge: cfg.ridge, ..LinFitOptions::default() };
+    let delta_per_look = (1.0 - any.confidence) / looks_planned as f64;
+    let task = session.task().clone();
+    let gt = task.spec.as_ref().and_then(|s| s.ground_truth_undo.as_ref());
+
+    let (mut target, mut source) = (Accounting::default(), Accounting::default());
+    let (mut sampling_s, mut fit_s) = (0.0, 0.0);
+    let mut dead = Vec::new();
+    let mut looks = Vec::new();
+    let mut done = 0u64;
+    let mut last: Option<(LinFit, MaxErrorBound)> = None;
+    while done < cfg.rollouts {
+        let next = (done + check_every).min(cfg.rollouts);
+        let mut todo = chunks(cfg.sequences, Role::Target, done, next, chunk_target);
+        if done == 0 {
+            todo.extend(chunks(cfg.sequences, Role::Source, 0, cfg.source_rollouts, chunk_source));
+        }
+        let o = session.sample_chunks(&sequences, horizon, &todo, &mut sink, progress)?;
+        target.add(&o.target);
+        source.add(&o.source);
+        sampling_s += o.sampling_s;
+        dead.extend(o.dead);
+        done = next;
+
+        progress.phase("fitting");
+        let t_fit = Instant::now();
+        let (fit, bound) = fit_and_bound(&sink, &dims, &opts, delta_per_look)?;
+        fit_s += t_fit.elapsed().as_secs_f64();
+        let err = true_error(&fit, gt)?;
+        looks.push(Look { target_rollouts_per_sequence: done, target_samples: target.accumulated, bound: bound.bound, se_max: bound.se_max, true_error: err.map(|e| e.0) });
+        let reached = bound.bound <= any.tolerance;
+        last = Some((fit, bound));
+        if reached {
+            break;
+        }
+    }
+    target.check("target")?;
+    source.check("source")?;
+    let (fit, bound) = last.ok_or_else(|| CalibrateError::Fit("no look was made".into()))?;
+    drop(session);
+
+    let err = true_error(&fit, gt)?;
+    let budget = cfg.rollouts * cfg.sequences as u64 * horizon as u64;
+    let anytime = AnytimeReport {
+        tolerance: any.tolerance,
+        confidence: any.confidence,
+        norm: "max-abs entry of (A | b) on the identified directions".into(),
+        groups: any.groups,
+        check_every,
+        looks_planned,
+        looks_made: looks.len(),
+        quantile: bound.quantile,
+        target_samples_used: target.accumulated,
+        target_samples_budget: budget,
+        stopped_early: done < cfg.rollouts,
+        bound: bound.bound,
+        true_error: err.map(|e| e.0),
+        covered: err.map(|e| e.0 <= bound.bound),
+        looks,
+    };
+    let d = &fit.diagnostics;
+    let samples = target.accumulated + source.accumulated;
+    let report = CalibrationReport {
+        task: task.label.clone(),
+        source: task.source.clone(),
+        method: "lin".into(),
+        target_samples: target.accumulated,
+        target_rollouts: target.rollouts,
+        source_samples: source.accumulated,
+        d_t,
+        d_s,
+        horizon,
+        sequences: cfg.sequences,
+        actions: actions_name(cfg.actions).into(),
+        affine: cfg.affine,
+        ridge: cfg.ridge,
+        lambda_min: d.lambda_min,
+        lambda_max: d.lambda_max,
+        condition_number: d.condition_number,
+        rank: d.rank,
+        unknowns: d.unknowns_per_row,
+        equations: d.equations,
+        residual: d.residual_rms,
+        residual_max: d.residual_max,
+        undo_error_max: err.map(|e| e.0),
+        undo_error_max_raw: err.map(|e| e.1),
+        env_steps_per_s: if sampling_s > 0.0 { samples as f64 / sampling_s } else { 0.0 },
+        target_steps_per_s: if sampling_s > 0.0 { target.accumulated as f64 / sampling_s } else { 0.0 },
+        sampling_s,
+        fit_s,
+        sims: cfg.sims,
+        seed: cfg.seed,
+        dead_simulators: dead,
+        target,
+        source_accounting: source,
+        out: cfg.out.display().to_string(),
+        run_id,
+        resumed_from: None,
+        carried_over: None,
+        checkpoint: None,
+        checkpoints_written: 0,
+        stale_nodes_cleaned: stale.dead_nodes_cleaned,
+        anytime: Some(anytime),
+    };
+    let map = UndoMap::from_fit(&task.label, &task.source, &fit, report.target_samples, serde_json::to_value(&report).unwrap_or_default());
+    map.save(&cfg.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chunks_are_aligned_and_cover_every_rollout_once() {
+        let c = chunks(2, Role::Target, 7, 23, 5);
+        for job in 0..2 {
+            let mine: Vec<_> = c.iter().filter(|s| s.job == job).collect();
+            let total: u64 = mine.iter().map(|s| s.worlds as u64).sum();
+            assert_eq!(total, 16);
+            assert_eq!(mine.iter().map(|s| (s.rollout_begin, s.worlds)).collect::<Vec<_>>(), vec![(7, 3), (10, 5), (15, 5), (20, 3)]);
+        }
+    }
+
+    #[test]
+    fn a_chunk_keeps_its_group_across_looks() {
+        let sink = GroupedSink { groups: 4, chunk_target: 5, chunk_source: 50, acc: HashMap::new() };
+        // Rollouts 20..25 are chunk 4 whether they come in the first look or a later one.
+        assert_eq!(sink.group_of(Role::Target, 20), 0);
+        assert_eq!(sink.group_of(Role::Target, 35), 3);
+        assert_eq!(sink.group_of(Role::Source, 150), 3);
+        assert_eq!(sink.group_of(Role::Source, 220), 0);
+    }
+}
