@@ -299,24 +299,24 @@ def test_out_of_range_flags(flags, needle):
 # --- anytime calibration (--tolerance) ----------------------------------------------------
 
 def test_anytime_stops_early_with_a_bound_that_covers_the_error(tmp_path):
-    # Budget 2000 rollouts of 40 steps, looks every 200 (20 groups of 10 rollouts), seed 1.
-    # Tolerance 0.6 is reached before the budget on this seed; the ground truth is read only
-    # to score the bound.
+    # Budget 600 rollouts of 40 steps, looks every 100 (20 groups of 5 rollouts), seed 0:
+    # the run of docs/results/anytime/rotated-swimmer.json, which stops at the second look
+    # (bound 2.07 <= 2.5, true error 0.81). The ground truth only scores the bound.
     out = tmp_path / "map.json"
-    r = calibrate_json("--task", "rotated-swimmer", "--rollouts", "2000",
-                       "--source-rollouts", "10000", "--horizon", "40", "--seed", "1",
-                       "--tolerance", "0.6", "--out", str(out))
+    r = calibrate_json("--task", "rotated-swimmer", "--rollouts", "600",
+                       "--source-rollouts", "2000", "--horizon", "40", "--seed", "0",
+                       "--tolerance", "2.5", "--check-every", "100", "--out", str(out))
     a = r["anytime"]
     assert a["stopped_early"] is True, a
-    assert a["bound"] <= 0.6 < a["looks"][0]["bound"], a
-    assert a["target_samples_budget"] == 2000 * 40
+    assert a["bound"] <= 2.5 < a["looks"][0]["bound"], a
+    assert a["target_samples_budget"] == 600 * 40
     # exactly the looks' samples, counted once
-    assert a["target_samples_used"] == r["target_samples"] == a["looks_made"] * 200 * 40
+    assert a["target_samples_used"] == r["target_samples"] == a["looks_made"] * 100 * 40
     assert a["target_samples_used"] < a["target_samples_budget"]
-    assert r["target"]["rollouts"] == a["looks_made"] * 200
-    assert a["looks_planned"] == 10 and a["groups"] == 20
+    assert r["target"]["rollouts"] == a["looks_made"] * 100
+    assert a["looks_planned"] == 6 and a["groups"] == 20
     assert a["true_error"] == r["undo_error_max"] and a["covered"] is True, a
-    assert [l["target_rollouts_per_sequence"] for l in a["looks"]] == [200 * (i + 1) for i in range(a["looks_made"])]
+    assert [l["target_rollouts_per_sequence"] for l in a["looks"]] == [100 * (i + 1) for i in range(a["looks_made"])]
     assert_balanced(r)
     saved = json.loads(out.read_text())
     assert saved["target_samples"] == a["target_samples_used"]

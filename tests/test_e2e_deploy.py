@@ -206,7 +206,7 @@ def drift_deploy(target: str, *flags: str, env: dict | None = None) -> subproces
 
 
 def test_drift_alarm_fires_after_the_switch_and_not_before():
-    # Default false-alarm setting: windows of 50 steps, 8 spreads, 2 windows in a row.
+    # Default false-alarm setting: windows of 50 steps, 5 spreads, 2 windows in a row.
     res = drift_deploy(SWITCHING, "--on-drift", "warn")
     assert res.returncode == 0, res.stderr
     r = json.loads(res.stdout)

@@ -22,7 +22,7 @@ pub struct DriftArgs {
     #[arg(long)]
     pub drift_window: Option<usize>,
     /// Alarm level: a window mean this many reference spreads from the source's mean
-    /// [default: 8].
+    /// [default: 5].
     #[arg(long)]
     pub drift_threshold: Option<f64>,
     /// Windows in a row above the level that raise the alarm [default: 2].
@@ -46,7 +46,7 @@ impl DriftArgs {
         };
         Ok(Some(DriftConfig {
             window: self.drift_window.unwrap_or(50),
-            threshold: self.drift_threshold.unwrap_or(8.0),
+            threshold: self.drift_threshold.unwrap_or(5.0),
             consecutive: self.drift_consecutive.unwrap_or(2),
             on_drift,
         }))
@@ -84,7 +84,7 @@ pub fn after_deploy(args: &super::deploy::Args, cfg: &DeployConfig, r: &DeployRe
             };
             let out = r.undo_path.clone().unwrap_or_default();
             let python = args.python.as_ref().map(|p| format!(" --python {}", p.display())).unwrap_or_default();
-            eprintln!("lumos: deployment stopped at the drift alarm; recalibrate the map with: lumos calibrate {target} --out {out}{python} --tolerance 0.1 --rollouts 2000");
+            eprintln!("lumos: deployment stopped at the drift alarm; recalibrate the map with: lumos calibrate {target} --out {out}{python} --tolerance 0.1");
             Some(EXIT_DRIFT_RECALIBRATE)
         }
     }

@@ -8,13 +8,14 @@ use crate::StepAccumulator;
 
 #[test]
 fn t_quantiles_match_tables() {
-    // Values from standard tables (R's qt) to the digits printed there.
+    // Standard t-table values; the 1e-5 tail at 29 df was checked by integrating the density
+    // numerically (P(T > 5.0855047) = 1.000e-5).
     let cases = [
         (0.975, 1.0, 12.706_204_736),
         (0.975, 9.0, 2.262_157_163),
         (0.995, 19.0, 2.860_934_606),
         (0.9995, 19.0, 3.883_405_852),
-        (0.999_99, 29.0, 5.168_523_487),
+        (0.999_99, 29.0, 5.085_504_702),
         (0.975, 1e7, 1.959_964_1),
     ];
     for (p, df, want) in cases {
@@ -128,8 +129,8 @@ fn seeded_golden_bound() {
     assert!((err - GOLDEN_ERR).abs() <= 1e-9 * GOLDEN_ERR, "err {err:.17e}");
     assert!((bound - GOLDEN_BOUND).abs() <= 1e-9 * GOLDEN_BOUND, "bound {bound:.17e}");
 }
-const GOLDEN_ERR: f64 = 0.0;
-const GOLDEN_BOUND: f64 = 0.0;
+const GOLDEN_ERR: f64 = 1.315_322_871_221_707_7e-1;
+const GOLDEN_BOUND: f64 = 4.387_346_471_462_443_3e-1;
 
 #[test]
 fn bad_inputs_are_errors() {
