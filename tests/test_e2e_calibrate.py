@@ -342,7 +342,7 @@ def test_anytime_at_tolerance_zero_spends_the_budget_and_fits_the_same_map(tmp_p
 
 @pytest.mark.parametrize("flags,needle", [
     (["--confidence", "0.9"], "need --tolerance"),
-    (["--tolerance", "-1"], "--tolerance must be a finite number >= 0"),
+    (["--tolerance=-1"], "--tolerance must be a finite number >= 0"),
     (["--tolerance", "0.1", "--confidence", "1"], "--confidence must be in (0, 1)"),
     (["--tolerance", "0.1", "--groups", "1"], "--groups must be in 2..=1000"),
     (["--tolerance", "0.1", "--rollouts", "5"], "at least --groups (20) target"),

@@ -251,7 +251,7 @@ def test_on_drift_stop_exits_with_its_own_status():
     (["--drift-window", "10"], "need --on-drift"),
     (["--on-drift", "warn", "--rows", "lifted"], "needs the rows source (its reference) and lifted"),
     (["--on-drift", "warn", "--drift-window", "0"], "--drift-window must be in 1..=1000000"),
-    (["--on-drift", "warn", "--drift-threshold", "-2"], "--drift-threshold must be a positive number"),
+    (["--on-drift", "warn", "--drift-threshold=-2"], "--drift-threshold must be a positive number"),
     (["--on-drift", "warn", "--drift-window", "1000"], "at least 8 are needed"),
 ])
 def test_drift_flags_out_of_range(flags, needle):
