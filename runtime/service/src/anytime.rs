@@ -245,7 +245,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let looks_planned = cfg.rollouts.div_ceil(check_every) as usize;
     let per_sim = (cfg.source_rollouts as usize).div_ceil(cfg.sims);
     // Equal source groups: the fewest whole rounds of K chunks that respect the chunk cap.
-    let cap = default_chunk_worlds(horizon, d_s, per_sim, None) as u64;
+    let cap = default_chunk_worlds(horizon, d_s, per_sim, None, cfg.backend == "warp") as u64;
     let rounds = cfg.source_rollouts.div_ceil(k * cap).max(1);
     let chunk_source = (cfg.source_rollouts / (k * rounds)).max(1);
     let mut sink = GroupedSink { groups: any.groups, chunk_target, chunk_source, acc: HashMap::new() };
