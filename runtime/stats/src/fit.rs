@@ -242,6 +242,12 @@ impl Equations {
     pub fn unknowns_per_row(&self) -> usize {
         self.d_t + usize::from(self.affine)
     }
+
+    /// The row-major `rows x unknowns_per_row` design matrix `X` that [`fit_lin`] solves
+    /// with (read by [`crate::criterion`] to score a design).
+    pub fn design_matrix(&self) -> &[f64] {
+        &self.x
+    }
 }
 
 /// Conditioning and quality of a fit; stored in undo-map files.

@@ -9,6 +9,8 @@
 //!   more jobs and solve `psibar^S_h ~= A psihat^T_h (+ h b)` by a truncated (optionally
 //!   ridge-regularised) SVD, returning a [`LinFit`] with [`FitDiagnostics`]
 //!   (conditioning, rank, residuals) and the identified [`RowSpace`].
+//! * [`Criterion`] and [`score`] ([`criterion`]): how identifiable a design is
+//!   (`lambda_min` or `ln det` of the fit's `Sigma`), for designing action sequences.
 //! * [`UndoMap`] ([`map_file`]): the versioned JSON file a fitted map is saved to
 //!   atomically and loaded from with field-level validation; [`MlpUndoMap`] is the
 //!   non-linear (LUMOS) kind, [`AnyUndoMap`] loads either, and [`Undo`] is the trait
@@ -16,10 +18,12 @@
 #![deny(missing_docs)]
 
 pub mod accumulate;
+pub mod criterion;
 pub mod fit;
 pub mod map_file;
 
 pub use accumulate::{AccumulateError, BatchOutcome, RejectReason, StepAccumulator};
+pub use criterion::{score, Criterion, Score};
 pub use fit::{
     fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit,
     LinFitOptions, RowSpace, UndoError,

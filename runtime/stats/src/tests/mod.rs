@@ -3,3 +3,4 @@ mod fit;
 mod map_file;
 mod util;
 mod map_file_mlp;
+mod criterion;

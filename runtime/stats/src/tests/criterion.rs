@@ -1,0 +1,111 @@
+use super::util::Rng;
+use crate::criterion::{score, Criterion};
+use crate::fit::{fit_lin, Equations, FitError, LinFitOptions};
+
+/// Equations whose design matrix is exactly `x` (rows of `d_t`), one job, no bias column.
+fn equations_of(x: &[f64], d_t: usize) -> Equations {
+    let rows = x.len() / d_t;
+    let mut eq = Equations::new(1, d_t, false);
+    eq.push_job(&vec![0.0; rows], x).unwrap();
+    eq
+}
+
+#[test]
+fn diagonal_design_by_hand() {
+    // X = diag(1, 3) stacked: Sigma = X^T X / 2 = diag(0.5, 4.5).
+    let eq = equations_of(&[1.0, 0.0, 0.0, 3.0], 2);
+    let e = score(&eq, Criterion::MinEig, 1e-10).unwrap();
+    assert_eq!((e.rank, e.unknowns), (2, 2));
+    assert!((e.value - 0.5).abs() < 1e-14, "{e:?}");
+    assert!((e.lambda_min - 0.5).abs() < 1e-14 && (e.lambda_max - 4.5).abs() < 1e-13);
+    let d = score(&eq, Criterion::LogDet, 1e-10).unwrap();
+    assert!((d.value - (0.5f64 * 4.5).ln()).abs() < 1e-13, "{d:?}");
+}
+
+#[test]
+fn affine_column_is_part_of_the_design() {
+    // One job of H = 2 with d_t = 1: X = [[psi_1, 1], [psi_2, 2]].
+    let mut eq = Equations::new(1, 1, true);
+    eq.push_job(&[0.0, 0.0], &[2.0, 1.0]).unwrap();
+    // X^T X / 2 = [[5, 4], [4, 5]] / 2: eigenvalues 0.5 and 4.5, det 2.25.
+    let e = score(&eq, Criterion::MinEig, 1e-10).unwrap();
+    assert!((e.value - 0.5).abs() < 1e-13, "{e:?}");
+    let d = score(&eq, Criterion::LogDet, 1e-10).unwrap();
+    assert!((d.value - 2.25f64.ln()).abs() < 1e-13, "{d:?}");
+}
+
+/// det of a symmetric 3 x 3 matrix (row-major).
+fn det3(m: &[f64; 9]) -> f64 {
+    m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6])
+}
+
+/// Smallest eigenvalue of a symmetric 3 x 3 matrix (row-major), by Smith (1961).
+fn min_eig3(m: &[f64; 9]) -> f64 {
+    let q = (m[0] + m[4] + m[8]) / 3.0;
+    let p1 = m[1] * m[1] + m[2] * m[2] + m[5] * m[5];
+    let p2 = (m[0] - q).powi(2) + (m[4] - q).powi(2) + (m[8] - q).powi(2) + 2.0 * p1;
+    let p = (p2 / 6.0).sqrt();
+    let mut b = *m;
+    for i in 0..3 {
+        b[i * 3 + i] -= q;
+    }
+    let r = (det3(&b) / (p * p * p) / 2.0).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos()
+}
+
+#[test]
+fn seeded_golden_matches_the_fit_and_the_determinant() {
+    let mut rng = Rng::new(20261213);
+    let (rows, d_t) = (7, 3);
+    let x = rng.sym_vec(rows * d_t);
+    let mut eq = Equations::new(2, d_t, false);
+    let y = rng.sym_vec(rows * 2);
+    eq.push_job(&y, &x).unwrap();
+
+    let mut sigma = [0.0; 9];
+    for r in 0..rows {
+        for i in 0..3 {
+            for j in 0..3 {
+                sigma[i * 3 + j] += x[r * 3 + i] * x[r * 3 + j] / rows as f64;
+            }
+        }
+    }
+    let d = score(&eq, Criterion::LogDet, 1e-10).unwrap();
+    assert!((d.value - det3(&sigma).ln()).abs() < 1e-12, "{} vs {}", d.value, det3(&sigma).ln());
+
+    // The fit inverts the same Sigma: its reported lambda_min is the E-criterion.
+    let fit = fit_lin(&eq, &LinFitOptions::default()).unwrap();
+    let e = score(&eq, Criterion::MinEig, 1e-10).unwrap();
+    assert!((e.value - fit.diagnostics.lambda_min).abs() <= 1e-14 * fit.diagnostics.lambda_max, "{e:?} vs {:?}", fit.diagnostics);
+    assert!((e.lambda_max - fit.diagnostics.lambda_max).abs() <= 1e-12 * e.lambda_max);
+    // Independent of faer: the smallest root of the characteristic cubic (Smith's
+    // trigonometric formula for a symmetric 3 x 3 matrix).
+    assert!((e.value - min_eig3(&sigma)).abs() < 1e-12, "{} vs {}", e.value, min_eig3(&sigma));
+    // Golden value of this seeded draw (guards the convention Sigma = X^T X / N, not N - 1).
+    assert!((e.value - 0.197_254_451_579).abs() < 1e-10, "lambda_min {}", e.value);
+}
+
+#[test]
+fn rank_deficient_design_ranks_below_a_full_one() {
+    // Second column is twice the first: rank 1 of 2, however large its one eigenvalue.
+    let deficient = score(&equations_of(&[10.0, 20.0, 30.0, 60.0], 2), Criterion::LogDet, 1e-10).unwrap();
+    let full = score(&equations_of(&[0.1, 0.0, 0.0, 0.1], 2), Criterion::LogDet, 1e-10).unwrap();
+    assert!(deficient.rank == 1 && deficient.lambda_min < 1e-20, "{deficient:?}");
+    assert_eq!(full.rank, 2);
+    assert_eq!(full.cmp_better(&deficient), std::cmp::Ordering::Greater);
+    // More rows than needed but N < p: lambda_min is 0 by the fit's convention.
+    let under = score(&equations_of(&[1.0, 2.0, 3.0], 3), Criterion::MinEig, 1e-10).unwrap();
+    assert_eq!((under.rank, under.lambda_min), (1, 0.0));
+}
+
+#[test]
+fn bad_inputs_are_errors() {
+    let eq = Equations::new(1, 2, false);
+    assert_eq!(score(&eq, Criterion::MinEig, 1e-10), Err(FitError::NoEquations));
+    let eq = equations_of(&[1.0, 0.0], 2);
+    assert!(matches!(score(&eq, Criterion::MinEig, 1.5), Err(FitError::InvalidRcond { .. })));
+    assert_eq!(Criterion::parse("logdet"), Some(Criterion::LogDet));
+    assert_eq!(Criterion::parse("min-eig").map(Criterion::name), Some("min-eig"));
+    assert_eq!(Criterion::parse("det"), None);
+}
