@@ -11,6 +11,20 @@ pub enum ActionPlan {
     /// One rollout of the source policy in the source task (source-anchored, the paper's
     /// choice for LUMOS-LIN); needs a shipped source policy.
     Source,
+    /// Searched on the source task for a well-conditioned LUMOS-LIN design
+    /// ([`crate::design`]); LUMOS-LIN only.
+    Design,
+}
+
+impl ActionPlan {
+    /// The name used on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            ActionPlan::Random => "random",
+            ActionPlan::Source => "source",
+            ActionPlan::Design => "design",
+        }
+    }
 }
 
 /// `count` sequences of `horizon` uniform-random actions in `[low, high]`, row-major

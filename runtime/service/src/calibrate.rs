@@ -53,6 +53,8 @@ pub struct CalibrateConfig {
     pub seed: u64,
     /// How action sequences are chosen.
     pub actions: ActionPlan,
+    /// The design search of `ActionPlan::Design` (checked only for that plan).
+    pub design: crate::design::DesignConfig,
     /// Fit φ_S = Aφ_T + b instead of φ_S = Aφ_T.
     pub affine: bool,
     /// Ridge penalty (0 = plain least squares, minimum-norm where rank-deficient).
@@ -182,6 +184,9 @@ impl CalibrateConfig {
         if let Some(id) = &self.run_id {
             crate::sampler::check_run_id(id)?;
         }
+        if self.actions == ActionPlan::Design {
+            self.design.validate(self.sequences)?;
+        }
         if let (Some(c), Some(r)) = (&self.checkpoint, &self.resume) {
             if c == &self.out || r == &self.out {
                 return bad(format!("--checkpoint/--resume {} is the map's --out path", c.display()));
@@ -289,6 +294,10 @@ pub struct CalibrationReport {
     pub checkpoints_written: u64,
     /// Dead nodes of crashed earlier runs whose shared memory was removed at start.
     pub stale_nodes_cleaned: u64,
+    /// The design search of `--actions design` (its source rollouts are counted there,
+    /// not in `source_samples`); absent for other plans and on a resume.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub design: Option<crate::design::DesignReport>,
 }
 
 /// The part of a resumed run's totals that came from its checkpoint.
@@ -459,6 +468,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
         d_s,
         act_dim: session.act_dim(),
     };
+    let mut design = None;
     let sequences = match (&resumed, cfg.actions) {
         (Some((p, ck)), actions) => {
             ck.check_matches(p, &fingerprint)?;
@@ -475,6 +485,11 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
         (None, ActionPlan::Source) => {
             progress.phase("source policy rollouts");
             session.policy_sequences(cfg.sequences, horizon)?
+        }
+        (None, ActionPlan::Design) => {
+            let (seqs, report) = crate::design::design_sequences(&mut session, &cfg.design, cfg.seed, cfg.sequences, horizon, cfg.affine, progress)?;
+            design = Some(report);
+            seqs
         }
     };
     let per_sim = (cfg.rollouts.max(cfg.source_rollouts) as usize).div_ceil(cfg.sims);
@@ -594,6 +609,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
         checkpoint: ck_path.map(|p| p.display().to_string()),
         checkpoints_written,
         stale_nodes_cleaned: stale.dead_nodes_cleaned,
+        design,
     };
     let map = UndoMap::from_fit(&task.label, &task.source, &fit, report.target_samples, serde_json::to_value(&report).unwrap_or_default());
     map.save(&cfg.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;
@@ -601,8 +617,5 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
 }
 
 fn actions_name(a: ActionPlan) -> &'static str {
-    match a {
-        ActionPlan::Random => "random",
-        ActionPlan::Source => "source",
-    }
+    a.name()
 }

@@ -491,6 +491,9 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         Some(p) => Some(checkpoint::load(p, device).map_err(|e| CalibrateError::Config(e.to_string()))?),
         None => None,
     };
+    if base.actions == ActionPlan::Design {
+        return Err(CalibrateError::Config("--actions design is for --method lin (its criterion is LUMOS-LIN's design matrix)".into()));
+    }
     if base.actions == ActionPlan::Source {
         let source = match (&base.target_env, &base.source) {
             (Some(_), Some(s)) => s.clone(),
@@ -515,6 +518,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
             progress.phase("source policy rollouts");
             session.policy_sequences(base.sequences, horizon)?
         }
+        ActionPlan::Design => unreachable!("refused before the simulators start"),
     };
     let per_sim = (base.rollouts.max(base.source_rollouts) as usize).div_ceil(base.sims);
     let plan = SamplingPlan {
@@ -528,7 +532,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     let run_meta = serde_json::json!({
         "task": task.label,
         "seed": base.seed,
-        "actions": match base.actions { ActionPlan::Random => "random", ActionPlan::Source => "source" },
+        "actions": base.actions.name(),
         "horizon": horizon,
         "sequences": base.sequences,
         "rollouts": base.rollouts,
@@ -670,7 +674,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         d_s,
         horizon,
         sequences: base.sequences,
-        actions: match base.actions { ActionPlan::Random => "random", ActionPlan::Source => "source" }.into(),
+        actions: base.actions.name().into(),
         rollouts: base.rollouts,
         source_rollouts: base.source_rollouts,
         target_samples: trainer.target_samples(),

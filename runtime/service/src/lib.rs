@@ -14,6 +14,8 @@
 //!   open-loop chunks out, batches into a [`sampler::ChunkSink`], every sample accounted for.
 //! - [`calibrate::calibrate`]: a whole LUMOS-LIN calibration — jobs out, batches in, every
 //!   sample accounted for, fit, verification, map file.
+//! - [`design::design_sequences`]: action sequences searched on the source task for a
+//!   well-conditioned LUMOS-LIN design (`--actions design`).
 //! - [`checkpoint::LinCheckpoint`]: the crash-safe checkpoint of a calibration's completed
 //!   chunks that `--resume` continues from.
 //! - [`stress::stress`]: calibrations back to back under load, with sample accounting,
@@ -23,6 +25,7 @@
 pub mod actions;
 pub mod calibrate;
 pub mod deploy;
+pub mod design;
 pub mod calibrate_mlp;
 pub mod checkpoint;
 pub mod fleet;

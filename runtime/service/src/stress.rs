@@ -345,6 +345,7 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
             backend: "cpu".into(),
             seed: cfg.seed + round,
             actions: ActionPlan::Random,
+            design: crate::design::DesignConfig::default(),
             affine: true,
             ridge: 0.0,
             chunk_worlds: cfg.chunk_worlds,

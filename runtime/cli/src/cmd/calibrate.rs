@@ -6,6 +6,8 @@ use std::time::Duration;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use lumos_service::actions::ActionPlan;
+use lumos_service::design::DesignConfig;
+use lumos_stats::criterion::Criterion;
 use lumos_service::calibrate::{calibrate, CalibrateConfig, CalibrationReport, Progress, ProgressState};
 use lumos_service::project::Project;
 use serde::Deserialize;
@@ -50,9 +52,26 @@ pub struct Args {
     /// Simulator backend: `cpu` (MuJoCo C, mujoco.rollout) or `warp` (mujoco-warp).
     #[arg(long, value_parser = ["cpu", "warp"])]
     backend: Option<String>,
-    /// Action sequences: `random` (seeded uniform) or `source` (a rollout of the source policy).
-    #[arg(long, value_parser = ["random", "source"])]
+    /// Action sequences: `random` (seeded uniform), `source` (a rollout of the source
+    /// policy) or `design` (searched on the source task for a well-conditioned design; lin).
+    #[arg(long, value_parser = ["random", "source", "design"])]
     actions: Option<String>,
+    /// [design] What the search maximises: `min-eig` (λ_min of Σ) or `logdet` (ln det Σ)
+    /// [default: min-eig].
+    #[arg(long, value_parser = ["min-eig", "logdet"])]
+    design_criterion: Option<String>,
+    /// [design] Source rollouts the search may spend [default: 4096]; no target sample is spent.
+    #[arg(long)]
+    design_budget: Option<u64>,
+    /// [design] Wall-clock cap of the search in seconds [default: none].
+    #[arg(long)]
+    design_secs: Option<f64>,
+    /// [design] Candidate sequences per search generation [default: 16].
+    #[arg(long)]
+    design_population: Option<usize>,
+    /// [design] Source rollouts per candidate [default: 8].
+    #[arg(long)]
+    design_rollouts: Option<u64>,
     /// Fit φ_S = A φ_T (no bias column) instead of the default affine φ_S = A φ_T + b.
     #[arg(long)]
     no_affine: bool,
@@ -115,6 +134,11 @@ struct FileConfig {
     seed: Option<u64>,
     backend: Option<String>,
     actions: Option<String>,
+    design_criterion: Option<String>,
+    design_budget: Option<u64>,
+    design_secs: Option<f64>,
+    design_population: Option<usize>,
+    design_rollouts: Option<u64>,
     affine: Option<bool>,
     ridge: Option<f64>,
     chunk_worlds: Option<usize>,
@@ -143,9 +167,17 @@ fn load_file(path: &PathBuf) -> anyhow::Result<FileConfig> {
 }
 
 fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfig> {
-    let file = match &args.config {
+    let mut file = match &args.config {
         Some(p) => load_file(p)?,
         None => FileConfig::default(),
+    };
+    // Taken out before the other fields are moved out of `file`.
+    let design_file = DesignFile {
+        design_criterion: file.design_criterion.take(),
+        design_budget: file.design_budget.take(),
+        design_secs: file.design_secs.take(),
+        design_population: file.design_population.take(),
+        design_rollouts: file.design_rollouts.take(),
     };
     let task = args.task.clone().or(file.task).unwrap_or_else(|| "rotated-halfcheetah".to_string());
     let sims = args.sims.or(file.sims).unwrap_or(1);
@@ -156,8 +188,10 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         None => mlp.map_or(ActionPlan::Random, |p| p.actions),
         Some("random") => ActionPlan::Random,
         Some("source") => ActionPlan::Source,
-        Some(other) => anyhow::bail!("config: field `actions` must be \"random\" or \"source\", got \"{other}\""),
+        Some("design") => ActionPlan::Design,
+        Some(other) => anyhow::bail!("config: field `actions` must be \"random\", \"source\" or \"design\", got \"{other}\""),
     };
+    let design = design_config(args, &design_file, actions)?;
     let target_env = args.target_env.clone().or(file.target_env);
     let checkpoint_secs = args.checkpoint_secs.or(file.checkpoint_secs).unwrap_or(30.0);
     if !(checkpoint_secs > 0.0 && checkpoint_secs <= 86_400.0) {
@@ -180,6 +214,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         seed: args.seed.or(file.seed).unwrap_or(0),
         backend: args.backend.clone().or(file.backend).unwrap_or_else(|| "cpu".to_string()),
         actions,
+        design,
         affine: if args.no_affine { false } else { file.affine.unwrap_or(true) },
         ridge: args.ridge.or(file.ridge).unwrap_or(0.0),
         chunk_worlds: args.chunk_worlds.or(file.chunk_worlds),
@@ -190,6 +225,37 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         checkpoint_every: args.checkpoint_every.or(file.checkpoint_every),
         checkpoint_interval: Duration::from_secs_f64(checkpoint_secs),
         resume: args.resume.clone(),
+    })
+}
+
+/// The `--design-*` settings; given without `--actions design` they are an error, since
+/// they would silently do nothing.
+#[derive(Default)]
+struct DesignFile {
+    design_criterion: Option<String>,
+    design_budget: Option<u64>,
+    design_secs: Option<f64>,
+    design_population: Option<usize>,
+    design_rollouts: Option<u64>,
+}
+
+fn design_config(args: &Args, file: &DesignFile, actions: ActionPlan) -> anyhow::Result<DesignConfig> {
+    let given = args.design_criterion.is_some() || args.design_budget.is_some() || args.design_secs.is_some() || args.design_population.is_some() || args.design_rollouts.is_some();
+    let in_file = file.design_criterion.is_some() || file.design_budget.is_some() || file.design_secs.is_some() || file.design_population.is_some() || file.design_rollouts.is_some();
+    if (given || in_file) && actions != ActionPlan::Design {
+        anyhow::bail!("invalid configuration: --design-* settings need --actions design (actions is {})", actions.name());
+    }
+    let d = DesignConfig::default();
+    let criterion = match args.design_criterion.clone().or(file.design_criterion.clone()) {
+        None => d.criterion,
+        Some(c) => Criterion::parse(&c).ok_or_else(|| anyhow::anyhow!("config: field `design_criterion` must be \"min-eig\" or \"logdet\", got \"{c}\""))?,
+    };
+    Ok(DesignConfig {
+        criterion,
+        budget_rollouts: args.design_budget.or(file.design_budget).unwrap_or(d.budget_rollouts),
+        budget_secs: args.design_secs.or(file.design_secs).or(d.budget_secs),
+        population: args.design_population.or(file.design_population).unwrap_or(d.population),
+        rollouts_per_candidate: args.design_rollouts.or(file.design_rollouts).unwrap_or(d.rollouts_per_candidate),
     })
 }
 
@@ -214,6 +280,10 @@ fn print_table(r: &CalibrationReport) {
         ("map", r.out.clone()),
     ];
     let mut rows = rows;
+    if let Some(d) = &r.design {
+        rows.insert(5, ("design cost", format!("{} source rollouts ({} samples), 0 target, {:.1} s, {} generations, stopped by {}", d.source_rollouts, d.source_samples, d.seconds, d.generations, d.stopped_by)));
+        rows.insert(6, ("design criterion", format!("{} on the source: designed {:.4e} (rank {}), random {:.4e} (rank {})", d.criterion, d.designed.value, d.designed.rank, d.random.value, d.random.rank)));
+    }
     if let (Some(from), Some(c)) = (&r.resumed_from, &r.carried_over) {
         rows.push(("resumed from", format!("{from} ({} chunks, {} target samples carried over)", c.chunks, c.target_samples)));
     }

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Designed vs source-anchored vs random action sequences: calibrate at a few target
+# budgets, then deploy pi_S o U^ on the target (10 episodes, 10 worlds, seed 0).
+# Usage: bash docs/results/design/run_design_compare.sh TASK HORIZON SEQUENCES "R1 R2 ..." "SEEDS" [SOURCE_ROLLOUTS] [DESIGN_BUDGET]
+# Writes docs/results/design/<task>/<actions>-r<R>-s<seed>.{calibrate,deploy}.json
+set -euo pipefail
+cd "$(dirname "$0")/../../.."
+TASK=$1; H=$2; SEQ=$3; BUDGETS=$4; SEEDS=$5; SRC=${6:-2000}; DB=${7:-4096}
+BIN=${LUMOS_BIN:-target/release/lumos}
+OUT=docs/results/design/$TASK; mkdir -p "$OUT" /tmp/design-maps
+for seed in $SEEDS; do
+  for actions in design random source; do
+    for r in $BUDGETS; do
+      base=$OUT/$actions-r$r-s$seed
+      [ -s "$base.deploy.json" ] && continue
+      extra=()
+      [ "$actions" = design ] && extra=(--design-budget "$DB")
+      map=/tmp/design-maps/$TASK-$actions-r$r-s$seed.json
+      nice -n 5 "$BIN" calibrate --task "$TASK" --actions "$actions" --rollouts "$r" \
+        --source-rollouts "$SRC" --horizon "$H" --sequences "$SEQ" --seed "$seed" "${extra[@]}" \
+        --out "$map" --json > "$base.calibrate.json"
+      nice -n 5 "$BIN" deploy --task "$TASK" --undo "$map" --episodes 10 --worlds 10 --seed 0 \
+        --wait polite --rows source,lifted --json > "$base.deploy.json"
+      python3 - "$base" <<'PY'
+import json, sys
+b = sys.argv[1]
+c = json.load(open(b + ".calibrate.json")); d = json.load(open(b + ".deploy.json"))
+rows = {r["row"]: r for r in d["rows"]}
+print(f'{b}: target {c["target_samples"]} err {c["undo_error_max"]} lmin {c["lambda_min"]:.3e} '
+      f'ratio {rows["lifted"]["return_mean"] / rows["source"]["return_mean"]:.3f}')
+PY
+    done
+  done
+done

@@ -1,0 +1,378 @@
+//! Designed open-loop action sequences (`lumos calibrate --actions design`).
+//!
+//! LUMOS-LIN needs sequences whose feature-sum equations identify the undo map well: the
+//! fit inverts `Sigma = X^T X / N` (rows of `X`: the target feature sums `psihat^T_h`, plus
+//! `h` in affine mode), and its error scales with `1 / lambda_min(Sigma)`. The paper leaves
+//! finding such sequences open. This module searches for them **in the source task only**
+//! (source rollouts are free; no target sample is spent, and the task's ground-truth
+//! transformation is never read): it scores candidates by a criterion of the *source*
+//! design `Sigma_S` (rows `psihat^S_h`, plus `h`) with [`lumos_stats::criterion`].
+//!
+//! Why the source design stands in for the target's: for an invertible linear transform
+//! `phi_T = M phi_S + c`, every target row is `(psi^T_h, h) = (psi^S_h, h) G^T` with the
+//! block matrix `G = [[M, c], [0, 1]]`, so `Sigma_T = G Sigma_S G^T` and
+//! `lambda_min(Sigma_T) >= sigma_min(G)^2 lambda_min(Sigma_S)`: a design that is good on
+//! the source is good on the target up to the transform's conditioning (exactly as good
+//! for a rotation). docs/DESIGN_ACTIONS.md has the argument and its limits.
+//!
+//! The search is greedy over sequences and a cross-entropy method (CEM) within each: for
+//! sequence `j` it keeps the sequences `0..j` already chosen, draws a population of
+//! candidates from a per-entry Gaussian clipped to the action bounds, scores each stacked
+//! with the chosen ones, and moves the Gaussian towards the elite. The seeded random
+//! sequence of `--actions random` is the first incumbent of every slot, so the result
+//! never scores below it on the search's own evaluations. Every candidate rollout runs on
+//! the real simulators through [`Session::sample_chunks`], with rollout indices far above
+//! the calibration's, so the design never sees the initial states it is calibrated on.
+
+use std::time::Instant;
+
+use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
+use lumos_stats::criterion::{score, Criterion, Score};
+use lumos_stats::fit::Equations;
+use lumos_wire::Role;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::actions::random_sequences;
+use crate::calibrate::CalibrateError;
+use crate::sampler::{default_chunk_worlds, AddOutcome, ChunkMeta, ChunkSink, Progress, ProgressState, SamplingPlan, Session, SinkError};
+
+/// First rollout index of the design's source rollouts: far above any calibration's
+/// (`0..source_rollouts`), so design and calibration never share an initial state.
+pub const DESIGN_ROLLOUT_BASE: u64 = 1 << 40;
+
+/// Fraction of a generation kept as its elite.
+const ELITE_FRACTION: f64 = 0.25;
+/// How far the sampling distribution moves to the elite's per generation (CEM smoothing:
+/// a full step collapses the spread after a few noisy generations).
+const SMOOTHING: f64 = 0.7;
+/// Smallest spread per entry, as a fraction of the action range, so the search keeps
+/// exploring instead of collapsing on a noisy early winner.
+const MIN_STD_FRACTION: f64 = 0.05;
+
+/// How the design search runs (the `--design-*` flags).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DesignConfig {
+    /// What is maximised.
+    pub criterion: Criterion,
+    /// Source rollouts the search may spend, baseline evaluation included.
+    pub budget_rollouts: u64,
+    /// Wall-clock cap of the search in seconds (`None`: the rollout budget only).
+    pub budget_secs: Option<f64>,
+    /// Candidates per CEM generation.
+    pub population: usize,
+    /// Source rollouts per candidate (the feature sums are their means).
+    pub rollouts_per_candidate: u64,
+}
+
+impl Default for DesignConfig {
+    fn default() -> Self {
+        DesignConfig { criterion: Criterion::MinEig, budget_rollouts: 4096, budget_secs: None, population: 16, rollouts_per_candidate: 8 }
+    }
+}
+
+impl DesignConfig {
+    /// Source rollouts of one generation of one sequence.
+    pub fn generation_cost(&self) -> u64 {
+        self.population as u64 * self.rollouts_per_candidate
+    }
+
+    /// Checks ranges, and that the budget buys the baseline evaluation plus at least one
+    /// generation per sequence (a budget that cannot search is a mistake, not a design).
+    pub fn validate(&self, sequences: usize) -> Result<(), CalibrateError> {
+        let bad = |m: String| Err(CalibrateError::Config(m));
+        if !(2..=4096).contains(&self.population) {
+            return bad(format!("--design-population must be in 2..=4096, got {}", self.population));
+        }
+        if !(1..=100_000).contains(&self.rollouts_per_candidate) {
+            return bad(format!("--design-rollouts must be in 1..=100000, got {}", self.rollouts_per_candidate));
+        }
+        if let Some(s) = self.budget_secs {
+            if !(s > 0.0 && s <= 86_400.0) {
+                return bad(format!("--design-secs must be in (0, 86400], got {s}"));
+            }
+        }
+        let need = sequences as u64 * (self.rollouts_per_candidate + self.generation_cost());
+        if self.budget_rollouts < need {
+            return bad(format!(
+                "--design-budget {} source rollouts is below one generation: {sequences} sequence(s) x ({} baseline + {} population x {} rollouts) = {need}",
+                self.budget_rollouts, self.rollouts_per_candidate, self.population, self.rollouts_per_candidate
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What the design search did (part of the calibration report as `design`). Its rollouts
+/// are source rollouts, reported here and not in the calibration's target or source counts.
+#[derive(Debug, Clone, Serialize)]
+pub struct DesignReport {
+    /// `min-eig` or `logdet`.
+    pub criterion: String,
+    /// The source-rollout budget given.
+    pub budget_rollouts: u64,
+    /// The wall-clock cap given.
+    pub budget_secs: Option<f64>,
+    /// Source rollouts spent by the search (the design cost).
+    pub source_rollouts: u64,
+    /// Source samples (observations) spent by the search.
+    pub source_samples: u64,
+    /// Target samples spent by the search: always 0, the design runs on the source only.
+    pub target_samples: u64,
+    /// CEM generations run, over all sequences.
+    pub generations: usize,
+    /// Candidate sequences scored, baseline included.
+    pub candidates: usize,
+    /// Candidates per generation.
+    pub population: usize,
+    /// Source rollouts per candidate.
+    pub rollouts_per_candidate: u64,
+    /// Why the search stopped: `budget` (rollouts) or `time`.
+    pub stopped_by: String,
+    /// Seconds the search took.
+    pub seconds: f64,
+    /// The seeded random sequences (`--actions random`, same seed) on the source design.
+    pub random: Score,
+    /// The designed sequences on the source design (their search evaluations).
+    pub designed: Score,
+    /// Simulators that died during the search (their work was re-issued).
+    pub dead_simulators: Vec<String>,
+}
+
+/// Renames the sampler's "sampling" phase, so a progress bar shows that the design runs.
+struct DesignProgress<'a>(&'a dyn Progress);
+
+impl Progress for DesignProgress<'_> {
+    fn update(&self, s: ProgressState) {
+        self.0.update(s)
+    }
+    fn phase(&self, name: &str) {
+        self.0.phase(if name == "sampling" { "designing actions" } else { name })
+    }
+}
+
+/// Per-candidate source statistics of one evaluation round.
+struct SourceSink {
+    acc: Vec<StepAccumulator>,
+}
+
+impl ChunkSink for SourceSink {
+    type Partial = StepAccumulator;
+    fn begin(&mut self, meta: &ChunkMeta) -> StepAccumulator {
+        StepAccumulator::new(meta.horizon, meta.dim)
+    }
+    fn add(&mut self, part: &mut StepAccumulator, meta: &ChunkMeta, step_begin: usize, num_steps: usize, obs: &[f32]) -> Result<AddOutcome, SinkError> {
+        match part.add_batch(step_begin, num_steps, meta.worlds, obs) {
+            Ok(BatchOutcome::Accepted { .. }) => Ok(AddOutcome::Accepted),
+            Ok(BatchOutcome::Rejected { .. }) => Ok(AddOutcome::NonFinite),
+            Err(e) => Err(SinkError(e.to_string())),
+        }
+    }
+    fn commit(&mut self, part: StepAccumulator, meta: &ChunkMeta) -> Result<(), SinkError> {
+        if meta.role != Role::Source {
+            return Err(SinkError(format!("design round received a {:?} chunk; it samples the source only", meta.role)));
+        }
+        self.acc.get_mut(meta.job).ok_or_else(|| SinkError(format!("no candidate {}", meta.job)))?.merge(&part).map_err(|e| SinkError(e.to_string()))
+    }
+}
+
+/// Source feature sums (`horizon x d_s`) of one evaluated candidate; `None` when every
+/// rollout of some step diverged (a candidate the search must not pick).
+type Sums = Option<Vec<f64>>;
+
+/// Scores the stack of `chosen` plus `extra` as a source design; a diverged member makes
+/// the stack the worst score.
+pub fn stack_score(chosen: &[Vec<f64>], extra: Option<&[f64]>, d_s: usize, affine: bool, criterion: Criterion) -> Result<Score, CalibrateError> {
+    let mut eq = Equations::new(d_s, d_s, affine);
+    for psi in chosen.iter().map(Vec::as_slice).chain(extra) {
+        // The source sums stand on both sides; only the design matrix (the right side's
+        // rows) is scored, so the left side is a placeholder of the right shape.
+        eq.push_job(psi, psi).map_err(|e| CalibrateError::Fit(format!("design: {e}")))?;
+    }
+    score(&eq, criterion, lumos_stats::fit::LinFitOptions::default().rcond).map_err(|e| CalibrateError::Fit(format!("design: {e}")))
+}
+
+struct Evaluator<'s, 'p> {
+    session: &'s mut Session,
+    progress: DesignProgress<'p>,
+    horizon: usize,
+    rollouts: u64,
+    next_rollout: u64,
+    spent_rollouts: u64,
+    spent_samples: u64,
+    dead: Vec<String>,
+}
+
+impl Evaluator<'_, '_> {
+    /// Runs `rollouts` source rollouts of every candidate and returns their feature sums.
+    fn eval(&mut self, candidates: &[Vec<f32>]) -> Result<Vec<Sums>, CalibrateError> {
+        let d_s = self.session.d_s();
+        let per_sim = (candidates.len() * self.rollouts as usize).div_ceil(self.session.sims().max(1));
+        let plan = SamplingPlan {
+            sequences: candidates.to_vec(),
+            horizon: self.horizon,
+            rollouts: 0,
+            source_rollouts: self.rollouts,
+            first_rollout: self.next_rollout,
+            chunk_worlds: default_chunk_worlds(self.horizon, d_s, per_sim, None),
+        };
+        // Fresh initial states every round: a candidate is not scored on the draws that
+        // happened to favour an earlier one.
+        self.next_rollout += self.rollouts;
+        let mut sink = SourceSink { acc: (0..candidates.len()).map(|_| StepAccumulator::new(self.horizon, d_s)).collect() };
+        let out = self.session.sample(&plan, &mut sink, &self.progress)?;
+        self.spent_rollouts += out.source.rollouts;
+        self.spent_samples += out.source.accumulated;
+        self.dead.extend(out.dead);
+        Ok(sink.acc.iter().map(|a| a.feature_sums().ok()).collect())
+    }
+}
+
+/// Designs `count` sequences of `horizon` observations on the source task of `session`
+/// (row-major `horizon x act_dim` each, as [`random_sequences`] makes them).
+pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, count: usize, horizon: usize, affine: bool, progress: &dyn Progress) -> Result<(Vec<Vec<f32>>, DesignReport), CalibrateError> {
+    cfg.validate(count)?;
+    let t0 = Instant::now();
+    let (low, high) = (session.act_low().to_vec(), session.act_high().to_vec());
+    let d_s = session.d_s();
+    let act = low.len();
+    let len = horizon * act;
+    let crit = cfg.criterion;
+    let mut ev = Evaluator { session, progress: DesignProgress(progress), horizon, rollouts: cfg.rollouts_per_candidate, next_rollout: DESIGN_ROLLOUT_BASE, spent_rollouts: 0, spent_samples: 0, dead: Vec::new() };
+
+    // The baseline: the very sequences `--actions random` would use with this seed.
+    let random = random_sequences(seed, count, horizon, &low, &high);
+    let random_sums = ev.eval(&random)?;
+    let random_score = match random_sums.iter().cloned().collect::<Option<Vec<_>>>() {
+        Some(all) => stack_score(&all, None, d_s, affine, crit)?,
+        None => Score::worst(d_s + usize::from(affine)),
+    };
+
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xDE51_6000_0000_0000);
+    let slot_budget = (cfg.budget_rollouts - ev.spent_rollouts) / count as u64;
+    let mut chosen: Vec<Vec<f32>> = Vec::with_capacity(count);
+    let mut chosen_sums: Vec<Vec<f64>> = Vec::with_capacity(count);
+    let (mut generations, mut candidates) = (0usize, count);
+    let mut stopped_by = "budget";
+    let mut best_score = Score::worst(d_s + usize::from(affine));
+    for slot in 0..count {
+        // Incumbent: the random sequence of this slot, already evaluated.
+        let (mut best, mut best_sums) = (random[slot].clone(), random_sums[slot].clone());
+        best_score = match &best_sums {
+            Some(s) => stack_score(&chosen_sums, Some(s), d_s, affine, crit)?,
+            None => Score::worst(d_s + usize::from(affine)),
+        };
+        let mut mean: Vec<f64> = (0..len).map(|k| 0.5 * f64::from(low[k % act] + high[k % act])).collect();
+        let range: Vec<f64> = (0..len).map(|k| f64::from(high[k % act] - low[k % act])).collect();
+        let mut std: Vec<f64> = range.iter().map(|r| 0.5 * r).collect();
+        let mut spent = 0u64;
+        while spent + cfg.generation_cost() <= slot_budget {
+            // Later slots get their generation even when time runs out mid-way, so that
+            // every sequence is at least the random incumbent plus one generation.
+            if cfg.budget_secs.is_some_and(|s| t0.elapsed().as_secs_f64() > s) && spent > 0 {
+                stopped_by = "time";
+                break;
+            }
+            let pop: Vec<Vec<f32>> = (0..cfg.population)
+                .map(|_| {
+                    (0..len)
+                        .map(|k| {
+                            let z: f64 = gaussian(&mut rng);
+                            (mean[k] + std[k] * z).clamp(f64::from(low[k % act]), f64::from(high[k % act])) as f32
+                        })
+                        .collect()
+                })
+                .collect();
+            let sums = ev.eval(&pop)?;
+            spent += cfg.generation_cost();
+            generations += 1;
+            candidates += pop.len();
+            let mut scored: Vec<(usize, Score)> = Vec::with_capacity(pop.len());
+            for (i, s) in sums.iter().enumerate() {
+                let sc = match s {
+                    Some(s) => stack_score(&chosen_sums, Some(s), d_s, affine, crit)?,
+                    None => Score::worst(d_s + usize::from(affine)),
+                };
+                scored.push((i, sc));
+            }
+            scored.sort_by(|a, b| b.1.cmp_better(&a.1));
+            if scored[0].1.cmp_better(&best_score).is_gt() {
+                best_score = scored[0].1;
+                best = pop[scored[0].0].clone();
+                best_sums = sums[scored[0].0].clone();
+            }
+            let elite = ((cfg.population as f64 * ELITE_FRACTION).ceil() as usize).clamp(1, cfg.population);
+            for k in 0..len {
+                let vals: Vec<f64> = scored[..elite].iter().map(|(i, _)| f64::from(pop[*i][k])).collect();
+                let m = vals.iter().sum::<f64>() / elite as f64;
+                let v = vals.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / elite as f64;
+                mean[k] = SMOOTHING * m + (1.0 - SMOOTHING) * mean[k];
+                std[k] = (SMOOTHING * v.sqrt() + (1.0 - SMOOTHING) * std[k]).max(MIN_STD_FRACTION * range[k]);
+            }
+        }
+        let Some(sums) = best_sums else {
+            return Err(CalibrateError::Actions(format!("design: every candidate of sequence {slot} diverged on the source (non-finite observations)")));
+        };
+        chosen.push(best);
+        chosen_sums.push(sums);
+    }
+    let report = DesignReport {
+        criterion: crit.name().into(),
+        budget_rollouts: cfg.budget_rollouts,
+        budget_secs: cfg.budget_secs,
+        source_rollouts: ev.spent_rollouts,
+        source_samples: ev.spent_samples,
+        target_samples: 0,
+        generations,
+        candidates,
+        population: cfg.population,
+        rollouts_per_candidate: cfg.rollouts_per_candidate,
+        stopped_by: stopped_by.into(),
+        seconds: t0.elapsed().as_secs_f64(),
+        random: random_score,
+        designed: best_score,
+        dead_simulators: ev.dead,
+    };
+    Ok((chosen, report))
+}
+
+/// Standard normal draw (Box-Muller), from the seeded stream only.
+fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>();
+    let u2: f64 = rng.random::<f64>();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn budget_must_buy_one_generation() {
+        let cfg = DesignConfig { budget_rollouts: 100, population: 4, rollouts_per_candidate: 8, ..DesignConfig::default() };
+        // 2 sequences x (8 + 4 x 8) = 80 <= 100; 3 sequences need 120.
+        assert!(cfg.validate(2).is_ok());
+        let e = cfg.validate(3).unwrap_err().to_string();
+        assert!(e.contains("--design-budget 100") && e.contains("= 120"), "{e}");
+        for (bad, flag) in [
+            (DesignConfig { population: 1, ..DesignConfig::default() }, "--design-population"),
+            (DesignConfig { rollouts_per_candidate: 0, ..DesignConfig::default() }, "--design-rollouts"),
+            (DesignConfig { budget_secs: Some(0.0), ..DesignConfig::default() }, "--design-secs"),
+            (DesignConfig { budget_secs: Some(f64::NAN), ..DesignConfig::default() }, "--design-secs"),
+        ] {
+            let e = bad.validate(1).unwrap_err().to_string();
+            assert!(e.contains(flag), "{e}");
+        }
+    }
+
+    #[test]
+    fn stacking_a_second_job_never_lowers_the_logdet_rank() {
+        // Cumulative sums of a 2-d signal; the second job adds rows, so rank can only grow.
+        let a = vec![1.0, 0.0, 2.0, 0.0, 3.0, 0.0];
+        let b = vec![0.0, 1.0, 0.0, 2.0, 0.0, 3.0];
+        let one = stack_score(std::slice::from_ref(&a), None, 2, false, Criterion::LogDet).unwrap();
+        let two = stack_score(&[a], Some(&b), 2, false, Criterion::LogDet).unwrap();
+        assert_eq!((one.rank, two.rank), (1, 2));
+    }
+}

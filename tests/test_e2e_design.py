@@ -1,0 +1,73 @@
+"""End-to-end `--actions design`: sequences searched on the real source simulator (real
+MuJoCo, real iceoryx2, real faer), then a normal LUMOS-LIN calibration of the target."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from test_e2e_calibrate import assert_balanced, calibrate_json, lumos, one_line_error
+
+# rotated-swimmer: d = 8, H = 40; small enough for the 2-core test machine.
+BUDGET = ["--task", "rotated-swimmer", "--rollouts", "200", "--source-rollouts", "1000",
+          "--horizon", "40", "--seed", "3"]
+
+
+def test_design_calibrates_and_reports_its_cost_apart_from_target_samples(tmp_path):
+    r = calibrate_json(*BUDGET, "--actions", "design", "--design-budget", "400",
+                       "--design-population", "8", "--design-rollouts", "4",
+                       "--out", str(tmp_path / "d.json"))
+    d = r["design"]
+    assert r["actions"] == "design" and d["criterion"] == "min-eig"
+    # The design spends source rollouts only, within its budget: 4 baseline + 12
+    # generations of 8 x 4 = 388 <= 400.
+    assert d["target_samples"] == 0
+    assert d["source_rollouts"] == 4 + 12 * 8 * 4 and d["source_rollouts"] <= d["budget_rollouts"]
+    assert d["source_samples"] == d["source_rollouts"] * 40
+    assert d["generations"] == 12 and d["stopped_by"] == "budget"
+    # ...and none of it is in the calibration's own counts.
+    assert r["target_samples"] == 200 * 40 and r["target"]["rollouts"] == 200
+    assert r["source_samples"] == 1000 * 40
+    assert_balanced(r)
+    # The search keeps the seeded random sequence as its incumbent: never worse on its own
+    # evaluations, and on this budget clearly better.
+    assert d["designed"]["rank"] == d["random"]["rank"] == 9
+    assert d["designed"]["value"] > 2 * d["random"]["value"], d
+    saved = json.loads((tmp_path / "d.json").read_text())
+    assert saved["target_samples"] == r["target_samples"]
+
+
+def test_design_beats_random_on_the_target_design_under_the_same_cap(tmp_path):
+    # A rotation keeps Sigma's spectrum (Sigma_T = G Sigma_S G^T with G orthogonal), so the
+    # better source design must show as a larger lambda_min of the *target* fit, measured
+    # by the calibration itself on target data the design never saw.
+    common = [*BUDGET, "--sequences", "2"]
+    rnd = calibrate_json(*common, "--actions", "random", "--out", str(tmp_path / "r.json"))
+    des = calibrate_json(*common, "--actions", "design", "--design-budget", "600",
+                         "--design-criterion", "logdet", "--design-population", "8",
+                         "--design-rollouts", "4", "--out", str(tmp_path / "d.json"))
+    assert des["design"]["criterion"] == "logdet"
+    assert des["target_samples"] == rnd["target_samples"]
+    assert des["lambda_min"] > 2 * rnd["lambda_min"], (des["lambda_min"], rnd["lambda_min"])
+    assert des["design"]["designed"]["value"] > des["design"]["random"]["value"]
+
+
+@pytest.mark.parametrize("flags,needle", [
+    (["--actions", "design", "--design-budget", "10"], "--design-budget 10 source rollouts is below one generation"),
+    (["--actions", "design", "--design-population", "1"], "--design-population must be in 2..=4096"),
+    (["--actions", "design", "--design-rollouts", "0"], "--design-rollouts must be in 1..=100000"),
+    (["--actions", "design", "--design-secs", "0"], "--design-secs must be in (0, 86400]"),
+    (["--design-budget", "100"], "--design-* settings need --actions design"),
+    (["--actions", "design", "--method", "mlp", "--rollouts", "2"], "--actions design is for --method lin"),
+])
+def test_bad_design_flags(flags, needle):
+    line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", *flags))
+    assert needle in line, line
+
+
+def test_bad_design_criterion_in_a_config_file(tmp_path):
+    cfg = tmp_path / "c.json"
+    cfg.write_text('{"task": "rotated-swimmer", "actions": "design", "design_criterion": "det"}')
+    line = one_line_error(lumos("calibrate", "--config", str(cfg)))
+    assert "design_criterion" in line and "min-eig" in line
