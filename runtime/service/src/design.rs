@@ -27,7 +27,7 @@
 use std::time::Instant;
 
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
-use lumos_stats::criterion::{score, Criterion, Score};
+use lumos_stats::criterion::{score, snr_score, Criterion, Score};
 use lumos_stats::fit::Equations;
 use lumos_wire::Role;
 use rand::{Rng, SeedableRng};
@@ -87,6 +87,9 @@ impl DesignConfig {
         }
         if !(1..=100_000).contains(&self.rollouts_per_candidate) {
             return bad(format!("--design-rollouts must be in 1..=100000, got {}", self.rollouts_per_candidate));
+        }
+        if self.criterion == Criterion::Snr && self.rollouts_per_candidate < 2 {
+            return bad("--design-criterion snr estimates noise from the spread over rollouts: --design-rollouts must be at least 2".into());
         }
         if let Some(s) = self.budget_secs {
             if !(s > 0.0 && s <= 86_400.0) {
@@ -152,45 +155,128 @@ impl Progress for DesignProgress<'_> {
     }
 }
 
-/// Per-candidate source statistics of one evaluation round.
+/// Per-rollout noise of one candidate's feature sums: the scatter
+/// `sum_h sum_w (psi_hw - mean_h)(psi_hw - mean_h)^T` pooled over chunks (`d x d`,
+/// row-major) and its degrees of freedom (rollouts minus one per chunk).
+#[derive(Clone)]
+struct Noise {
+    scatter: Vec<f64>,
+    dof: u64,
+}
+
+impl Noise {
+    /// `sum_h Cov_h(psi)`, the candidate's contribution to the stacked rows' noise.
+    fn covariance_sum(&self) -> Option<Vec<f64>> {
+        (self.dof > 0).then(|| self.scatter.iter().map(|v| v / self.dof as f64).collect())
+    }
+}
+
+/// Per-candidate source statistics of one evaluation round; with `noise`, also the
+/// spread of the per-rollout feature sums that [`Criterion::Snr`] weighs against.
 struct SourceSink {
     acc: Vec<StepAccumulator>,
+    noise: Option<Vec<Noise>>,
+}
+
+/// A chunk's statistics while its batches arrive; `raw` (`[step][world][dim]`) only when
+/// the noise is measured.
+struct Part {
+    acc: StepAccumulator,
+    raw: Option<Vec<f32>>,
 }
 
 impl ChunkSink for SourceSink {
-    type Partial = StepAccumulator;
-    fn begin(&mut self, meta: &ChunkMeta) -> StepAccumulator {
-        StepAccumulator::new(meta.horizon, meta.dim)
+    type Partial = Part;
+    fn begin(&mut self, meta: &ChunkMeta) -> Part {
+        let raw = self.noise.is_some().then(|| vec![0.0; meta.horizon * meta.worlds * meta.dim]);
+        Part { acc: StepAccumulator::new(meta.horizon, meta.dim), raw }
     }
-    fn add(&mut self, part: &mut StepAccumulator, meta: &ChunkMeta, step_begin: usize, num_steps: usize, obs: &[f32]) -> Result<AddOutcome, SinkError> {
-        match part.add_batch(step_begin, num_steps, meta.worlds, obs) {
-            Ok(BatchOutcome::Accepted { .. }) => Ok(AddOutcome::Accepted),
+    fn add(&mut self, part: &mut Part, meta: &ChunkMeta, step_begin: usize, num_steps: usize, obs: &[f32]) -> Result<AddOutcome, SinkError> {
+        match part.acc.add_batch(step_begin, num_steps, meta.worlds, obs) {
+            Ok(BatchOutcome::Accepted { .. }) => {
+                if let Some(raw) = &mut part.raw {
+                    let at = step_begin * meta.worlds * meta.dim;
+                    raw[at..at + obs.len()].copy_from_slice(obs);
+                }
+                Ok(AddOutcome::Accepted)
+            }
             Ok(BatchOutcome::Rejected { .. }) => Ok(AddOutcome::NonFinite),
             Err(e) => Err(SinkError(e.to_string())),
         }
     }
-    fn commit(&mut self, part: StepAccumulator, meta: &ChunkMeta) -> Result<(), SinkError> {
+    fn commit(&mut self, part: Part, meta: &ChunkMeta) -> Result<(), SinkError> {
         if meta.role != Role::Source {
             return Err(SinkError(format!("design round received a {:?} chunk; it samples the source only", meta.role)));
         }
-        self.acc.get_mut(meta.job).ok_or_else(|| SinkError(format!("no candidate {}", meta.job)))?.merge(&part).map_err(|e| SinkError(e.to_string()))
+        let (n, d) = (meta.worlds, meta.dim);
+        // A chunk with a diverged step range has no usable per-rollout sums; its means are
+        // still summed (or rejected) by the accumulator as in a calibration.
+        let complete = part.acc.counts().iter().all(|&c| c == n as u64);
+        if let (Some(noise), Some(raw), true) = (&mut self.noise, &part.raw, complete && n > 1) {
+            let nz = noise.get_mut(meta.job).ok_or_else(|| SinkError(format!("no candidate {}", meta.job)))?;
+            let mut psi = vec![0.0f64; n * d];
+            for t in 0..meta.horizon {
+                for (k, p) in psi.iter_mut().enumerate() {
+                    *p += f64::from(raw[t * n * d + k]);
+                }
+                let mean: Vec<f64> = (0..d).map(|i| (0..n).map(|w| psi[w * d + i]).sum::<f64>() / n as f64).collect();
+                for w in 0..n {
+                    for i in 0..d {
+                        let di = psi[w * d + i] - mean[i];
+                        for j in 0..d {
+                            nz.scatter[i * d + j] += di * (psi[w * d + j] - mean[j]);
+                        }
+                    }
+                }
+            }
+            nz.dof += n as u64 - 1;
+        }
+        self.acc.get_mut(meta.job).ok_or_else(|| SinkError(format!("no candidate {}", meta.job)))?.merge(&part.acc).map_err(|e| SinkError(e.to_string()))
     }
 }
 
-/// Source feature sums (`horizon x d_s`) of one evaluated candidate; `None` when every
-/// rollout of some step diverged (a candidate the search must not pick).
-type Sums = Option<Vec<f64>>;
+/// What the search knows of one evaluated candidate: its mean source feature sums
+/// (`horizon x d_s`) and, for [`Criterion::Snr`], `sum_h Cov_h` of its per-rollout sums
+/// (`d_s x d_s`).
+#[derive(Clone)]
+pub struct Evaluated {
+    /// Mean feature sums, row-major `horizon x d_s`.
+    pub sums: Vec<f64>,
+    /// `sum_h Cov_h(psi)`, row-major `d_s x d_s` (Snr only).
+    pub noise: Option<Vec<f64>>,
+}
+
+/// One candidate's evaluation; `None` when every rollout of some step diverged (a
+/// candidate the search must not pick).
+type Sums = Option<Evaluated>;
 
 /// Scores the stack of `chosen` plus `extra` as a source design; a diverged member makes
 /// the stack the worst score.
-pub fn stack_score(chosen: &[Vec<f64>], extra: Option<&[f64]>, d_s: usize, affine: bool, criterion: Criterion) -> Result<Score, CalibrateError> {
+pub fn stack_score(chosen: &[Evaluated], extra: Option<&Evaluated>, d_s: usize, affine: bool, criterion: Criterion) -> Result<Score, CalibrateError> {
+    let fit_err = |e: lumos_stats::fit::FitError| CalibrateError::Fit(format!("design: {e}"));
     let mut eq = Equations::new(d_s, d_s, affine);
-    for psi in chosen.iter().map(Vec::as_slice).chain(extra) {
+    let p = d_s + usize::from(affine);
+    let mut omega = vec![0.0; p * p];
+    for ev in chosen.iter().chain(extra) {
         // The source sums stand on both sides; only the design matrix (the right side's
         // rows) is scored, so the left side is a placeholder of the right shape.
-        eq.push_job(psi, psi).map_err(|e| CalibrateError::Fit(format!("design: {e}")))?;
+        eq.push_job(&ev.sums, &ev.sums).map_err(fit_err)?;
+        if let Some(n) = &ev.noise {
+            // The affine column h is the same in every rollout: no noise there.
+            for i in 0..d_s {
+                for j in 0..d_s {
+                    omega[i * p + j] += n[i * d_s + j];
+                }
+            }
+        }
     }
-    score(&eq, criterion, lumos_stats::fit::LinFitOptions::default().rcond).map_err(|e| CalibrateError::Fit(format!("design: {e}")))
+    let rcond = lumos_stats::fit::LinFitOptions::default().rcond;
+    if criterion == Criterion::Snr {
+        let rows = eq.rows().max(1) as f64;
+        omega.iter_mut().for_each(|v| *v /= rows);
+        return snr_score(&eq, &omega, rcond).map_err(fit_err);
+    }
+    score(&eq, criterion, rcond).map_err(fit_err)
 }
 
 struct Evaluator<'s, 'p> {
@@ -198,6 +284,7 @@ struct Evaluator<'s, 'p> {
     progress: DesignProgress<'p>,
     horizon: usize,
     rollouts: u64,
+    snr: bool,
     next_rollout: u64,
     spent_rollouts: u64,
     spent_samples: u64,
@@ -220,12 +307,27 @@ impl Evaluator<'_, '_> {
         // Fresh initial states every round: a candidate is not scored on the draws that
         // happened to favour an earlier one.
         self.next_rollout += self.rollouts;
-        let mut sink = SourceSink { acc: (0..candidates.len()).map(|_| StepAccumulator::new(self.horizon, d_s)).collect() };
+        let noise = self.snr.then(|| vec![Noise { scatter: vec![0.0; d_s * d_s], dof: 0 }; candidates.len()]);
+        let mut sink = SourceSink { acc: (0..candidates.len()).map(|_| StepAccumulator::new(self.horizon, d_s)).collect(), noise };
         let out = self.session.sample(&plan, &mut sink, &self.progress)?;
         self.spent_rollouts += out.source.rollouts;
         self.spent_samples += out.source.accumulated;
         self.dead.extend(out.dead);
-        Ok(sink.acc.iter().map(|a| a.feature_sums().ok()).collect())
+        let noise = sink.noise;
+        Ok(sink
+            .acc
+            .iter()
+            .enumerate()
+            .map(|(i, a)| {
+                let sums = a.feature_sums().ok()?;
+                match &noise {
+                    // Snr without a noise estimate (every chunk diverged somewhere) is no
+                    // candidate at all.
+                    Some(n) => Some(Evaluated { sums, noise: Some(n[i].covariance_sum()?) }),
+                    None => Some(Evaluated { sums, noise: None }),
+                }
+            })
+            .collect())
     }
 }
 
@@ -239,7 +341,7 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
     let act = low.len();
     let len = horizon * act;
     let crit = cfg.criterion;
-    let mut ev = Evaluator { session, progress: DesignProgress(progress), horizon, rollouts: cfg.rollouts_per_candidate, next_rollout: DESIGN_ROLLOUT_BASE, spent_rollouts: 0, spent_samples: 0, dead: Vec::new() };
+    let mut ev = Evaluator { session, progress: DesignProgress(progress), horizon, rollouts: cfg.rollouts_per_candidate, snr: cfg.criterion == Criterion::Snr, next_rollout: DESIGN_ROLLOUT_BASE, spent_rollouts: 0, spent_samples: 0, dead: Vec::new() };
 
     // The baseline: the very sequences `--actions random` would use with this seed.
     let random = random_sequences(seed, count, horizon, &low, &high);
@@ -252,7 +354,7 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xDE51_6000_0000_0000);
     let slot_budget = (cfg.budget_rollouts - ev.spent_rollouts) / count as u64;
     let mut chosen: Vec<Vec<f32>> = Vec::with_capacity(count);
-    let mut chosen_sums: Vec<Vec<f64>> = Vec::with_capacity(count);
+    let mut chosen_sums: Vec<Evaluated> = Vec::with_capacity(count);
     let (mut generations, mut candidates) = (0usize, count);
     let mut stopped_by = "budget";
     let mut best_score = Score::worst(d_s + usize::from(affine));
@@ -369,8 +471,8 @@ mod tests {
     #[test]
     fn stacking_a_second_job_never_lowers_the_logdet_rank() {
         // Cumulative sums of a 2-d signal; the second job adds rows, so rank can only grow.
-        let a = vec![1.0, 0.0, 2.0, 0.0, 3.0, 0.0];
-        let b = vec![0.0, 1.0, 0.0, 2.0, 0.0, 3.0];
+        let a = Evaluated { sums: vec![1.0, 0.0, 2.0, 0.0, 3.0, 0.0], noise: None };
+        let b = Evaluated { sums: vec![0.0, 1.0, 0.0, 2.0, 0.0, 3.0], noise: None };
         let one = stack_score(std::slice::from_ref(&a), None, 2, false, Criterion::LogDet).unwrap();
         let two = stack_score(&[a], Some(&b), 2, false, Criterion::LogDet).unwrap();
         assert_eq!((one.rank, two.rank), (1, 2));

@@ -7,7 +7,15 @@
 //!
 //! * [`Criterion::MinEig`] (E-optimal): `lambda_min(Sigma)`, the quantity the fit reports;
 //! * [`Criterion::LogDet`] (D-optimal): `sum_i ln lambda_i(Sigma)`, which rewards all
-//!   directions and is smoother to search over.
+//!   directions and is smoother to search over;
+//! * [`Criterion::Snr`] (noise-aware E-optimal, [`snr_score`]): the smallest generalised
+//!   eigenvalue of `(Sigma, Omega)`, with `Omega` the per-rollout covariance of a design
+//!   row. The fit regresses on *estimated* target sums, an errors-in-variables problem
+//!   whose attenuation in a direction `u` is `u^T Omega u / (n u^T Sigma u)` for `n`
+//!   rollouts; a sequence that raises `lambda_min(Sigma)` by driving the system into
+//!   chaotic motion raises `Omega` with it and gains nothing. This ratio is also invariant
+//!   under any invertible linear change of state coordinates (both matrices transform by
+//!   the same `G`), so its value on the source is exactly its value on the target.
 //!
 //! The spectrum is computed from the singular values of `X` exactly as `fit_lin` does
 //! (`lambda_i = s_i^2 / N`), so a design's score and the fit's reported `lambda_min`
@@ -31,6 +39,9 @@ pub enum Criterion {
     MinEig,
     /// `ln det Sigma` over the identified directions (D-optimal design).
     LogDet,
+    /// `lambda_min(Omega^{-1/2} Sigma Omega^{-1/2})`: the worst direction's signal to
+    /// per-rollout noise (needs the rows' noise covariance, see [`snr_score`]).
+    Snr,
 }
 
 impl Criterion {
@@ -39,6 +50,7 @@ impl Criterion {
         match self {
             Criterion::MinEig => "min-eig",
             Criterion::LogDet => "logdet",
+            Criterion::Snr => "snr",
         }
     }
 
@@ -47,6 +59,7 @@ impl Criterion {
         match s {
             "min-eig" => Some(Criterion::MinEig),
             "logdet" => Some(Criterion::LogDet),
+            "snr" => Some(Criterion::Snr),
             _ => None,
         }
     }
@@ -90,6 +103,7 @@ impl Score {
 
 /// Scores the stacked equations' design matrix with `criterion`, counting singular values
 /// `<= rcond * s_max` as zero (use the fit's `rcond`, default `1e-10`).
+/// [`Criterion::Snr`] needs the rows' noise: use [`snr_score`].
 pub fn score(eq: &Equations, criterion: Criterion, rcond: f64) -> Result<Score, FitError> {
     if !(rcond >= 0.0 && rcond < 1.0) {
         return Err(FitError::InvalidRcond { rcond });
@@ -97,6 +111,9 @@ pub fn score(eq: &Equations, criterion: Criterion, rcond: f64) -> Result<Score, 
     let (n, p) = (eq.rows(), eq.unknowns_per_row());
     if n == 0 {
         return Err(FitError::NoEquations);
+    }
+    if criterion == Criterion::Snr {
+        return Err(FitError::Length { what: "noise covariance (snr needs snr_score)", expected: p * p, got: 0 });
     }
     let xs = eq.design_matrix();
     let x = Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]);
@@ -114,11 +131,49 @@ pub fn score_singular_values(s: &[f64], n: usize, p: usize, criterion: Criterion
         f64::NEG_INFINITY
     } else {
         match criterion {
-            Criterion::MinEig => lambda(s[rank - 1]),
+            // Snr without noise: the noise-free limit, which is lambda_min.
+            Criterion::MinEig | Criterion::Snr => lambda(s[rank - 1]),
             Criterion::LogDet => s[..rank].iter().map(|&v| lambda(v).ln()).sum(),
         }
     };
     // The fit's convention: lambda_min is 0 for an underdetermined design.
     let lambda_min = if n < p || s.len() < p { 0.0 } else { lambda(s[p - 1]) };
     Score { rank, unknowns: p, value, lambda_min, lambda_max: lambda(s_max) }
+}
+
+/// [`Criterion::Snr`]: the smallest generalised eigenvalue of `(Sigma, Omega)`, with
+/// `Sigma = X^T X / N` of `eq` and `noise` the row-major `p x p` covariance `Omega` of one
+/// design row's per-rollout noise (averaged over rows).
+///
+/// `Omega` is floored at `rcond * trace(Omega) / p` on its eigenvalues, because noise-free
+/// coordinates (the affine column `h`, or a component constant over rollouts) make it
+/// singular: they count as well identified, not infinitely so. `rank` and `lambda_min` /
+/// `lambda_max` are those of `Sigma`, as in [`score`], so scores stay comparable by rank.
+pub fn snr_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, FitError> {
+    let base = score(eq, Criterion::MinEig, rcond)?;
+    let (n, p) = (eq.rows(), eq.unknowns_per_row());
+    if noise.len() != p * p {
+        return Err(FitError::Length { what: "noise", expected: p * p, got: noise.len() });
+    }
+    if let Some(index) = noise.iter().position(|v| !v.is_finite()) {
+        return Err(FitError::NonFinite { what: "noise", index });
+    }
+    let xs = eq.design_matrix();
+    let x = Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]);
+    let sigma = x.transpose() * x.as_ref() * (1.0 / n as f64);
+    let omega = Mat::<f64>::from_fn(p, p, |i, j| 0.5 * (noise[i * p + j] + noise[j * p + i]));
+    let evd = omega.self_adjoint_eigen(faer::Side::Lower).map_err(|_| FitError::SvdNoConvergence { rows: p, cols: p })?;
+    let d: Vec<f64> = evd.S().column_vector().iter().copied().collect();
+    let trace: f64 = d.iter().map(|v| v.max(0.0)).sum();
+    let floor = (rcond.max(1e-12) * trace / p as f64).max(f64::MIN_POSITIVE);
+    // Whitening W = Q D^{-1/2}: W^T Sigma W has the generalised eigenvalues.
+    let q = evd.U();
+    let w = Mat::<f64>::from_fn(p, p, |i, j| q[(i, j)] / d[j].max(floor).sqrt());
+    let c = w.transpose() * sigma.as_ref() * w.as_ref();
+    let c = Mat::<f64>::from_fn(p, p, |i, j| 0.5 * (c[(i, j)] + c[(j, i)]));
+    let ev = c.self_adjoint_eigenvalues(faer::Side::Lower).map_err(|_| FitError::SvdNoConvergence { rows: p, cols: p })?;
+    // Sorted ascending; a rank-deficient Sigma scores its first identified direction.
+    let skip = p - base.rank.min(p);
+    let value = ev.get(skip).copied().unwrap_or(f64::NEG_INFINITY);
+    Ok(Score { value, ..base })
 }

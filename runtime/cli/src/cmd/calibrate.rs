@@ -56,9 +56,10 @@ pub struct Args {
     /// policy) or `design` (searched on the source task for a well-conditioned design; lin).
     #[arg(long, value_parser = ["random", "source", "design"])]
     actions: Option<String>,
-    /// [design] What the search maximises: `min-eig` (λ_min of Σ) or `logdet` (ln det Σ)
+    /// [design] What the search maximises: `min-eig` (λ_min of Σ), `logdet` (ln det Σ) or
+    /// `snr` (λ_min of Σ against the per-rollout noise of the feature sums)
     /// [default: min-eig].
-    #[arg(long, value_parser = ["min-eig", "logdet"])]
+    #[arg(long, value_parser = ["min-eig", "logdet", "snr"])]
     design_criterion: Option<String>,
     /// [design] Source rollouts the search may spend [default: 4096]; no target sample is spent.
     #[arg(long)]
@@ -248,7 +249,7 @@ fn design_config(args: &Args, file: &DesignFile, actions: ActionPlan) -> anyhow:
     let d = DesignConfig::default();
     let criterion = match args.design_criterion.clone().or(file.design_criterion.clone()) {
         None => d.criterion,
-        Some(c) => Criterion::parse(&c).ok_or_else(|| anyhow::anyhow!("config: field `design_criterion` must be \"min-eig\" or \"logdet\", got \"{c}\""))?,
+        Some(c) => Criterion::parse(&c).ok_or_else(|| anyhow::anyhow!("config: field `design_criterion` must be \"min-eig\", \"logdet\" or \"snr\", got \"{c}\""))?,
     };
     Ok(DesignConfig {
         criterion,

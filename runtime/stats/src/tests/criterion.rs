@@ -1,5 +1,5 @@
 use super::util::Rng;
-use crate::criterion::{score, Criterion};
+use crate::criterion::{score, snr_score, Criterion};
 use crate::fit::{fit_lin, Equations, FitError, LinFitOptions};
 
 /// Equations whose design matrix is exactly `x` (rows of `d_t`), one job, no bias column.
@@ -108,4 +108,39 @@ fn bad_inputs_are_errors() {
     assert_eq!(Criterion::parse("logdet"), Some(Criterion::LogDet));
     assert_eq!(Criterion::parse("min-eig").map(Criterion::name), Some("min-eig"));
     assert_eq!(Criterion::parse("det"), None);
+}
+
+#[test]
+fn snr_is_the_generalised_eigenvalue_and_invariant_under_a_change_of_coordinates() {
+    // Sigma = diag(0.5, 4.5) (as above), Omega = diag(0.25, 9): ratios 2 and 0.5.
+    let eq = equations_of(&[1.0, 0.0, 0.0, 3.0], 2);
+    let s = snr_score(&eq, &[0.25, 0.0, 0.0, 9.0], 1e-10).unwrap();
+    assert!((s.value - 0.5).abs() < 1e-12, "{s:?}");
+    assert!((s.lambda_min - 0.5).abs() < 1e-12 && s.rank == 2);
+
+    // Seeded: X -> X G^T and Omega -> G Omega G^T leave the value unchanged.
+    let mut rng = Rng::new(7);
+    let x = rng.sym_vec(12 * 3);
+    let l = rng.sym_vec(9);
+    let mut omega = [0.0; 9];
+    for i in 0..3 {
+        for j in 0..3 {
+            omega[i * 3 + j] = (0..3).map(|k| l[i * 3 + k] * l[j * 3 + k]).sum::<f64>() + if i == j { 0.1 } else { 0.0 };
+        }
+    }
+    let g = rng.sym_vec(9);
+    let xg: Vec<f64> = (0..12).flat_map(|r| (0..3).map(move |i| (r, i))).map(|(r, i)| (0..3).map(|k| x[r * 3 + k] * g[i * 3 + k]).sum()).collect();
+    let mut og = [0.0; 9];
+    for i in 0..3 {
+        for j in 0..3 {
+            og[i * 3 + j] = (0..3).flat_map(|a| (0..3).map(move |b| (a, b))).map(|(a, b)| g[i * 3 + a] * omega[a * 3 + b] * g[j * 3 + b]).sum();
+        }
+    }
+    let before = snr_score(&equations_of(&x, 3), &omega, 1e-10).unwrap();
+    let after = snr_score(&equations_of(&xg, 3), &og, 1e-10).unwrap();
+    assert!((before.value - after.value).abs() < 1e-9 * before.value, "{before:?} vs {after:?}");
+    // ...which lambda_min is not.
+    assert!((before.lambda_min - after.lambda_min).abs() > 1e-3 * before.lambda_min);
+    assert!(score(&equations_of(&x, 3), Criterion::Snr, 1e-10).is_err());
+    assert!(snr_score(&equations_of(&x, 3), &omega[..4], 1e-10).is_err());
 }
