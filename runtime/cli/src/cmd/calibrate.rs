@@ -192,6 +192,10 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         Some("design") => ActionPlan::Design,
         Some(other) => anyhow::bail!("config: field `actions` must be \"random\", \"source\" or \"design\", got \"{other}\""),
     };
+    if mlp.is_some() && actions == ActionPlan::Design {
+        // Checked here, before the design budget (sized for LIN's few sequences) is.
+        anyhow::bail!("invalid configuration: --actions design is for --method lin (its criterion is LUMOS-LIN's design matrix)");
+    }
     let design = design_config(args, &design_file, actions)?;
     let target_env = args.target_env.clone().or(file.target_env);
     let checkpoint_secs = args.checkpoint_secs.or(file.checkpoint_secs).unwrap_or(30.0);
