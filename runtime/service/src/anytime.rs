@@ -230,11 +230,17 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let run_id = session.run_id().to_string();
     let stale = session.stale_cleanup();
     let horizon = cfg.horizon.unwrap_or(d_t + usize::from(cfg.affine));
+    let mut design = None;
     let sequences = match cfg.actions {
         ActionPlan::Random => random_sequences(cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()),
         ActionPlan::Source => {
             progress.phase("source policy rollouts");
             session.policy_sequences(cfg.sequences, horizon)?
+        }
+        ActionPlan::Design => {
+            let (seqs, report) = crate::design::design_sequences(&mut session, &cfg.design, cfg.seed, cfg.sequences, horizon, cfg.affine, progress)?;
+            design = Some(report);
+            seqs
         }
     };
     let k = any.groups as u64;
@@ -353,6 +359,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
         checkpoints_written: 0,
         stale_nodes_cleaned: stale.dead_nodes_cleaned,
         anytime: Some(anytime),
+        design,
     };
     let map = UndoMap::from_fit(&task.label, &task.source, &fit, report.target_samples, serde_json::to_value(&report).unwrap_or_default());
     map.save(&cfg.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;

@@ -16,6 +16,8 @@
 //!   sample accounted for, fit, verification, map file.
 //! - [`anytime::calibrate_anytime`]: LUMOS-LIN that stops sampling the target once a
 //!   jackknife confidence bound on the map's error is below a tolerance.
+//! - [`design::design_sequences`]: action sequences searched on the source task for a
+//!   well-conditioned LUMOS-LIN design (`--actions design`).
 //! - [`checkpoint::LinCheckpoint`]: the crash-safe checkpoint of a calibration's completed
 //!   chunks that `--resume` continues from.
 //! - [`stress::stress`]: calibrations back to back under load, with sample accounting,
@@ -27,6 +29,7 @@ pub mod anytime;
 pub mod calibrate;
 pub mod deploy;
 pub mod drift;
+pub mod design;
 pub mod calibrate_mlp;
 pub mod checkpoint;
 pub mod fleet;

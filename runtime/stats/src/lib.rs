@@ -11,6 +11,8 @@
 //!   (conditioning, rank, residuals) and the identified [`RowSpace`].
 //! * [`jackknife_max_bound`] ([`bound`]): a delete-one-group jackknife confidence bound on
 //!   `||W_hat - W*||_max`, from fits that each leave one group of rollouts out.
+//! * [`Criterion`] and [`score`] ([`criterion`]): how identifiable a design is
+//!   (`lambda_min` or `ln det` of the fit's `Sigma`), for designing action sequences.
 //! * [`UndoMap`] ([`map_file`]): the versioned JSON file a fitted map is saved to
 //!   atomically and loaded from with field-level validation; [`MlpUndoMap`] is the
 //!   non-linear (LUMOS) kind, [`AnyUndoMap`] loads either, and [`Undo`] is the trait
@@ -19,11 +21,13 @@
 
 pub mod accumulate;
 pub mod bound;
+pub mod criterion;
 pub mod fit;
 pub mod map_file;
 
 pub use accumulate::{AccumulateError, BatchOutcome, RejectReason, StepAccumulator};
 pub use bound::{jackknife_max_bound, student_t_quantile, BoundError, MaxErrorBound};
+pub use criterion::{score, Criterion, Score};
 pub use fit::{
     fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit,
     LinFitOptions, RowSpace, UndoError,
