@@ -302,7 +302,7 @@ impl Evaluator<'_, '_> {
             rollouts: 0,
             source_rollouts: self.rollouts,
             first_rollout: self.next_rollout,
-            chunk_worlds: default_chunk_worlds(self.horizon, d_s, per_sim, None),
+            chunk_worlds: default_chunk_worlds(self.horizon, d_s, per_sim, None, false), // candidates are a few rollouts each: small chunks on any backend
         };
         // Fresh initial states every round: a candidate is not scored on the draws that
         // happened to favour an earlier one.
