@@ -25,8 +25,7 @@ use lumos_stats::map_file::UndoMap;
 use lumos_wire::Role;
 use serde::Serialize;
 
-use crate::actions::{random_sequences, ActionPlan};
-use crate::calibrate::{actions_name, CalibrateConfig, CalibrateError, CalibrationReport};
+use crate::calibrate::{actions_name, fresh_sequences, CalibrateConfig, CalibrateError, CalibrationReport};
 use crate::project::Project;
 use crate::sampler::{default_chunk_worlds, Accounting, AddOutcome, ChunkMeta, ChunkSink, ChunkSpec, Progress, Session, SinkError};
 use crate::task::GroundTruth as GroundTruthUndo;
@@ -230,19 +229,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let run_id = session.run_id().to_string();
     let stale = session.stale_cleanup();
     let horizon = cfg.horizon.unwrap_or(d_t + usize::from(cfg.affine));
-    let mut design = None;
-    let sequences = match cfg.actions {
-        ActionPlan::Random => random_sequences(cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()),
-        ActionPlan::Source => {
-            progress.phase("source policy rollouts");
-            session.policy_sequences(cfg.sequences, horizon)?
-        }
-        ActionPlan::Design => {
-            let (seqs, report) = crate::design::design_sequences(&mut session, &cfg.design, cfg.seed, cfg.sequences, horizon, cfg.affine, progress)?;
-            design = Some(report);
-            seqs
-        }
-    };
+    let (sequences, design) = fresh_sequences(&mut session, cfg, horizon, progress)?;
     let k = any.groups as u64;
     let step_wanted = any.check_every.unwrap_or_else(|| cfg.rollouts.div_ceil(10));
     // At least one chunk per group in the first look, however small the budget.

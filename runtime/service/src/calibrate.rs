@@ -491,14 +491,9 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
             }
             ck.sequences.clone()
         }
-        (None, ActionPlan::Random) => random_sequences(cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()),
-        (None, ActionPlan::Source) => {
-            progress.phase("source policy rollouts");
-            session.policy_sequences(cfg.sequences, horizon)?
-        }
-        (None, ActionPlan::Design) => {
-            let (seqs, report) = crate::design::design_sequences(&mut session, &cfg.design, cfg.seed, cfg.sequences, horizon, cfg.affine, progress)?;
-            design = Some(report);
+        (None, _) => {
+            let (seqs, report) = fresh_sequences(&mut session, cfg, horizon, progress)?;
+            design = report;
             seqs
         }
     };
@@ -625,6 +620,23 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
     let map = UndoMap::from_fit(&task.label, &task.source, &fit, report.target_samples, serde_json::to_value(&report).unwrap_or_default());
     map.save(&cfg.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;
     Ok(report)
+}
+
+/// The action sequences of a run that starts fresh (no checkpoint), by `cfg.actions`, and
+/// the design search's report for `ActionPlan::Design`. Shared by the fixed-budget and the
+/// anytime calibration.
+pub(crate) fn fresh_sequences(session: &mut Session, cfg: &CalibrateConfig, horizon: usize, progress: &dyn Progress) -> Result<(Vec<Vec<f32>>, Option<crate::design::DesignReport>), CalibrateError> {
+    Ok(match cfg.actions {
+        ActionPlan::Random => (random_sequences(cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()), None),
+        ActionPlan::Source => {
+            progress.phase("source policy rollouts");
+            (session.policy_sequences(cfg.sequences, horizon)?, None)
+        }
+        ActionPlan::Design => {
+            let (seqs, report) = crate::design::design_sequences(session, &cfg.design, cfg.seed, cfg.sequences, horizon, cfg.affine, progress)?;
+            (seqs, Some(report))
+        }
+    })
 }
 
 pub(crate) fn actions_name(a: ActionPlan) -> &'static str {
