@@ -30,7 +30,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -41,6 +40,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "sim_bridge"))
+from lumos_bridge.machine import machine_line  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -133,16 +133,6 @@ def int_list(text: str, flag: str) -> list[int]:
     return xs
 
 
-def machine() -> str:
-    cpu = ""
-    try:
-        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                   if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{platform.machine()} {cpu} {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
-
-
 def scaling(a: Args, command: str) -> None:
     sims_list = int_list(a.sims_list or "1", "--sims-list")
     worlds_list = int_list(a.worlds_list or str(a.worlds), "--worlds-list")
@@ -163,7 +153,7 @@ def scaling(a: Args, command: str) -> None:
     result = {"bench": "calibrate-scaling", "task": a.task, "target_task": TARGETS[a.task],
               "rollouts_per_role": a.rollouts, "total_threads": a.threads, "repeats": a.repeats,
               "raw_steps_per_s": med_raw, "raw_runs": raw, "rows": rows,
-              "command": command, "machine": machine()}
+              "command": command, "machine": machine_line()}
     print(json.dumps(result, indent=2))
     if a.out:
         Path(a.out).write_text(json.dumps(result, indent=2) + "\n")
@@ -194,7 +184,7 @@ def main() -> None:
     result = {
         "task": a.task, "target_task": TARGETS[a.task], "horizon": horizon,
         "rollouts_per_role": a.rollouts, "worlds": a.worlds, "threads": a.threads,
-        "repeats": a.repeats, "machine": machine(), "command": command,
+        "repeats": a.repeats, "machine": machine_line(), "command": command,
         "median_steps_per_s": med,
         "ratio_lumos_to_raw": med["lumos"] / med["raw"],
         "ratio_lumos_to_sync_vector": med["lumos"] / med["sync"],

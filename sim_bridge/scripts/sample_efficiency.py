@@ -36,7 +36,6 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -46,6 +45,8 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "sim_bridge"))
+from lumos_bridge.machine import machine_info  # noqa: E402
 THRESHOLD = 0.95
 
 # rollouts: target rollouts per sequence at each budget, smallest first.
@@ -89,17 +90,6 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=1) + "\n")
     os.replace(tmp, path)
-
-
-def machine() -> dict[str, Any]:
-    cpu = ""
-    try:
-        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                   if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(),
-            "load_avg_1m": os.getloadavg()[0]}
 
 
 def run_json(cmd: list[str], what: str) -> dict:
@@ -172,7 +162,7 @@ def run(ns: argparse.Namespace) -> None:
                              "deploy": shlex.join(["lumos", *dep[1:]]).replace(str(maps), "$MAPS")},
                 "wall_s": {"calibrate": round(t_cal, 1), "deploy": round(t_dep, 1)},
                 "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-                "machine": machine(),
+                "machine": machine_info(),
             }
             if rec["target_samples"] != samples:
                 die(f"calibrate reported {rec['target_samples']} target samples, expected {samples}")

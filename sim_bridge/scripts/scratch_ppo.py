@@ -36,7 +36,6 @@ import dataclasses
 import datetime
 import json
 import os
-import platform
 import shlex
 import signal
 import sys
@@ -59,6 +58,7 @@ from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
 from stable_baselines3.common.vec_env import VecNormalize  # noqa: E402
 
 from lumos_bridge.gym_env import TaskEnv  # noqa: E402
+from lumos_bridge.machine import machine_info  # noqa: E402
 from lumos_bridge.tasks import TaskError, make_simulator, task_info, task_names  # noqa: E402
 from train_ppo import CLIP_OBS, NORM_EPSILON, TASK_CONFIGS, resolve_policy_kwargs  # noqa: E402
 
@@ -171,17 +171,7 @@ def save_checkpoint(out: Path, model: PPO, venv: VecNormalize) -> None:
 
 
 def machine() -> dict[str, Any]:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(),
-            "affinity": len(os.sched_getaffinity(0)), "python": platform.python_version(),
-            "torch": torch.__version__, "mujoco": __import__("mujoco").__version__}
+    return {**machine_info(), "torch": torch.__version__, "mujoco": __import__("mujoco").__version__}
 
 
 class EvalCheckpointCallback(BaseCallback):
