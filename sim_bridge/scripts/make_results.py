@@ -157,27 +157,38 @@ def ingest(doc: Doc) -> None:
         doc.add(NOTES["bench/ingest.json"])
 
 
+LATENCY_RUNS = (
+    ("deploy/latency-gpubox-2cores.json", "2 quiet cores (the GPU machine's otherwise idle CPU, pinned to cores 0-1)"),
+    ("deploy/latency-light.json", "the shared 2-core VM, lightly loaded"),
+)
+
+
 def deploy_latency(doc: Doc) -> None:
     doc.add("## 3. Deployment latency: lumos vs a Unix-socket loop")
-    rel = "deploy/latency-light.json"
-    d = load(doc.results, rel)
-    if d is None:
-        doc.missing(rel, "target/release/lumos bench deploy --json")
-        return
-    s = d["summary"]
     labels = {"socket": "socket baseline", "lumos_spin": "lumos `--wait spin`", "lumos_polite": "lumos `--wait polite`"}
-    rows = []
-    for k, lab in labels.items():
-        if k in s:
-            w, h = s[k]["whole_loop"], s[k]["runtime_hop"]
-            rows.append([lab, fmt(w["p50_us"]), fmt(w["p99_us"]), fmt(h["p50_us"]), fmt(h["p99_us"])])
-    doc.add(f"Task {d['task']}, {d['steps']} steps, medians of {d['repeats']} runs' percentiles, µs.")
-    doc.add(table(["loop", "whole loop p50", "p99", "runtime hop p50", "p99"], rows))
-    for k in ("ratio_socket_over_lumos_spin", "ratio_socket_over_lumos_polite"):
-        if k in s:
-            doc.add(f"- {k.replace('_', ' ')}: whole loop p50 {s[k]['whole_loop']['p50_us']:.1f}x, "
-                    f"p99 {s[k]['whole_loop']['p99_us']:.2f}x; hop p50 {s[k]['runtime_hop']['p50_us']:.1f}x.")
-    doc.provenance(rel, d)
+    plotted = None
+    for rel, where in LATENCY_RUNS:
+        d = load(doc.results, rel)
+        if d is None:
+            doc.missing(rel, "target/release/lumos bench deploy --json")
+            continue
+        s = d["summary"]
+        rows = []
+        for k, lab in labels.items():
+            if k in s:
+                w, h = s[k]["whole_loop"], s[k]["runtime_hop"]
+                rows.append([lab, fmt(w["p50_us"]), fmt(w["p99_us"]), fmt(h["p50_us"]), fmt(h["p99_us"])])
+        doc.add(f"### On {where}\n\nTask {d['task']}, {d['steps']} steps, medians of {d['repeats']} runs' percentiles, µs.")
+        doc.add(table(["loop", "whole loop p50", "p99", "runtime hop p50", "p99"], rows))
+        for k in ("ratio_socket_over_lumos_spin", "ratio_socket_over_lumos_polite"):
+            if k in s:
+                doc.add(f"- {k.replace('_', ' ')}: whole loop p50 {s[k]['whole_loop']['p50_us']:.1f}x, "
+                        f"p99 {s[k]['whole_loop']['p99_us']:.2f}x; hop p50 {s[k]['runtime_hop']['p50_us']:.1f}x.")
+        doc.provenance(rel, d)
+        plotted = plotted or s
+    if plotted is None:
+        return
+    s = plotted
     fig, ax = plt.subplots(figsize=(6, 2.8))
     ks = [k for k in labels if k in s]
     x = range(len(ks))
@@ -187,7 +198,47 @@ def deploy_latency(doc: Doc) -> None:
     ax.set_yscale("log")
     ax.set_ylabel("µs")
     ax.legend()
-    doc.figure(fig, "deploy_latency.png", "deployment latency")
+    doc.figure(fig, "deploy_latency.png", "deployment latency (first table)")
+
+
+GPU_E2E_FILES = ("gpu/gpu_e2e_halfcheetah_rest.json", "gpu/gpu_e2e_halfcheetah_8192_cpu.json",
+                 "gpu/gpu_e2e_halfcheetah_32768.json", "gpu/gpu_e2e_ant_s4.json")
+
+
+def gpu_e2e(doc: Doc) -> None:
+    doc.add("## 7. Calibration on the GPU: warp simulators -> iceoryx2 -> runtime, against the 16-core CPU backend")
+    rows: dict[tuple[str, str, int], dict] = {}
+    cpu: dict[tuple[str, str], float] = {}
+    found = []
+    for rel in GPU_E2E_FILES:
+        d = load(doc.results, rel)
+        if d is None:
+            continue
+        found.append((rel, d))
+        for r in d["results"]:
+            key = (r["source"], d["gpu"].split(",")[0])
+            if r["kind"] == "cpu_e2e":
+                cpu[key] = r["e2e_steps_per_s"]
+            elif r["kind"] in ("sim_chunks", "warp_e2e"):
+                row = rows.setdefault((*key, r["nworld"]), {})
+                row[r["kind"]] = r.get("e2e_steps_per_s") or r.get("sim_chunks_steps_per_s")
+    if not found:
+        doc.missing(GPU_E2E_FILES[-1], "python3 sim_bridge/scripts/gpu_bench.py --e2e (docs/WARP.md)")
+        return
+    out = []
+    for (src, card, n), r in sorted(rows.items()):
+        e2e, sim, c = r.get("warp_e2e"), r.get("sim_chunks"), cpu.get((src, card))
+        out.append([src, card, str(n), fmt(e2e / 1e6 if e2e else None), fmt(sim / 1e6 if sim else None),
+                    fmt(e2e / sim if e2e and sim else None, 2), fmt(c / 1e6 if c else None),
+                    fmt(e2e / c if e2e and c else None, 3)])
+    doc.add("Env steps/s (source + target samples accumulated over the runtime's sampling seconds), medians of "
+            "the repeats in each file; CPU = the same calibration on the CPU backend, 16 simulator processes x "
+            "1 thread, same machine and call. Ratios compare rows of one card only.")
+    doc.add(table(["source", "card", "nworld", "end to end (M/s)", "simulator alone (M/s)", "e2e / sim",
+                   "CPU 16x1 (M/s)", "e2e / CPU"], out))
+    for rel, d in found:
+        doc.add(f"File `docs/results/{rel}`. Command: `{d['command']}`. Machine: {d['gpu']}, {d['cpu_count']} CPUs, "
+                f"mujoco {d['mujoco']}, warp {d['warp']}.")
 
 
 def fit_time(doc: Doc) -> None:
@@ -320,7 +371,8 @@ def main(argv: list[str] | None = None) -> None:
             "files under `docs/results/`; do not edit by hand. Each table names the command that "
             "wrote its file and the machine it ran on. Discussion: docs/BENCHMARKS.md, "
             "docs/CALIBRATION.md, docs/DEPLOY.md, docs/MLP.md.")
-    for section in (calibration_throughput, ingest, deploy_latency, fit_time, sample_efficiency, action_sequences):
+    for section in (calibration_throughput, ingest, deploy_latency, fit_time, sample_efficiency, action_sequences,
+                    gpu_e2e):
         section(doc)
     out.write_text("\n".join(doc.parts))
     print(f"wrote {out} and {len(list(doc.plots.glob('*.png')))} plots in {doc.plots}")
