@@ -82,3 +82,25 @@ def test_smoke_training(tmp_path: Path, task: str, obs_dim: int, extra: list[str
     low, high = sb3.action_space.low, sb3.action_space.high
     assert a_ts.shape == a_sb3.shape == (32, meta["action_dim"])
     assert np.abs(np.clip(a_ts, low, high) - a_sb3).max() <= 1e-5
+
+
+def test_eval_checkpoints_ranks_a_runs_checkpoints(tmp_path: Path):
+    """eval_checkpoints.py on the checkpoints of a tiny masked-pendulum run: one row per
+    checkpoint, ranked by failures, and a clear exit for a directory without any."""
+    import eval_checkpoints
+
+    ckpt = tmp_path / "runs"
+    train_ppo.main(["--task", "invertedpendulum-masked", "--seed", "0", "--total-timesteps", "1024",
+                    "--eval-episodes", "1", "--out", str(tmp_path / "m"), "--checkpoint-dir", str(ckpt),
+                    "--checkpoint-every", "512", "--log-every", "512"])
+    out = tmp_path / "sel.json"
+    ranked = eval_checkpoints.main(["--task", "invertedpendulum-masked", "--dir", str(ckpt), "--episodes", "2",
+                                    "--out", str(out)])
+    steps = sorted(r["steps"] for r in ranked)
+    assert steps == sorted(int(p.name.split("_")[1]) for p in ckpt.glob("ppo_*_steps.zip"))
+    assert all(len(r["returns"]) == 2 and 0 <= r["failures"] <= 2 for r in ranked)
+    keys = [(r["failures"], -r["min"], -r["mean"]) for r in ranked]
+    assert keys == sorted(keys)
+    assert json.loads(out.read_text())["ranked"][0]["steps"] == ranked[0]["steps"]
+    with pytest.raises(SystemExit, match="no ppo_<N>_steps.zip"):
+        eval_checkpoints.main(["--task", "invertedpendulum-masked", "--dir", str(tmp_path)])
