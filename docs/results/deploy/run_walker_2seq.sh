@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # 2-sequence LIN maps for the Walker2d targets at the paper's target budgets (the recipe that worked for HalfCheetah).
-cd /work/main
+cd "$(dirname "$0")/../../.."
 mkdir -p runs/w2seq
 nice target/release/lumos calibrate --task rotated-walker2d --rollouts 500 --horizon 90 --sequences 2 --source-rollouts 10000 --sims 2 \
   --out models/maps/matched-budget/rotated-walker2d-2seq.json --json > docs/results/deploy/matched-2seq-rotated-walker2d-calibrate.json 2> runs/w2seq/rot.err
