@@ -3,17 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(os.environ.get("LUMOS_BIN", ROOT / "target/release/lumos"))
+from _helpers import lumos
 
 
 def test_bench_fit_reports_lumos_and_the_numpy_baseline():
-    res = subprocess.run([str(BIN), "bench", "fit", "--dims", "17,40", "--repeats", "1", "--json"],
-                         capture_output=True, text=True, cwd=ROOT, timeout=300)
+    res = lumos("bench", "fit", "--dims", "17,40", "--repeats", "1", "--json", timeout=300)
     assert res.returncode == 0, res.stderr
     r = json.loads(res.stdout)
     assert [row["d_t"] for row in r["rows"]] == [17, 40]
@@ -23,8 +18,7 @@ def test_bench_fit_reports_lumos_and_the_numpy_baseline():
 
 
 def test_bench_rejects_zero_repeats():
-    res = subprocess.run([str(BIN), "bench", "fit", "--repeats", "0"], capture_output=True, text=True,
-                         cwd=ROOT, timeout=60)
+    res = lumos("bench", "fit", "--repeats", "0", timeout=60)
     assert res.returncode == 2 and res.stderr.startswith("lumos: error: ") and "--repeats" in res.stderr
 
 
@@ -32,8 +26,8 @@ def test_bench_ingest_reports_all_three_paths_on_the_same_bytes():
     # small batches, many of them: the iceoryx2 path must deliver every one in order (the
     # bench fails on a gap), which is what the handshake before the first send is for
     for _ in range(3):
-        res = subprocess.run([str(BIN), "bench", "ingest", "--steps", "2", "--worlds", "4", "--batches", "500",
-                              "--repeats", "1", "--json"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+        res = lumos("bench", "ingest", "--steps", "2", "--worlds", "4", "--batches", "500", "--repeats", "1", "--json",
+                    timeout=120)
         assert res.returncode == 0, res.stderr
         r = json.loads(res.stdout)
         assert r["batch_floats"] == 2 * 4 * 17 and r["batches"] == 500
@@ -43,6 +37,5 @@ def test_bench_ingest_reports_all_three_paths_on_the_same_bytes():
 
 
 def test_bench_ingest_refuses_a_batch_over_the_wire_limit():
-    res = subprocess.run([str(BIN), "bench", "ingest", "--worlds", "100000"], capture_output=True, text=True,
-                         cwd=ROOT, timeout=60)
+    res = lumos("bench", "ingest", "--worlds", "100000", timeout=60)
     assert res.returncode == 2 and "MAX_BATCH_ELEMS" in res.stderr and res.stderr.count("\n") == 1

@@ -10,48 +10,12 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(os.environ.get("LUMOS_BIN", ROOT / "target/release/lumos"))
-sys.path.insert(0, str(ROOT / "sim_bridge"))
-
-
-def lumos(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    if not BIN.exists():
-        pytest.fail(f"{BIN} not built (run `make build`)")
-    full_env = dict(os.environ, **(env or {}))
-    return subprocess.run([str(BIN), *args], capture_output=True, text=True, timeout=timeout,
-                          env=full_env, cwd=ROOT)
-
-
-def calibrate_json(*args: str, env: dict | None = None) -> dict:
-    res = lumos("calibrate", *args, "--json", env=env)
-    assert res.returncode == 0, res.stderr
-    return json.loads(res.stdout)
-
-
-def assert_balanced(report: dict) -> None:
-    """Every sample that arrived was accumulated, rejected, or discarded with a dead
-    simulator's chunk (which was then re-issued); completed chunks lost nothing."""
-    for role in ("target", "source_accounting"):
-        acc = report[role]
-        rejected = sum(acc["rejected"].values())
-        assert acc["received"] == acc["accumulated"] + rejected + acc["discarded"], (role, acc)
-        assert acc["sent"] == acc["accumulated"] + acc["rejected"]["nonfinite"], (role, acc)
-
-
-def one_line_error(res: subprocess.CompletedProcess) -> str:
-    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
-    lines = [l for l in res.stderr.splitlines() if l.strip()]
-    assert len(lines) == 1, res.stderr
-    assert "panicked" not in res.stderr and "Traceback" not in res.stderr
-    assert lines[0].startswith("lumos: error: ")
-    return lines[0]
+from _helpers import BIN, ROOT, assert_balanced, calibrate_json, lumos, one_line_error
 
 
 # --- calibration recovers the ground truth ------------------------------------------------

@@ -13,37 +13,17 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(os.environ.get("LUMOS_BIN", ROOT / "target/release/lumos"))
+from _helpers import BIN, ROOT, lumos, ok_json, one_line_error
+
 PAPER_MAPS = ROOT / "models/maps/paper-budget"
 
 
-def lumos(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    if not BIN.exists():
-        pytest.fail(f"{BIN} not built (run `make build`)")
-    return subprocess.run([str(BIN), *args], capture_output=True, text=True, timeout=timeout,
-                          env=dict(os.environ, **(env or {})), cwd=ROOT)
-
-
 def deploy_json(*args: str) -> dict:
-    res = lumos("deploy", *args, "--json")
-    assert res.returncode == 0, res.stderr
-    return json.loads(res.stdout)
-
-
-def one_line_error(res: subprocess.CompletedProcess) -> str:
-    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
-    lines = [l for l in res.stderr.splitlines() if l.strip()]
-    assert len(lines) == 1, res.stderr
-    assert "panicked" not in res.stderr and "Traceback" not in res.stderr
-    assert lines[0].startswith("lumos: error: ")
-    return lines[0]
+    return ok_json(lumos("deploy", *args, "--json"))
 
 
 def rows(report: dict) -> dict:

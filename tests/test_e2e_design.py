@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from test_e2e_calibrate import assert_balanced, calibrate_json, lumos, one_line_error
+from _helpers import assert_balanced, calibrate_json, lumos, one_line_error
 
 # rotated-swimmer: d = 8, H = 40; small enough for the 2-core test machine.
 BUDGET = ["--task", "rotated-swimmer", "--rollouts", "200", "--source-rollouts", "1000",

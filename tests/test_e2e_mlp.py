@@ -8,47 +8,27 @@ Run with `LUMOS_BIN=target/release/lumos .venv/bin/python -m pytest -q tests/tes
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(os.environ.get("LUMOS_BIN", ROOT / "target/release/lumos"))
-sys.path.insert(0, str(ROOT / "sim_bridge"))
+import _helpers
+from _helpers import ROOT, assert_balanced
 
 
+# MLP training is slow: a longer default timeout than the other e2e files'.
 def lumos(*args: str, env: dict | None = None, timeout: float = 900) -> subprocess.CompletedProcess:
-    if not BIN.exists():
-        pytest.fail(f"{BIN} not built (run `make build`)")
-    return subprocess.run([str(BIN), *args], capture_output=True, text=True, timeout=timeout,
-                          env=dict(os.environ, **(env or {})), cwd=ROOT)
+    return _helpers.lumos(*args, env=env, timeout=timeout)
 
 
 def calibrate_json(*args: str) -> dict:
-    res = lumos("calibrate", *args, "--json")
-    assert res.returncode == 0, res.stderr
-    return json.loads(res.stdout)
+    return _helpers.calibrate_json(*args, timeout=900)
 
 
 def one_line_error(res: subprocess.CompletedProcess) -> str:
-    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
-    lines = [l for l in res.stderr.splitlines() if l.strip() and not l.startswith("lumos: note:")]
-    assert len(lines) == 1, res.stderr
-    assert "panicked" not in res.stderr and "Traceback" not in res.stderr
-    assert lines[0].startswith("lumos: error: ")
-    return lines[0]
-
-
-def assert_balanced(report: dict) -> None:
-    for role in ("target", "source_accounting"):
-        acc = report[role]
-        rejected = sum(acc["rejected"].values())
-        assert acc["received"] == acc["accumulated"] + rejected + acc["discarded"], (role, acc)
-        assert acc["sent"] == acc["accumulated"] + acc["rejected"]["nonfinite"], (role, acc)
+    # A capped buffer prints a `lumos: note:` line beside the error.
+    return _helpers.one_line_error(res, skip_notes=True)
 
 
 # --- the map file, evaluated independently of the runtime --------------------------------

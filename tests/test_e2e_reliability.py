@@ -17,45 +17,18 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(os.environ.get("LUMOS_BIN", ROOT / "target/release/lumos"))
-PYTHON = ROOT / ".venv/bin/python" if (ROOT / ".venv/bin/python").exists() else Path(sys.executable)
+import _helpers
+from _helpers import BIN, PYTHON, ROOT, assert_balanced, ok_json, one_line_error
 
 
 def lumos(*args: str, env: dict | None = None, cwd: Path = ROOT, timeout: float = 300) -> subprocess.CompletedProcess:
-    if not BIN.exists():
-        pytest.fail(f"{BIN} not built (run `make build`)")
-    return subprocess.run([str(BIN), *args], capture_output=True, text=True, timeout=timeout,
-                          env=dict(os.environ, **(env or {})), cwd=cwd)
-
-
-def ok_json(res: subprocess.CompletedProcess) -> dict:
-    assert res.returncode == 0, res.stderr
-    return json.loads(res.stdout)
-
-
-def one_line_error(res: subprocess.CompletedProcess) -> str:
-    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
-    lines = [l for l in res.stderr.splitlines() if l.strip()]
-    assert len(lines) == 1, res.stderr
-    assert "panicked" not in res.stderr and "Traceback" not in res.stderr
-    assert lines[0].startswith("lumos: error: ")
-    return lines[0]
-
-
-def assert_balanced(report: dict) -> None:
-    for role in ("target", "source_accounting"):
-        acc = report[role]
-        rejected = sum(acc["rejected"].values())
-        assert acc["received"] == acc["accumulated"] + rejected + acc["discarded"], (role, acc)
-        assert acc["sent"] == acc["accumulated"] + acc["rejected"]["nonfinite"], (role, acc)
+    return _helpers.lumos(*args, env=env, cwd=cwd, timeout=timeout)
 
 
 class Iox:
