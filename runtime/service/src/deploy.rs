@@ -19,7 +19,7 @@
 
 use std::mem::MaybeUninit;
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use hdrhistogram::Histogram;
@@ -31,6 +31,7 @@ use lumos_wire::{task_hash, BatchHeader, BatchKind, JobKind, Role, ServiceNames,
 use serde::Serialize;
 
 use crate::calibrate::CalibrateError;
+use crate::child::CapturedChild;
 use crate::drift::{DriftConfig, DriftMonitor, DriftReport, OnDrift, ReferenceBuilder};
 use crate::project::Project;
 use crate::sampler::{NoProgress, Session, SessionConfig};
@@ -372,21 +373,16 @@ pub fn cpu_count() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }
 
-struct PolicyProc {
-    child: Child,
-    stderr: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
-}
+/// The `lumos policy serve` process of a deployment; dropping it waits up to 2 s for it
+/// to exit, then kills it.
+struct PolicyProc(CapturedChild);
 
 impl PolicyProc {
-    fn last_words(&self) -> String {
-        let lines = self.stderr.lock().unwrap_or_else(|p| p.into_inner());
-        lines.iter().rev().find(|l| !l.trim().is_empty()).map(|l| l.trim().trim_start_matches("lumos: error: ").to_string()).unwrap_or_else(|| "(no output)".into())
-    }
     fn exited(&mut self) -> Option<String> {
-        match self.child.try_wait() {
+        match self.0.try_wait() {
             Ok(Some(status)) => {
                 std::thread::sleep(Duration::from_millis(50)); // let the stderr reader catch the last line
-                Some(format!("exited ({status}): {}", self.last_words()))
+                Some(format!("exited ({status}): {}", self.0.last_line("lumos: error: ")))
             }
             _ => None,
         }
@@ -395,15 +391,7 @@ impl PolicyProc {
 
 impl Drop for PolicyProc {
     fn drop(&mut self) {
-        let deadline = Instant::now() + Duration::from_secs(2);
-        while Instant::now() < deadline {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        self.0.wait_or_kill(Instant::now() + Duration::from_secs(2));
     }
 }
 
@@ -416,29 +404,12 @@ fn spawn_policy(run_id: &str, source_dir: &std::path::Path, cfg: &DeployConfig, 
         .args(["--engine", cfg.engine.as_str(), "--wait", cfg.wait.as_str()])
         .args(["--parent-pid", &std::process::id().to_string()])
         .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
+        .stdout(Stdio::null());
     if let Some(c) = pin_cpu {
         cmd.args(["--pin-cpu", &c.to_string()]);
     }
-    let mut child = cmd.spawn().map_err(|e| DeployError::Policy(format!("cannot start {} policy serve: {e}", exe.display())))?;
-    let stderr = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
-    if let Some(pipe) = child.stderr.take() {
-        let sink = std::sync::Arc::clone(&stderr);
-        std::thread::spawn(move || {
-            use std::io::BufRead;
-            for line in std::io::BufReader::new(pipe).lines().map_while(Result::ok) {
-                if std::env::var_os("LUMOS_SIM_STDERR").is_some() {
-                    eprintln!("[policy] {line}");
-                }
-                let mut l = sink.lock().unwrap_or_else(|p| p.into_inner());
-                l.push(line);
-                let excess = l.len().saturating_sub(100);
-                l.drain(..excess);
-            }
-        });
-    }
-    Ok(PolicyProc { child, stderr })
+    let child = CapturedChild::spawn(&mut cmd, "policy".into(), 100).map_err(|e| DeployError::Policy(format!("cannot start {} policy serve: {e}", exe.display())))?;
+    Ok(PolicyProc(child))
 }
 
 struct RowSpec {

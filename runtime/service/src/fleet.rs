@@ -1,9 +1,8 @@
 //! The simulator processes of a run: spawning, their stderr, and exit status.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
+use std::process::{Command, ExitStatus, Stdio};
 
+use crate::child::CapturedChild;
 use crate::project::Project;
 
 /// Errors of starting or supervising simulator processes.
@@ -49,8 +48,7 @@ pub struct SimLaunch {
 }
 
 struct SimProc {
-    child: Child,
-    stderr: Arc<Mutex<Vec<String>>>,
+    proc: CapturedChild,
     reaped: bool,
     signalled: bool,
 }
@@ -84,8 +82,7 @@ impl Fleet {
                 .env("OPENBLAS_NUM_THREADS", "1")
                 .env("MKL_NUM_THREADS", "1")
                 .stdin(Stdio::null())
-                .stdout(Stdio::null())
-                .stderr(Stdio::piped());
+                .stdout(Stdio::null());
             if let Some(t) = &launch.target_env {
                 cmd.args(["--target-env", t]);
             }
@@ -93,27 +90,12 @@ impl Fleet {
                 cmd.args(["--source", s]);
             }
             cmd.args(&launch.extra_args);
-            let mut child = cmd.spawn().map_err(|e| FleetError::Spawn {
+            let proc = CapturedChild::spawn(&mut cmd, format!("sim {sim}"), 200).map_err(|e| FleetError::Spawn {
                 sim,
                 python: project.python.display().to_string(),
                 source: e,
             })?;
-            let stderr = Arc::new(Mutex::new(Vec::new()));
-            if let Some(pipe) = child.stderr.take() {
-                let sink = Arc::clone(&stderr);
-                std::thread::spawn(move || {
-                    for line in BufReader::new(pipe).lines().map_while(Result::ok) {
-                        if std::env::var_os("LUMOS_SIM_STDERR").is_some() {
-                            eprintln!("[sim {sim}] {line}");
-                        }
-                        let mut lines = sink.lock().unwrap_or_else(|p| p.into_inner());
-                        lines.push(line);
-                        let excess = lines.len().saturating_sub(200);
-                        lines.drain(..excess);
-                    }
-                });
-            }
-            procs.push(SimProc { child, stderr, reaped: false, signalled: false });
+            procs.push(SimProc { proc, reaped: false, signalled: false });
         }
         Ok(Self { procs })
     }
@@ -130,7 +112,7 @@ impl Fleet {
 
     /// Process id of simulator `sim`.
     pub fn pid(&self, sim: usize) -> u32 {
-        self.procs[sim].child.id()
+        self.procs[sim].proc.id()
     }
 
     /// The last meaningful stderr line of `sim` (a traceback's final line, or a
@@ -138,26 +120,28 @@ impl Fleet {
     pub fn last_words(&self, sim: usize) -> String {
         // Give the reader thread a moment to drain the pipe of a process that just died.
         std::thread::sleep(std::time::Duration::from_millis(50));
-        let lines = self.procs[sim].stderr.lock().unwrap_or_else(|p| p.into_inner());
-        lines
-            .iter()
-            .rev()
-            .find(|l| !l.trim().is_empty())
-            .map(|l| l.trim().trim_start_matches("lumos-sim: ").to_string())
-            .unwrap_or_else(|| "(no output)".to_string())
+        self.procs[sim].proc.last_line("lumos-sim: ")
     }
 
-    /// Fails with [`FleetError::Exited`] if any simulator has exited.
+    /// The first simulator from `from` on that has exited and is not yet reaped (already
+    /// known dead and accounted for by the caller), with its exit status.
+    fn next_exited(&mut self, from: usize) -> Option<(usize, ExitStatus)> {
+        (from..self.procs.len()).find_map(|sim| {
+            let p = &mut self.procs[sim];
+            if p.reaped {
+                return None;
+            }
+            p.proc.try_wait().ok().flatten().map(|status| (sim, status))
+        })
+    }
+
+    /// Fails with [`FleetError::Exited`] for the first simulator that has exited (it stays
+    /// unreaped).
     pub fn check_alive(&mut self) -> Result<(), FleetError> {
-        for sim in 0..self.procs.len() {
-            if self.procs[sim].reaped {
-                continue; // already known dead and accounted for by the caller
-            }
-            if let Ok(Some(status)) = self.procs[sim].child.try_wait() {
-                // The stderr thread may still hold the final line; wait for it.
-                std::thread::sleep(std::time::Duration::from_millis(100));
-                return Err(FleetError::Exited { sim, status: status.to_string(), message: self.last_words(sim) });
-            }
+        if let Some((sim, status)) = self.next_exited(0) {
+            // The stderr thread may still hold the final line; wait for it.
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            return Err(FleetError::Exited { sim, status: status.to_string(), message: self.last_words(sim) });
         }
         Ok(())
     }
@@ -166,19 +150,16 @@ impl Fleet {
     /// [`Fleet::check_alive`] this lets a run go on without them.
     pub fn reap(&mut self) -> Vec<(usize, String)> {
         let mut out = Vec::new();
-        for sim in 0..self.procs.len() {
-            if self.procs[sim].reaped {
-                continue;
+        let mut from = 0;
+        while let Some((sim, status)) = self.next_exited(from) {
+            self.procs[sim].reaped = true;
+            #[cfg(unix)]
+            {
+                use std::os::unix::process::ExitStatusExt;
+                self.procs[sim].signalled = status.signal().is_some();
             }
-            if let Ok(Some(status)) = self.procs[sim].child.try_wait() {
-                self.procs[sim].reaped = true;
-                #[cfg(unix)]
-                {
-                    use std::os::unix::process::ExitStatusExt;
-                    self.procs[sim].signalled = status.signal().is_some();
-                }
-                out.push((sim, format!("{status}: {}", self.last_words(sim))));
-            }
+            out.push((sim, format!("{status}: {}", self.last_words(sim))));
+            from = sim + 1;
         }
         out
     }
@@ -193,19 +174,7 @@ impl Fleet {
     pub fn wait_or_kill(&mut self, timeout: std::time::Duration) {
         let deadline = std::time::Instant::now() + timeout;
         for p in &mut self.procs {
-            loop {
-                match p.child.try_wait() {
-                    Ok(Some(_)) => break,
-                    Ok(None) if std::time::Instant::now() < deadline => {
-                        std::thread::sleep(std::time::Duration::from_millis(5))
-                    }
-                    _ => {
-                        let _ = p.child.kill();
-                        let _ = p.child.wait();
-                        break;
-                    }
-                }
-            }
+            p.proc.wait_or_kill(deadline);
         }
     }
 }
@@ -213,10 +182,7 @@ impl Fleet {
 impl Drop for Fleet {
     fn drop(&mut self) {
         for p in &mut self.procs {
-            if let Ok(None) = p.child.try_wait() {
-                let _ = p.child.kill();
-            }
-            let _ = p.child.wait();
+            p.proc.kill_and_reap();
         }
     }
 }

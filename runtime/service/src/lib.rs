@@ -10,6 +10,8 @@
 //! - [`transport::Transport`]: the iceoryx2 node and services of one run (observation
 //!   subscriber, one job publisher per simulator).
 //! - [`fleet::Fleet`]: the simulator processes (spawn, handshake, exit, stderr).
+//! - [`child::CapturedChild`]: a child process and the last lines of its stderr (a
+//!   simulator, or a deployment's policy process).
 //! - [`sampler::Session`]: a sampling session shared by every method — simulators up,
 //!   open-loop chunks out, batches into a [`sampler::ChunkSink`], every sample accounted for.
 //! - [`calibrate::calibrate`]: a whole LUMOS-LIN calibration — jobs out, batches in, every
@@ -31,6 +33,7 @@ pub mod deploy;
 pub mod drift;
 pub mod design;
 pub mod calibrate_mlp;
+pub mod child;
 pub mod checkpoint;
 pub mod fleet;
 pub mod project;
