@@ -20,15 +20,13 @@ use std::time::Instant;
 
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
 use lumos_stats::bound::{jackknife_max_bound, MaxErrorBound};
-use lumos_stats::fit::{fit_lin, undo_error_max, Equations, LinFit, LinFitOptions};
-use lumos_stats::map_file::UndoMap;
+use lumos_stats::fit::{fit_lin, Equations, LinFit, LinFitOptions};
 use lumos_wire::Role;
 use serde::Serialize;
 
-use crate::calibrate::{actions_name, fresh_sequences, CalibrateConfig, CalibrateError, CalibrationReport};
+use crate::calibrate::{fresh_sequences, ground_truth_error, CalibrateConfig, CalibrateError, CalibrationReport, LinRun};
 use crate::project::Project;
-use crate::sampler::{default_chunk_worlds, Accounting, AddOutcome, ChunkMeta, ChunkSink, ChunkSpec, Progress, Session, SinkError};
-use crate::task::GroundTruth as GroundTruthUndo;
+use crate::sampler::{default_chunk_worlds, Accounting, AddOutcome, ChunkMeta, ChunkSink, ChunkSpec, Progress, SamplingOutcome, Session, SinkError};
 
 /// Settings of an anytime calibration (`--tolerance` and its companions).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -198,12 +196,6 @@ fn fit_and_bound(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, delta: f
     Ok((full, bound))
 }
 
-fn true_error(fit: &LinFit, gt: Option<&GroundTruthUndo>) -> Result<Option<(f64, f64)>, CalibrateError> {
-    let Some(gt) = gt else { return Ok(None) };
-    let e = undo_error_max(&fit.a, fit.b.as_deref(), &gt.dense_a(), Some(&gt.bias), fit).map_err(|e| CalibrateError::Fit(format!("verification against the ground truth: {e}")))?;
-    Ok(Some((e.max_abs_identifiable, e.max_abs)))
-}
-
 /// Chunks of `role` covering rollouts `begin..end` of every sequence, `chunk` rollouts
 /// each, aligned to multiples of `chunk` so a chunk's group does not depend on the look.
 fn chunks(sequences: usize, role: Role, begin: u64, end: u64, chunk: u64) -> Vec<ChunkSpec> {
@@ -246,7 +238,6 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let opts = LinFitOptions { affine: cfg.affine, ridge: cfg.ridge, ..LinFitOptions::default() };
     let delta_per_look = (1.0 - any.confidence) / looks_planned as f64;
     let task = session.task().clone();
-    let gt = task.spec.as_ref().and_then(|s| s.ground_truth_undo.as_ref());
 
     let (mut target, mut source) = (Accounting::default(), Accounting::default());
     let (mut sampling_s, mut fit_s) = (0.0, 0.0);
@@ -271,7 +262,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
         let t_fit = Instant::now();
         let (fit, bound) = fit_and_bound(&sink, &dims, &opts, delta_per_look)?;
         fit_s += t_fit.elapsed().as_secs_f64();
-        let err = true_error(&fit, gt)?;
+        let err = ground_truth_error(&fit, &task)?;
         looks.push(Look { target_rollouts_per_sequence: done, target_samples: target.accumulated, bound: bound.bound, se_max: bound.se_max, true_error: err.map(|e| e.0) });
         let reached = bound.bound <= any.tolerance;
         last = Some((fit, bound));
@@ -284,7 +275,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let (fit, bound) = last.ok_or_else(|| CalibrateError::Fit("no look was made".into()))?;
     drop(session);
 
-    let err = true_error(&fit, gt)?;
+    let err = ground_truth_error(&fit, &task)?;
     let budget = cfg.rollouts * cfg.sequences as u64 * horizon as u64;
     let anytime = AnytimeReport {
         tolerance: any.tolerance,
@@ -303,53 +294,24 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
         covered: err.map(|e| e.0 <= bound.bound),
         looks,
     };
-    let d = &fit.diagnostics;
-    let samples = target.accumulated + source.accumulated;
-    let report = CalibrationReport {
-        task: task.label.clone(),
-        source: task.source.clone(),
-        method: "lin".into(),
-        target_samples: target.accumulated,
-        target_rollouts: target.rollouts,
-        source_samples: source.accumulated,
+    // Throughput over every sample: an anytime run does not resume.
+    let fresh = (target.accumulated + source.accumulated, target.accumulated);
+    let mut report = CalibrationReport::lin(cfg, LinRun {
+        task: &task,
         d_t,
         d_s,
         horizon,
-        sequences: cfg.sequences,
-        actions: actions_name(cfg.actions).into(),
-        affine: cfg.affine,
-        ridge: cfg.ridge,
-        lambda_min: d.lambda_min,
-        lambda_max: d.lambda_max,
-        condition_number: d.condition_number,
-        rank: d.rank,
-        unknowns: d.unknowns_per_row,
-        equations: d.equations,
-        residual: d.residual_rms,
-        residual_max: d.residual_max,
-        undo_error_max: err.map(|e| e.0),
-        undo_error_max_raw: err.map(|e| e.1),
-        env_steps_per_s: if sampling_s > 0.0 { samples as f64 / sampling_s } else { 0.0 },
-        target_steps_per_s: if sampling_s > 0.0 { target.accumulated as f64 / sampling_s } else { 0.0 },
-        sampling_s,
+        fit: &fit,
         fit_s,
-        sims: cfg.sims,
-        seed: cfg.seed,
-        dead_simulators: dead,
-        target,
-        source_accounting: source,
-        out: cfg.out.display().to_string(),
+        error: err,
+        sampled: SamplingOutcome { target, source, sampling_s, dead },
+        fresh,
         run_id,
-        resumed_from: None,
-        carried_over: None,
-        checkpoint: None,
-        checkpoints_written: 0,
         stale_nodes_cleaned: stale.dead_nodes_cleaned,
-        anytime: Some(anytime),
         design,
-    };
-    let map = UndoMap::from_fit(&task.label, &task.source, &fit, report.target_samples, serde_json::to_value(&report).unwrap_or_default());
-    map.save(&cfg.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;
+    });
+    report.anytime = Some(anytime);
+    report.save_map(&fit, &cfg.out)?;
     Ok(report)
 }
 

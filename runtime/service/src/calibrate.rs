@@ -6,11 +6,11 @@
 //! from the (free) source samples.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
-use lumos_stats::fit::{fit_lin, undo_error_max, Equations, LinFitOptions};
+use lumos_stats::fit::{fit_lin, undo_error_max, Equations, LinFit, LinFitOptions};
 use lumos_stats::map_file::UndoMap;
 use lumos_wire::Role;
 use serde::Serialize;
@@ -24,7 +24,7 @@ use crate::task::TaskError;
 use crate::transport::TransportError;
 
 pub use crate::sampler::{Accounting, NoProgress, Progress, ProgressState, Rejected};
-use crate::sampler::{default_chunk_worlds, AddOutcome, ChunkMeta, ChunkSink, SamplingPlan, Session, SessionConfig, SinkError};
+use crate::sampler::{default_chunk_worlds, AddOutcome, ChunkMeta, ChunkSink, Resolved, SamplingOutcome, SamplingPlan, Session, SessionConfig, SinkError};
 
 /// What to calibrate and how (validated by [`CalibrateConfig::validate`]).
 #[derive(Debug, Clone)]
@@ -307,6 +307,107 @@ pub struct CalibrationReport {
     pub design: Option<crate::design::DesignReport>,
 }
 
+/// What a finished LUMOS-LIN run (fixed-budget or anytime) hands to
+/// [`CalibrationReport::lin`].
+pub(crate) struct LinRun<'a> {
+    /// The task sampled.
+    pub task: &'a Resolved,
+    /// Target dimension.
+    pub d_t: usize,
+    /// Source dimension.
+    pub d_s: usize,
+    /// Observations per rollout.
+    pub horizon: usize,
+    /// The final fit.
+    pub fit: &'a LinFit,
+    /// Seconds spent fitting.
+    pub fit_s: f64,
+    /// `(identified directions, all entries)` of the error against the ground truth.
+    pub error: Option<(f64, f64)>,
+    /// The run's totals (a resume's include its checkpoint's) and this attempt's sampling
+    /// time and dead simulators.
+    pub sampled: SamplingOutcome,
+    /// `(all, target)` samples this attempt sampled itself: over `sampled.sampling_s`, the
+    /// throughput (a resume's carried-over samples took no time of this attempt).
+    pub fresh: (u64, u64),
+    /// The run id of this attempt.
+    pub run_id: String,
+    /// Dead nodes of crashed earlier runs removed at start.
+    pub stale_nodes_cleaned: u64,
+    /// The design search of `--actions design`.
+    pub design: Option<crate::design::DesignReport>,
+}
+
+impl CalibrationReport {
+    /// The report of a LUMOS-LIN run of `cfg`, as if it neither resumed nor checkpointed
+    /// nor was anytime: the callers set `resumed_from`, `carried_over`, `checkpoint`,
+    /// `checkpoints_written` and `anytime` where theirs differ.
+    pub(crate) fn lin(cfg: &CalibrateConfig, run: LinRun) -> Self {
+        let LinRun { task, d_t, d_s, horizon, fit, fit_s, error, sampled, fresh, run_id, stale_nodes_cleaned, design } = run;
+        let SamplingOutcome { target, source, sampling_s, dead } = sampled;
+        let per_s = |samples: u64| if sampling_s > 0.0 { samples as f64 / sampling_s } else { 0.0 };
+        let d = &fit.diagnostics;
+        CalibrationReport {
+            task: task.label.clone(),
+            source: task.source.clone(),
+            method: "lin".into(),
+            target_samples: target.accumulated,
+            target_rollouts: target.rollouts,
+            source_samples: source.accumulated,
+            d_t,
+            d_s,
+            horizon,
+            sequences: cfg.sequences,
+            actions: actions_name(cfg.actions).into(),
+            affine: cfg.affine,
+            ridge: cfg.ridge,
+            lambda_min: d.lambda_min,
+            lambda_max: d.lambda_max,
+            condition_number: d.condition_number,
+            rank: d.rank,
+            unknowns: d.unknowns_per_row,
+            equations: d.equations,
+            residual: d.residual_rms,
+            residual_max: d.residual_max,
+            undo_error_max: error.map(|e| e.0),
+            undo_error_max_raw: error.map(|e| e.1),
+            env_steps_per_s: per_s(fresh.0),
+            target_steps_per_s: per_s(fresh.1),
+            sampling_s,
+            fit_s,
+            sims: cfg.sims,
+            seed: cfg.seed,
+            dead_simulators: dead,
+            target,
+            source_accounting: source,
+            out: cfg.out.display().to_string(),
+            run_id,
+            resumed_from: None,
+            carried_over: None,
+            checkpoint: None,
+            checkpoints_written: 0,
+            stale_nodes_cleaned,
+            anytime: None,
+            design,
+        }
+    }
+
+    /// Writes the map file of `fit` to `out`, with this report as its metadata.
+    pub(crate) fn save_map(&self, fit: &LinFit, out: &Path) -> Result<(), CalibrateError> {
+        let map = UndoMap::from_fit(&self.task, &self.source, fit, self.target_samples, serde_json::to_value(self).unwrap_or_default());
+        map.save(out).map_err(|e| CalibrateError::MapFile(e.to_string()))
+    }
+}
+
+/// `(identified directions, all entries)` of `||U^ - U*||_max` of `fit` against the
+/// ground truth of `task` (built-in tasks only; `None` otherwise). For verification: no
+/// decision reads it.
+pub(crate) fn ground_truth_error(fit: &LinFit, task: &Resolved) -> Result<Option<(f64, f64)>, CalibrateError> {
+    let Some(gt) = task.spec.as_ref().and_then(|s| s.ground_truth_undo.as_ref()) else { return Ok(None) };
+    let e = undo_error_max(&fit.a, fit.b.as_deref(), &gt.dense_a(), Some(&gt.bias), fit).map_err(|e| CalibrateError::Fit(format!("verification against the ground truth: {e}")))?;
+    Ok(Some((e.max_abs_identifiable, e.max_abs)))
+}
+
 /// The part of a resumed run's totals that came from its checkpoint.
 #[derive(Debug, Clone, Serialize)]
 pub struct CarriedOver {
@@ -560,65 +661,30 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
     let fit_s = t_fit.elapsed().as_secs_f64();
 
     // --- verify against the ground truth, only now that the fit is done.
-    let (err_id, err_raw) = match task.spec.as_ref().and_then(|s| s.ground_truth_undo.as_ref()) {
-        Some(gt) => {
-            let e = undo_error_max(&fit.a, fit.b.as_deref(), &gt.dense_a(), Some(&gt.bias), &fit)
-                .map_err(|e| CalibrateError::Fit(format!("verification against the ground truth: {e}")))?;
-            (Some(e.max_abs_identifiable), Some(e.max_abs))
-        }
-        None => (None, None),
-    };
+    let error = ground_truth_error(&fit, &task)?;
 
-    let d = &fit.diagnostics;
-    let (target, source, sampling_s) = (outcome.target, outcome.source, outcome.sampling_s);
     // Throughput is this attempt's: its own samples over its own sampling time.
-    let fresh_samples = (target.accumulated - carried_target.accumulated) + (source.accumulated - carried_source.accumulated);
-    let fresh_target = target.accumulated - carried_target.accumulated;
-    let report = CalibrationReport {
-        task: task.label.clone(),
-        source: task.source.clone(),
-        method: "lin".into(),
-        target_samples: target.accumulated,
-        target_rollouts: target.rollouts,
-        source_samples: source.accumulated,
+    let fresh_target = outcome.target.accumulated - carried_target.accumulated;
+    let fresh_samples = fresh_target + (outcome.source.accumulated - carried_source.accumulated);
+    let mut report = CalibrationReport::lin(cfg, LinRun {
+        task: &task,
         d_t,
         d_s,
         horizon,
-        sequences: cfg.sequences,
-        actions: actions_name(cfg.actions).into(),
-        affine: cfg.affine,
-        ridge: cfg.ridge,
-        lambda_min: d.lambda_min,
-        lambda_max: d.lambda_max,
-        condition_number: d.condition_number,
-        rank: d.rank,
-        unknowns: d.unknowns_per_row,
-        equations: d.equations,
-        residual: d.residual_rms,
-        residual_max: d.residual_max,
-        undo_error_max: err_id,
-        undo_error_max_raw: err_raw,
-        env_steps_per_s: if sampling_s > 0.0 { fresh_samples as f64 / sampling_s } else { 0.0 },
-        target_steps_per_s: if sampling_s > 0.0 { fresh_target as f64 / sampling_s } else { 0.0 },
-        sampling_s,
+        fit: &fit,
         fit_s,
-        sims: cfg.sims,
-        seed: cfg.seed,
-        dead_simulators: outcome.dead,
-        target,
-        source_accounting: source,
-        out: cfg.out.display().to_string(),
+        error,
+        sampled: outcome,
+        fresh: (fresh_samples, fresh_target),
         run_id,
-        resumed_from: carried.as_ref().map(|(p, _)| p.display().to_string()),
-        carried_over: carried.map(|(_, c)| c),
-        checkpoint: ck_path.map(|p| p.display().to_string()),
-        checkpoints_written,
         stale_nodes_cleaned: stale.dead_nodes_cleaned,
-        anytime: None,
         design,
-    };
-    let map = UndoMap::from_fit(&task.label, &task.source, &fit, report.target_samples, serde_json::to_value(&report).unwrap_or_default());
-    map.save(&cfg.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;
+    });
+    report.resumed_from = carried.as_ref().map(|(p, _)| p.display().to_string());
+    report.carried_over = carried.map(|(_, c)| c);
+    report.checkpoint = ck_path.map(|p| p.display().to_string());
+    report.checkpoints_written = checkpoints_written;
+    report.save_map(&fit, &cfg.out)?;
     Ok(report)
 }
 
