@@ -4,15 +4,18 @@
 //! ```text
 //! bench_train --shape S,K,H,DT,DS,HIDDEN [--epochs N] [--device cpu|cuda|auto] [--threads T]
 //! bench_train --checkpoint ck.bin [--epochs N] [--device ...] [--map out.json --task T --source S]
+//! bench_train --checkpoint ck.bin --retrain [--arch plain|residual] [--loss per-step|cumulative]
+//!             [--holdout F] [--batch B] [--extrapolate linear|none] [--patience P] --epochs N --map out.json ...
 //! ```
 //! Prints one JSON line: shape, device, epochs, seconds, epochs_per_s, rollouts_per_s,
 //! obs_per_s, first/last loss. `--checkpoint` continues the checkpoint's training for
 //! `--epochs` more epochs (e.g. a CPU-sampled paper-budget run trained on a GPU) and can
-//! write the resulting map.
+//! write the resulting map; with `--retrain` it trains a fresh network on the checkpoint's
+//! data instead (what `lumos calibrate --resume ck.bin --retrain` does), `--epochs` in all.
 use std::time::Instant;
 
 use lumos_mlp::tch::{self, Device};
-use lumos_mlp::{checkpoint, DeviceChoice, StepBudget, Trainer, TrainerConfig};
+use lumos_mlp::{checkpoint, Arch, DeviceChoice, LossForm, StepBudget, Trainer, TrainerConfig};
 use rand::{Rng, SeedableRng};
 
 fn arg(args: &[String], name: &str) -> Option<String> {
@@ -38,6 +41,9 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         tch::set_num_threads(t.parse()?);
     }
     let epochs: u64 = arg(&args, "--epochs").map(|s| s.parse()).transpose()?.unwrap_or(20);
+    if args.iter().any(|a| a == "--retrain") {
+        return retrain(&args, device, epochs);
+    }
     let (mut trainer, shape) = if let Some(ck) = arg(&args, "--checkpoint") {
         let t = checkpoint::load(std::path::Path::new(&ck), device)?;
         let c = t.config().clone();
@@ -101,6 +107,55 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     }
     if let Some(path) = arg(&args, "--save-checkpoint") {
         checkpoint::save(&trainer, std::path::Path::new(&path))?;
+    }
+    println!("{out}");
+    Ok(())
+}
+
+/// `--retrain`: a fresh network on a checkpoint's data, trained to the end of its schedule
+/// (held-out selection and extrapolation included), then the map.
+fn retrain(args: &[String], device: Device, epochs: u64) -> Result<(), Box<dyn std::error::Error>> {
+    let ck = arg(args, "--checkpoint").ok_or("--retrain needs --checkpoint")?;
+    let t = checkpoint::load(std::path::Path::new(&ck), device)?;
+    let mut cfg = t.config().clone();
+    cfg.arch = match arg(args, "--arch").as_deref() {
+        Some("plain") => Arch::Plain,
+        _ => Arch::Residual,
+    };
+    cfg.loss = match arg(args, "--loss").as_deref() {
+        Some("cumulative") => LossForm::Cumulative,
+        _ => LossForm::PerStep,
+    };
+    cfg.holdout_fraction = arg(args, "--holdout").map(|s| s.parse()).transpose()?.unwrap_or(0.1);
+    cfg.batch_sequences = arg(args, "--batch").map(|s| s.parse()).transpose()?.unwrap_or(25);
+    cfg.patience = arg(args, "--patience").map(|s| s.parse()).transpose()?.unwrap_or(0);
+    cfg.extrapolate = arg(args, "--extrapolate").as_deref() != Some("none");
+    cfg.epochs = epochs;
+    cfg.final_epochs = epochs;
+    let mut t = t.retrain(cfg)?;
+    let t0 = Instant::now();
+    t.train_to_end(50, |_| Ok(true))?;
+    if let Device::Cuda(_) = device {
+        tch::Cuda::synchronize(0);
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let out = serde_json::json!({
+        "checkpoint": ck,
+        "device": format!("{device:?}"),
+        "arch": t.config().arch.name(),
+        "loss": t.config().loss.name(),
+        "epochs": t.state().epochs,
+        "steps": t.state().steps,
+        "seconds": secs,
+        "best": t.state().best,
+        "holdout_curve": t.state().holdout_curve,
+        "final_loss": t.full_loss()?,
+        "final_loss_eq9": t.loss_of(LossForm::Cumulative, false)?,
+    });
+    if let Some(path) = arg(args, "--map") {
+        let task = arg(args, "--task").unwrap_or_default();
+        let source = arg(args, "--source").unwrap_or_default();
+        t.to_map(&task, &source, out.clone())?.save(&path)?;
     }
     println!("{out}");
     Ok(())

@@ -35,15 +35,24 @@ def lift(m: dict, x: np.ndarray) -> np.ndarray:
     if m["kind"] == "linear":
         y = x @ np.array(m["a"]).T
         return y + np.array(m["b"]) if m["affine"] else y
-    h = x.astype(np.float64)
+    x = x.astype(np.float64)
+    ex = m.get("extrapolation")
+    c = np.clip(x, np.array(ex["lo"]), np.array(ex["hi"])) if ex else x
+    h = c
     if m["input_norm"]:
         h = (h - np.array(m["input_norm"]["mean"])) / np.array(m["input_norm"]["std"])
-    for i, layer in enumerate(m["layers"]):
+    h0 = h
+    layers = m["layers"]
+    for i, layer in enumerate(layers):
         h = h @ np.array(layer["w"]).T + np.array(layer["b"])
-        if i + 1 < len(m["layers"]):
+        if i + 1 < len(layers):
             h = np.maximum(h, 0) if m["activation"] == "relu" else np.tanh(h)
+    if m.get("skip"):
+        h = h + h0 @ np.array(m["skip"]["w"]).T
     if m["output_norm"]:
         h = np.array(m["output_norm"]["mean"]) + np.array(m["output_norm"]["std"]) * h
+    if ex:
+        h = h + (x - c) @ np.array(ex["slope"]).T
     return h
 
 

@@ -85,6 +85,10 @@ pub fn save(trainer: &Trainer, path: &Path) -> Result<(), MlpError> {
     for (i, p) in trainer.adam_v.iter().enumerate() {
         f32_blobs.push((format!("adam_v{i}"), tensor_f32(p)?));
     }
+    // The best held-out weights, so a resumed run exports what a straight one would.
+    for (i, p) in trainer.best_params.iter().flatten().enumerate() {
+        f32_blobs.push((format!("best{i}"), tensor_f32(p)?));
+    }
     f32_blobs.push(("buffer_obs".into(), tensor_f32(trainer.buffer.obs())?));
     f32_blobs.push(("buffer_mask".into(), tensor_f32(trainer.buffer.mask())?));
     let f64_blobs = [("source_sum", &trainer.src_sum), ("source_sumsq", &trainer.src_sumsq)];
@@ -217,6 +221,7 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
     let params: Vec<Tensor> = tensors("param", &mut take32)?.into_iter().map(|t| t.set_requires_grad(true)).collect();
     let adam_m = tensors("adam_m", &mut take32)?;
     let adam_v = tensors("adam_v", &mut take32)?;
+    let best_params = if header.state.best.is_some() && header.blobs.iter().any(|b| b.name == "best0") { Some(tensors("best", &mut take32)?) } else { None };
     let (s, h, d_t, d_s) = (cfg.sequences, cfg.horizon, cfg.d_t, cfg.d_s);
     let meta = header.buffer;
     let k = meta.quota;
@@ -244,7 +249,7 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
         }
     }
     let buffer = ReplayBuffer::from_parts(s, h, d_t, meta, obs, mask);
-    let mut t = Trainer::from_parts(cfg, device, buffer, src_sum, src_sumsq, header.source, header.norms, params, adam_m, adam_v, header.state)?;
+    let mut t = Trainer::from_parts(cfg, device, buffer, src_sum, src_sumsq, header.source, header.norms, params, adam_m, adam_v, best_params, header.state)?;
     t.set_run_meta(header.run);
     Ok(t)
 }

@@ -25,6 +25,57 @@ impl Activation {
     }
 }
 
+/// The network's architecture.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Arch {
+    /// The paper's MLP `U(x) = net(x)`.
+    #[default]
+    Plain,
+    /// `U(x) = A x + b + net(x)`: a linear skip connection beside the MLP. `(A, b)` starts
+    /// at the closed-form least-squares affine fit of the same loss on the same buffered
+    /// data (LUMOS-LIN's solution) and the MLP's last layer at zero, so training starts
+    /// from the linear solution and learns only the non-linear correction. Trains after
+    /// sampling only (its start needs all the data).
+    Residual,
+}
+
+impl Arch {
+    /// The name used in reports and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Arch::Plain => "plain",
+            Arch::Residual => "residual",
+        }
+    }
+}
+
+/// Which equations the loss sums over; both vanish (up to sampling noise) at the true
+/// undo map, they differ in how they weigh the steps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossForm {
+    /// The paper's eq. 9, on cumulative feature sums:
+    /// `sum_h || psi^S_h - sum_{t<h} mean_i U(x_t) ||^2`.
+    #[default]
+    Cumulative,
+    /// The same moment conditions step by step (eq. 9's differences):
+    /// `sum_t || (psi^S_{t+1} - psi^S_t) - mean_i U(x_t) ||^2`. A cumulative sum carries
+    /// the noise of every earlier step, so eq. 9 weighs early steps `H - t` times and its
+    /// residuals are a random walk; per step, each equation carries its own noise only.
+    PerStep,
+}
+
+impl LossForm {
+    /// The name used in reports and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            LossForm::Cumulative => "cumulative",
+            LossForm::PerStep => "per-step",
+        }
+    }
+}
+
 /// Where training runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -101,6 +152,32 @@ pub struct TrainerConfig {
     /// Ready sequences needed before the normalisation is frozen and training starts
     /// (fewer once ingestion has finished).
     pub warmup_sequences: usize,
+    /// Network architecture (checkpoints from before it existed are `plain`).
+    #[serde(default)]
+    pub arch: Arch,
+    /// Loss form (checkpoints from before it existed are `cumulative`, eq. 9).
+    #[serde(default)]
+    pub loss: LossForm,
+    /// Fraction of the sequences held out of the gradient (chosen by `seed`); their loss
+    /// selects the weights that are exported (the lowest one seen). 0 = none, the last
+    /// weights are exported.
+    #[serde(default)]
+    pub holdout_fraction: f64,
+    /// Epochs between held-out evaluations (after sampling).
+    #[serde(default = "default_holdout_every")]
+    pub holdout_every: f64,
+    /// Stop once the held-out loss has not improved for this many epochs; 0 = train the
+    /// whole schedule.
+    #[serde(default)]
+    pub patience: u64,
+    /// Export the map with a linear tail beyond the box of the training data (see
+    /// `lumos_stats::MlpExtrapolation`); otherwise the network is used everywhere.
+    #[serde(default)]
+    pub extrapolate: bool,
+}
+
+fn default_holdout_every() -> f64 {
+    10.0
 }
 
 impl TrainerConfig {
@@ -127,7 +204,19 @@ impl TrainerConfig {
             input_norm: true,
             output_norm: true,
             warmup_sequences: sequences.min(10),
+            arch: Arch::Plain,
+            loss: LossForm::Cumulative,
+            holdout_fraction: 0.0,
+            holdout_every: default_holdout_every(),
+            patience: 0,
+            extrapolate: false,
         }
+    }
+
+    /// Sequences held out of the gradient: `round(holdout_fraction * sequences)`, at most
+    /// `sequences - 1`.
+    pub fn holdout_sequences(&self) -> usize {
+        ((self.holdout_fraction * self.sequences as f64).round() as usize).min(self.sequences.saturating_sub(1))
     }
 
     /// Checks ranges before anything is allocated.
@@ -163,6 +252,12 @@ impl TrainerConfig {
         }
         if self.warmup_sequences == 0 {
             return bad("warm-up sequences must be at least 1".into());
+        }
+        if !(0.0..0.9).contains(&self.holdout_fraction) {
+            return bad(format!("--holdout must be in [0, 0.9), got {}", self.holdout_fraction));
+        }
+        if !(self.holdout_every > 0.0 && self.holdout_every.is_finite()) {
+            return bad(format!("held-out evaluation interval must be > 0 epochs, got {}", self.holdout_every));
         }
         Ok(())
     }

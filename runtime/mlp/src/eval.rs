@@ -13,6 +13,10 @@ pub struct TchUndo {
     layers: Vec<(Tensor, Tensor)>,
     input: Option<(Tensor, Tensor)>,
     output: Option<(Tensor, Tensor)>,
+    /// `[d_s, d_t]` skip matrix (normalised input to raw output `z`).
+    skip: Option<Tensor>,
+    /// Box `(lo, hi)` and `[d_s, d_t]` slope beyond it.
+    extrapolation: Option<(Tensor, Tensor, Tensor)>,
     device: Device,
 }
 
@@ -34,7 +38,12 @@ impl TchUndo {
             })
             .collect();
         let norm = |n: &Option<lumos_stats::Normalisation>| n.as_ref().map(|n| (t32(n.mean.iter().copied(), device), t32(n.std.iter().copied(), device)));
-        Ok(Self { d_t: map.d_t, d_s: map.d_s, tanh: map.activation == "tanh", layers, input: norm(&map.input_norm), output: norm(&map.output_norm), device })
+        let (ds, dt) = (map.d_s as i64, map.d_t as i64);
+        let skip = map.skip.as_ref().map(|s| t32(s.w.iter().flatten().copied(), device).view([ds, dt]));
+        let extrapolation = map.extrapolation.as_ref().map(|e| {
+            (t32(e.lo.iter().copied(), device), t32(e.hi.iter().copied(), device), t32(e.slope.iter().flatten().copied(), device).view([ds, dt]))
+        });
+        Ok(Self { d_t: map.d_t, d_s: map.d_s, tanh: map.activation == "tanh", layers, input: norm(&map.input_norm), output: norm(&map.output_norm), skip, extrapolation, device })
     }
 
     /// Input dimension.
@@ -54,10 +63,16 @@ impl TchUndo {
         }
         let x = Tensor::from_slice(obs).view([-1, self.d_t as i64]).to_device(self.device);
         let y = tch::no_grad(|| {
-            let mut h = x;
+            // The evaluation documented on `MlpUndoMap`.
+            let c = match &self.extrapolation {
+                Some((lo, hi, _)) => x.maximum(lo).minimum(hi),
+                None => x.shallow_clone(),
+            };
+            let mut h = c.shallow_clone();
             if let Some((m, s)) = &self.input {
                 h = (h - m) / s;
             }
+            let h0 = h.shallow_clone();
             let last = self.layers.len() - 1;
             for (l, (w, b)) in self.layers.iter().enumerate() {
                 h = h.linear(w, Some(b));
@@ -65,8 +80,14 @@ impl TchUndo {
                     h = if self.tanh { h.tanh() } else { h.relu() };
                 }
             }
+            if let Some(w) = &self.skip {
+                h = h + h0.linear::<&Tensor>(w, None);
+            }
             if let Some((m, s)) = &self.output {
                 h = h * s + m;
+            }
+            if let Some((_, _, slope)) = &self.extrapolation {
+                h = h + (&x - &c).linear::<&Tensor>(slope, None);
             }
             h.to_kind(Kind::Float)
         });

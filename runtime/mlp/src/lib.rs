@@ -35,10 +35,10 @@ pub mod eval;
 pub mod trainer;
 
 pub use buffer::{InsertOutcome, ReplayBuffer};
-pub use config::{Activation, DeviceChoice, TrainerConfig};
+pub use config::{Activation, Arch, DeviceChoice, LossForm, TrainerConfig};
 pub use error::MlpError;
 pub use eval::TchUndo;
-pub use trainer::{LossSummary, Norms, StepBudget, StepReport, Trainer};
+pub use trainer::{BestWeights, LossSummary, Norms, ResidualInit, StepBudget, StepReport, Trainer};
 
 /// The tch version this crate is built with, for callers that name devices or tensors.
 pub use tch;

@@ -8,10 +8,11 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use lumos_stats::map_file::{MlpLayer, MlpTraining, MlpUndoMap, Normalisation};
+use lumos_stats::fit::{fit_lin, Equations, LinFitOptions};
+use lumos_stats::map_file::{MlpExtrapolation, MlpLayer, MlpSkip, MlpTraining, MlpUndoMap, Normalisation};
 
 use crate::buffer::{claim, InsertOutcome, ReplayBuffer};
-use crate::config::{Activation, TrainerConfig};
+use crate::config::{Activation, Arch, LossForm, TrainerConfig};
 use crate::MlpError;
 
 /// How much [`Trainer::step_some`] may do.
@@ -79,6 +80,50 @@ pub struct TrainState {
     pub loss_epochs: Vec<f32>,
     /// Seconds spent in gradient steps.
     pub train_seconds: f64,
+    /// The held-out loss at every evaluation: `(epochs, loss)`.
+    #[serde(default)]
+    pub holdout_curve: Vec<(f64, f64)>,
+    /// The best held-out evaluation so far; its weights are the ones exported.
+    #[serde(default)]
+    pub best: Option<BestWeights>,
+    /// Epochs at which the next held-out evaluation is due.
+    #[serde(default)]
+    pub next_holdout_epoch: f64,
+    /// The held-out loss stopped improving for `patience` epochs.
+    #[serde(default)]
+    pub stopped_early: bool,
+    /// The closed-form start of the residual architecture, once computed.
+    #[serde(default)]
+    pub residual_init: Option<ResidualInit>,
+}
+
+/// Where the lowest held-out loss was seen.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BestWeights {
+    /// Epochs trained at that point (0 = the starting weights).
+    pub epochs: f64,
+    /// Gradient steps taken at that point.
+    pub steps: u64,
+    /// The held-out loss (the configured loss form, mean over held-out sequences).
+    pub loss: f64,
+}
+
+/// The closed-form affine fit the residual architecture starts from (LUMOS-LIN on the
+/// same buffered data and loss form, solved by `lumos_stats::fit::fit_lin`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResidualInit {
+    /// Equations (rows of the design matrix).
+    pub equations: usize,
+    /// Condition number of the design's second-moment matrix.
+    pub condition_number: f64,
+    /// Rank of the design (`d_t + 1` when every direction is identified).
+    pub rank: usize,
+    /// Row-major `d_s x d_t` matrix `A` of the fit (raw units).
+    pub a: Vec<f64>,
+    /// Its per-step bias `b`.
+    pub b: Vec<f64>,
 }
 
 /// Source-side statistics: per job, the sums and sums of squares of each step's
@@ -142,6 +187,15 @@ pub struct Trainer {
     pub(crate) run_meta: serde_json::Value,
     /// Seconds per sequence of one gradient step (moving average), to size online steps.
     sec_per_seq: Option<f64>,
+    /// `[S, H, d_s]` f32: per-step source means `psi^S_{t+1} - psi^S_t` (per-step loss).
+    pub(crate) src_step: Tensor,
+    /// Which sequences are held out of the gradient (fixed by the seed).
+    holdout: Vec<bool>,
+    /// The weights at [`TrainState::best`] (same layout as `params`).
+    pub(crate) best_params: Option<Vec<Tensor>>,
+    /// The extrapolation rule of the exported weights, cached by the step count it was
+    /// computed at.
+    extrapolation: std::cell::RefCell<Option<(u64, Option<MlpExtrapolation>)>>,
 }
 
 struct NormTensors {
@@ -161,19 +215,52 @@ pub(crate) fn layer_shapes(cfg: &TrainerConfig) -> Vec<(usize, usize)> {
 
 /// PyTorch's `nn.Linear` initialisation, `U(-1/sqrt(fan_in), 1/sqrt(fan_in))` for weights
 /// and biases, drawn from a seeded ChaCha stream so it is the same on every device.
+///
+/// The residual architecture draws the same values, then zeroes its last layer and adds
+/// a zero skip matrix: until the closed-form start is set, it is the zero map, and
+/// afterwards exactly the linear fit (a zero last layer hides the hidden layer).
 pub(crate) fn init_params(cfg: &TrainerConfig) -> Vec<Vec<f32>> {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x1A11_0F00_D5EE_D000);
-    let mut out = Vec::new();
+    let mut out: Vec<Vec<f32>> = Vec::new();
     for (o, i) in layer_shapes(cfg) {
         let bound = 1.0 / (i as f32).sqrt();
         out.push((0..o * i).map(|_| rng.random_range(-bound..bound)).collect());
         out.push((0..o).map(|_| rng.random_range(-bound..bound)).collect());
     }
+    if cfg.arch == Arch::Residual {
+        let n = out.len();
+        out[n - 2].iter_mut().for_each(|w| *w = 0.0);
+        out[n - 1].iter_mut().for_each(|b| *b = 0.0);
+        out.push(vec![0.0; cfg.d_s * cfg.d_t]);
+    }
     out
 }
 
+/// Shapes of the parameter tensors: `[w0, b0, w1, b1, ...]`, then the skip matrix
+/// `[d_s, d_t]` in the residual architecture.
 pub(crate) fn param_shapes(cfg: &TrainerConfig) -> Vec<Vec<i64>> {
-    layer_shapes(cfg).into_iter().flat_map(|(o, i)| [vec![o as i64, i as i64], vec![o as i64]]).collect()
+    let mut v: Vec<Vec<i64>> = layer_shapes(cfg).into_iter().flat_map(|(o, i)| [vec![o as i64, i as i64], vec![o as i64]]).collect();
+    if cfg.arch == Arch::Residual {
+        v.push(vec![cfg.d_s as i64, cfg.d_t as i64]);
+    }
+    v
+}
+
+/// Which sequences are held out: a seeded permutation's first
+/// [`TrainerConfig::holdout_sequences`], so the split depends on the seed only.
+fn holdout_mask(cfg: &TrainerConfig) -> Vec<bool> {
+    let n = cfg.holdout_sequences();
+    let mut mask = vec![false; cfg.sequences];
+    if n == 0 {
+        return mask;
+    }
+    let mut order: Vec<usize> = (0..cfg.sequences).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x401D_0000_5EED_0000);
+    order.shuffle(&mut rng);
+    for &j in &order[..n] {
+        mask[j] = true;
+    }
+    mask
 }
 
 fn norm_tensors(n: &Norms, device: Device) -> NormTensors {
@@ -211,7 +298,12 @@ impl Trainer {
         let adam_v = params.iter().map(|p| p.zeros_like()).collect();
         let (s, h, ds) = (cfg.sequences, cfg.horizon, cfg.d_s);
         let psi = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
+        let src_step = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
         Ok(Self {
+            src_step,
+            holdout: holdout_mask(&cfg),
+            best_params: None,
+            extrapolation: std::cell::RefCell::new(None),
             src_sum: vec![0.0; s * h * ds],
             src_sumsq: vec![0.0; s * h * ds],
             src: SourceMeta { rollouts: vec![0; s], committed: vec![Vec::new(); s] },
@@ -232,6 +324,11 @@ impl Trainer {
                 losses: Vec::new(),
                 loss_epochs: Vec::new(),
                 train_seconds: 0.0,
+                holdout_curve: Vec::new(),
+                best: None,
+                next_holdout_epoch: 0.0,
+                stopped_early: false,
+                residual_init: None,
             },
             buffer,
             cfg,
@@ -254,12 +351,35 @@ impl Trainer {
         params: Vec<Tensor>,
         adam_m: Vec<Tensor>,
         adam_v: Vec<Tensor>,
+        best_params: Option<Vec<Tensor>>,
         state: TrainState,
     ) -> Result<Self, MlpError> {
         let (s, h, ds) = (cfg.sequences, cfg.horizon, cfg.d_s);
         let psi = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
+        let src_step = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
         let norm_t = norms.as_ref().map(|n| norm_tensors(n, device));
-        let mut t = Self { cfg, device, buffer, src_sum, src_sumsq, src, psi, norms, norm_t, params, adam_m, adam_v, state, run_meta: serde_json::Value::Null, sec_per_seq: None };
+        let holdout = holdout_mask(&cfg);
+        let mut t = Self {
+            cfg,
+            device,
+            buffer,
+            src_sum,
+            src_sumsq,
+            src,
+            psi,
+            norms,
+            norm_t,
+            params,
+            adam_m,
+            adam_v,
+            state,
+            run_meta: serde_json::Value::Null,
+            sec_per_seq: None,
+            src_step,
+            holdout,
+            best_params,
+            extrapolation: std::cell::RefCell::new(None),
+        };
         for job in 0..s {
             if t.src.rollouts[job] > 0 {
                 t.update_psi(job)?;
@@ -323,6 +443,21 @@ impl Trainer {
         (0..self.cfg.sequences).filter(|&j| self.src.rollouts[j] > 0 && self.buffer.kept(j) > 0).collect()
     }
 
+    /// The ready sequences the gradient uses (not held out).
+    pub fn train_ready(&self) -> Vec<usize> {
+        self.ready().into_iter().filter(|&j| !self.holdout[j]).collect()
+    }
+
+    /// The ready held-out sequences (model selection only).
+    pub fn holdout_ready(&self) -> Vec<usize> {
+        self.ready().into_iter().filter(|&j| self.holdout[j]).collect()
+    }
+
+    /// Whether sequence `job` is held out of the gradient.
+    pub fn is_held_out(&self, job: usize) -> bool {
+        self.holdout.get(job).copied().unwrap_or(false)
+    }
+
     /// Ingests a committed target chunk: rollouts `rollout_begin..+worlds` of `job`,
     /// step-major `[horizon][worlds][d_t]`.
     pub fn add_target_chunk(&mut self, job: usize, rollout_begin: u64, worlds: usize, obs: &[f32]) -> Result<InsertOutcome, MlpError> {
@@ -373,14 +508,19 @@ impl Trainer {
         let base = job * h * ds;
         let mut acc = vec![0.0f64; ds];
         let mut row = Vec::with_capacity(h * ds);
+        let mut step = Vec::with_capacity(h * ds);
         for t in 0..h {
             for c in 0..ds {
-                acc[c] += self.src_sum[base + t * ds + c] / n;
+                let m = self.src_sum[base + t * ds + c] / n;
+                acc[c] += m;
+                step.push(m as f32);
             }
             row.extend(acc.iter().map(|&x| x as f32));
         }
         let src = Tensor::from_slice(&row).view([h as i64, ds as i64]).to_device(self.device);
         self.psi.get(job as i64).f_copy_(&src)?;
+        let src = Tensor::from_slice(&step).view([h as i64, ds as i64]).to_device(self.device);
+        self.src_step.get(job as i64).f_copy_(&src)?;
         Ok(())
     }
 
@@ -412,6 +552,9 @@ impl Trainer {
     /// `final_epochs` trained since ingestion finished).
     pub fn is_done(&self) -> bool {
         let s = &self.state;
+        if s.ingest_finished && s.stopped_early {
+            return true;
+        }
         s.ingest_finished
             && s.epochs + 1e-9 >= self.cfg.epochs as f64
             && s.epochs - s.epochs_at_finish + 1e-9 >= self.cfg.final_epochs.min(self.cfg.epochs) as f64
@@ -461,23 +604,33 @@ impl Trainer {
         Ok(())
     }
 
-    /// `U_theta` on a `[N, d_t]` tensor (on the training device).
+    /// `U_theta` on a `[N, d_t]` tensor (on the training device), at the current weights.
     pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.forward_with(&self.params, x)
+    }
+
+    /// `U` with the weights `params` (layout of [`params_host`](Self::params_host)).
+    fn forward_with(&self, params: &[Tensor], x: &Tensor) -> Tensor {
         let mut h = x.shallow_clone();
         if let Some(n) = &self.norm_t {
             if let (Some(m), Some(s)) = (&n.in_mean, &n.in_std) {
                 h = (h - m) / s;
             }
         }
-        let layers = self.params.len() / 2;
+        let residual = self.cfg.arch == Arch::Residual;
+        let h0 = if residual { Some(h.shallow_clone()) } else { None };
+        let layers = (params.len() - usize::from(residual)) / 2;
         for l in 0..layers {
-            h = h.linear(&self.params[2 * l], Some(&self.params[2 * l + 1]));
+            h = h.linear(&params[2 * l], Some(&params[2 * l + 1]));
             if l + 1 < layers {
                 h = match self.cfg.activation {
                     Activation::Relu => h.relu(),
                     Activation::Tanh => h.tanh(),
                 };
             }
+        }
+        if let Some(h0) = h0 {
+            h = h + h0.linear::<&Tensor>(&params[2 * layers], None);
         }
         if let Some(n) = &self.norm_t {
             if let (Some(m), Some(s)) = (&n.out_mean, &n.out_std) {
@@ -487,49 +640,240 @@ impl Trainer {
         h
     }
 
-    /// `U_theta` of observations `[n][d_t]` on the host.
+    /// The weights a map is exported with: the best held-out ones when sequences are
+    /// held out (and an evaluation happened), else the current ones.
+    pub fn export_params(&self) -> &[Tensor] {
+        self.best_params.as_deref().unwrap_or(&self.params)
+    }
+
+    /// `U` of observations `[n][d_t]` on the host, as the exported map computes it: the
+    /// exported weights ([`export_params`](Self::export_params)) and, when configured, the
+    /// linear tail beyond the training data's box ([`extrapolation`](Self::extrapolation)).
     pub fn lift(&self, obs: &[f32]) -> Result<Vec<f32>, MlpError> {
         let d_t = self.cfg.d_t;
         if obs.len() % d_t != 0 {
             return Err(MlpError::Shape { what: format!("observations of dimension d_T {d_t}"), expected: obs.len() / d_t * d_t, got: obs.len() });
         }
         let x = Tensor::from_slice(obs).view([-1, d_t as i64]).to_device(self.device);
-        let y = tch::no_grad(|| self.forward(&x));
+        let extra = self.extrapolation()?;
+        let y = tch::no_grad(|| match &extra {
+            None => self.forward_with(self.export_params(), &x),
+            Some(e) => {
+                let t = |v: &[f64]| Tensor::from_slice(&v.iter().map(|&x| x as f32).collect::<Vec<f32>>()).to_device(self.device);
+                let (lo, hi) = (t(&e.lo), t(&e.hi));
+                let slope = t(&e.slope.concat()).view([self.cfg.d_s as i64, d_t as i64]);
+                let c = x.maximum(&lo).minimum(&hi);
+                self.forward_with(self.export_params(), &c) + (&x - &c).linear::<&Tensor>(&slope, None)
+            }
+        });
         Ok(Vec::<f32>::try_from(y.flatten(0, -1).to_device(Device::Cpu))?)
     }
 
-    /// The eq. 9 loss over the sequences `idx` (a graph for backward unless in no_grad).
+    /// The linear tail of the exported map (`None` unless `extrapolate` is configured and
+    /// training has started): the box is the per-component range of the kept target
+    /// observations, the slope the exported network's mean Jacobian `dU/dx` over them.
+    pub fn extrapolation(&self) -> Result<Option<MlpExtrapolation>, MlpError> {
+        if !self.cfg.extrapolate || self.norms.is_none() {
+            return Ok(None);
+        }
+        if let Some((steps, e)) = &*self.extrapolation.borrow() {
+            if *steps == self.state.steps {
+                return Ok(e.clone());
+            }
+        }
+        let e = self.compute_extrapolation()?;
+        *self.extrapolation.borrow_mut() = Some((self.state.steps, e.clone()));
+        Ok(e)
+    }
+
+    fn compute_extrapolation(&self) -> Result<Option<MlpExtrapolation>, MlpError> {
+        let (d_t, d_s) = (self.cfg.d_t as i64, self.cfg.d_s);
+        let filled = self.buffer.mask().view([-1]).nonzero().view([-1]);
+        if filled.size()[0] == 0 {
+            return Ok(None);
+        }
+        let x = self.buffer.obs().index_select(0, &filled).view([-1, d_t]);
+        let to_vec = |t: Tensor| -> Result<Vec<f64>, MlpError> { Ok(Vec::<f64>::try_from(t.to_kind(Kind::Double).to_device(Device::Cpu))?) };
+        let lo = to_vec(x.amin(0, false))?;
+        let hi = to_vec(x.amax(0, false))?;
+        // Detached copies: the Jacobian is taken with respect to the inputs only.
+        let params: Vec<Tensor> = self.export_params().iter().map(|p| p.detach()).collect();
+        let xg = x.detach().set_requires_grad(true);
+        let y = self.forward_with(&params, &xg);
+        let n = xg.size()[0] as f64;
+        let mut slope = Vec::with_capacity(d_s);
+        for c in 0..d_s {
+            let yc = y.select(1, c as i64).sum(Kind::Float);
+            let g = Tensor::f_run_backward(&[yc], &[&xg], c + 1 < d_s, false)?;
+            slope.push(to_vec(g[0].sum_dim_intlist(0, false, Kind::Double) / n)?);
+        }
+        Ok(Some(MlpExtrapolation { lo, hi, slope }))
+    }
+
+    /// The loss over the sequences `idx` at the current weights (a graph for backward
+    /// unless in no_grad).
     fn loss_on(&self, idx: &[usize]) -> Result<Tensor, MlpError> {
+        self.loss_with(&self.params, idx, self.cfg.loss)
+    }
+
+    /// The loss of form `form` over the sequences `idx` with the weights `params`: eq. 9
+    /// (cumulative) or its per-step form (see [`LossForm`]).
+    fn loss_with(&self, params: &[Tensor], idx: &[usize], form: LossForm) -> Result<Tensor, MlpError> {
         let (s, k, h, d_t, d_s) = (self.cfg.sequences as i64, self.buffer.quota_per_sequence() as i64, self.cfg.horizon as i64, self.cfg.d_t as i64, self.cfg.d_s as i64);
         let all = idx.len() == self.cfg.sequences;
         let obs = self.buffer.obs().view([s, k, h, d_t]);
-        let (x, mask, psi) = if all {
-            (obs, self.buffer.mask().shallow_clone(), self.psi.shallow_clone())
+        let target = match form {
+            LossForm::Cumulative => &self.psi,
+            LossForm::PerStep => &self.src_step,
+        };
+        let (x, mask, target) = if all {
+            (obs, self.buffer.mask().shallow_clone(), target.shallow_clone())
         } else {
             let it = Tensor::from_slice(&idx.iter().map(|&j| j as i64).collect::<Vec<_>>()).to_device(self.device);
-            (obs.f_index_select(0, &it)?, self.buffer.mask().f_index_select(0, &it)?, self.psi.f_index_select(0, &it)?)
+            (obs.f_index_select(0, &it)?, self.buffer.mask().f_index_select(0, &it)?, target.f_index_select(0, &it)?)
         };
         let b = idx.len() as i64;
-        let y = self.forward(&x.view([-1, d_t])).view([b, k, h, d_s]);
+        let y = self.forward_with(params, &x.view([-1, d_t])).view([b, k, h, d_s]);
         let weight = &mask / mask.sum_dim_intlist(1, true, Kind::Float).clamp_min(1.0);
         let m = (y * weight.view([b, k, 1, 1])).sum_dim_intlist(1, false, Kind::Float);
-        let undone = m.cumsum(1, Kind::Float);
-        Ok((psi - undone).square().sum_dim_intlist([1i64, 2].as_slice(), false, Kind::Float).mean(Kind::Float))
+        let undone = match form {
+            LossForm::Cumulative => m.cumsum(1, Kind::Float),
+            LossForm::PerStep => m,
+        };
+        Ok((target - undone).square().sum_dim_intlist([1i64, 2].as_slice(), false, Kind::Float).mean(Kind::Float))
     }
 
-    /// The eq. 9 objective over every ready sequence at the current weights.
+    /// The configured loss over the training sequences (ready, not held out) at the
+    /// exported weights ([`export_params`](Self::export_params)).
     pub fn full_loss(&self) -> Result<f64, MlpError> {
-        let ready = self.ready();
-        if ready.is_empty() {
+        self.loss_of(self.cfg.loss, false)
+    }
+
+    /// The loss of form `form` at the exported weights, over the training sequences or
+    /// (`holdout`) the held-out ones; for reports (e.g. eq. 9 of a per-step run).
+    pub fn loss_of(&self, form: LossForm, holdout: bool) -> Result<f64, MlpError> {
+        let idx = if holdout { self.holdout_ready() } else { self.train_ready() };
+        if idx.is_empty() {
             return Err(MlpError::NoData);
         }
-        let l = tch::no_grad(|| self.loss_on(&ready))?;
+        let l = tch::no_grad(|| self.loss_with(self.export_params(), &idx, form))?;
         Ok(l.double_value(&[]))
+    }
+
+    /// The configured loss over the held-out sequences at the current weights; `None`
+    /// without held-out sequences.
+    pub fn holdout_loss(&self) -> Result<Option<f64>, MlpError> {
+        let idx = self.holdout_ready();
+        if idx.is_empty() {
+            return Ok(None);
+        }
+        let l = tch::no_grad(|| self.loss_on(&idx))?;
+        Ok(Some(l.double_value(&[])))
+    }
+
+    /// Evaluates the held-out loss now and keeps these weights if it is the lowest so
+    /// far; sets `stopped_early` once `patience` epochs passed without improvement.
+    fn evaluate_holdout(&mut self) -> Result<(), MlpError> {
+        let Some(loss) = self.holdout_loss()? else { return Ok(()) };
+        let st = &mut self.state;
+        st.holdout_curve.push((st.epochs, loss));
+        // On a grid of `holdout_every`, so a run resumed after a final evaluation off the
+        // grid keeps the straight run's schedule.
+        st.next_holdout_epoch = ((st.epochs + 1e-9) / self.cfg.holdout_every).floor() * self.cfg.holdout_every + self.cfg.holdout_every;
+        if st.best.as_ref().is_none_or(|b| loss < b.loss) {
+            st.best = Some(BestWeights { epochs: st.epochs, steps: st.steps, loss });
+            self.best_params = Some(self.params.iter().map(|p| p.detach().copy()).collect());
+            *self.extrapolation.borrow_mut() = None;
+        } else if self.cfg.patience > 0 && st.best.as_ref().is_some_and(|b| st.epochs - b.epochs >= self.cfg.patience as f64) {
+            st.stopped_early = true;
+        }
+        Ok(())
+    }
+
+    /// The closed-form start of the residual architecture: LUMOS-LIN's affine least
+    /// squares on the training sequences, in the configured loss form (per-step means,
+    /// or eq. 9's cumulative sums with the bias column `h`), mapped into the network's
+    /// normalised coordinates as the skip matrix and the last layer's bias.
+    fn residual_start(&mut self) -> Result<(), MlpError> {
+        let (h, d_t, d_s) = (self.cfg.horizon, self.cfg.d_t, self.cfg.d_s);
+        let (s, k) = (self.cfg.sequences as i64, self.buffer.quota_per_sequence() as i64);
+        let train = self.train_ready();
+        if train.is_empty() {
+            return Err(MlpError::NoData);
+        }
+        // Per-sequence, per-step means of the kept target rollouts, in f64.
+        let mask = self.buffer.mask().to_kind(Kind::Double);
+        let weight = &mask / mask.sum_dim_intlist(1, true, Kind::Double).clamp_min(1.0);
+        let obs = self.buffer.obs().view([s, k, h as i64, d_t as i64]).to_kind(Kind::Double);
+        let means = (obs * weight.view([s, k, 1, 1])).sum_dim_intlist(1, false, Kind::Double);
+        let means: Vec<f64> = Vec::<f64>::try_from(means.flatten(0, -1).to_device(Device::Cpu))?;
+        let fit_err = |e: lumos_stats::fit::FitError| MlpError::Config(format!("residual start (closed-form affine fit): {e}"));
+        let mut eq = Equations::new(d_s, d_t, true);
+        for &j in &train {
+            let n = self.src.rollouts[j] as f64;
+            let src: Vec<f64> = self.src_sum[j * h * d_s..(j + 1) * h * d_s].iter().map(|v| v / n).collect();
+            let tgt = &means[j * h * d_t..(j + 1) * h * d_t];
+            match self.cfg.loss {
+                // One equation per step, each its own "job" so the bias column is 1.
+                LossForm::PerStep => {
+                    for t in 0..h {
+                        eq.push_job(&src[t * d_s..(t + 1) * d_s], &tgt[t * d_t..(t + 1) * d_t]).map_err(fit_err)?;
+                    }
+                }
+                LossForm::Cumulative => {
+                    let cum = |v: &[f64], d: usize| {
+                        let mut acc = vec![0.0; d];
+                        v.chunks(d).flat_map(|r| {
+                            acc.iter_mut().zip(r).for_each(|(a, x)| *a += x);
+                            acc.clone()
+                        }).collect::<Vec<f64>>()
+                    };
+                    eq.push_job(&cum(&src, d_s), &cum(tgt, d_t)).map_err(fit_err)?;
+                }
+            }
+        }
+        let fit = fit_lin(&eq, &LinFitOptions { affine: true, ..LinFitOptions::default() }).map_err(fit_err)?;
+        let b = fit.b.clone().unwrap_or_else(|| vec![0.0; d_s]);
+        // Normalised coordinates: y = m_o + s_o z, h0 = (x - m_i) / s_i, so
+        // z = A' h0 + c with A' = diag(1/s_o) A diag(s_i), c = (A m_i + b - m_o) / s_o.
+        let (mi, si) = match self.norms.as_ref().and_then(|n| n.input.clone()) {
+            Some((m, sd)) => (m, sd),
+            None => (vec![0.0; d_t], vec![1.0; d_t]),
+        };
+        let (mo, so) = match self.norms.as_ref().and_then(|n| n.output.clone()) {
+            Some((m, sd)) => (m, sd),
+            None => (vec![0.0; d_s], vec![1.0; d_s]),
+        };
+        let mut skip = vec![0.0f32; d_s * d_t];
+        let mut bias = vec![0.0f32; d_s];
+        for i in 0..d_s {
+            let mut c = b[i] - f64::from(mo[i]);
+            for j in 0..d_t {
+                let a = fit.a[i * d_t + j];
+                skip[i * d_t + j] = (a * f64::from(si[j]) / f64::from(so[i])) as f32;
+                c += a * f64::from(mi[j]);
+            }
+            bias[i] = (c / f64::from(so[i])) as f32;
+        }
+        let mut values = self.params_host()?;
+        let n = values.len();
+        values[n - 1] = skip;
+        values[n - 2] = bias;
+        values[n - 3].iter_mut().for_each(|w| *w = 0.0);
+        self.set_params(&values)?;
+        self.state.residual_init = Some(ResidualInit {
+            equations: fit.diagnostics.equations,
+            condition_number: fit.diagnostics.condition_number,
+            rank: fit.diagnostics.rank,
+            a: fit.a,
+            b,
+        });
+        Ok(())
     }
 
     /// The next minibatch, advancing the epoch counter; `None` if nothing is ready.
     fn next_batch(&mut self, cap: Option<usize>) -> Option<Vec<usize>> {
-        let ready = self.ready();
+        let ready = self.train_ready();
         if ready.is_empty() {
             return None;
         }
@@ -566,13 +910,30 @@ impl Trainer {
 
     /// [`step`](Self::step) on at most `cap` sequences (`None`: the configured batch).
     fn step_capped(&mut self, cap: Option<usize>) -> Result<Option<f64>, MlpError> {
+        let residual = self.cfg.arch == Arch::Residual;
+        if residual && !self.state.ingest_finished {
+            // Its closed-form start needs all the data: no online steps.
+            return Ok(None);
+        }
         if self.norms.is_none() {
-            let ready = self.ready();
+            let ready = self.train_ready();
             let warm = self.cfg.warmup_sequences.min(self.cfg.sequences);
             if ready.is_empty() || (ready.len() < warm && !self.state.ingest_finished) {
                 return Ok(None);
             }
             self.freeze_norms(&ready)?;
+            if residual {
+                self.residual_start()?;
+            }
+        }
+        if self.state.ingest_finished && self.state.epochs + 1e-9 >= self.state.next_holdout_epoch {
+            // Before the step: the first evaluation sees the starting weights (for the
+            // residual architecture, the linear fit), so the export is never worse on
+            // held-out data than where training started.
+            self.evaluate_holdout()?;
+            if self.is_done() {
+                return Ok(None);
+            }
         }
         let t0 = Instant::now();
         let Some(batch) = self.next_batch(cap) else { return Ok(None) };
@@ -663,11 +1024,18 @@ impl Trainer {
         while !self.is_done() {
             let r = self.step_some(StepBudget::steps(every))?;
             if r.steps == 0 {
+                if self.is_done() {
+                    break; // stopped early at a held-out evaluation
+                }
                 return Err(MlpError::NoData);
             }
             if !on_step(self)? {
                 break;
             }
+        }
+        // The last weights compete too.
+        if self.state.holdout_curve.last().is_none_or(|&(e, _)| e < self.state.epochs) {
+            self.evaluate_holdout()?;
         }
         Ok(())
     }
@@ -690,9 +1058,34 @@ impl Trainer {
         }
     }
 
-    /// The weights as host vectors, `[w0, b0, w1, b1, ...]` (row-major `w`).
+    /// The current weights as host vectors, `[w0, b0, w1, b1, ...]` (row-major `w`), then
+    /// the skip matrix `[d_s][d_t]` in the residual architecture.
     pub fn params_host(&self) -> Result<Vec<Vec<f32>>, MlpError> {
         self.params.iter().map(|p| Ok(Vec::<f32>::try_from(p.detach().flatten(0, -1).to_device(Device::Cpu))?)).collect()
+    }
+
+    /// A fresh network on this trainer's data: the buffer and source statistics are kept,
+    /// the weights, optimiser, normalisation and schedule start over under `cfg`, which
+    /// must describe the same data (dimensions, plan, buffer cap and seed). For retraining
+    /// a sampled checkpoint with other network settings.
+    pub fn retrain(self, cfg: TrainerConfig) -> Result<Trainer, MlpError> {
+        let o = &self.cfg;
+        let same = o.d_t == cfg.d_t && o.d_s == cfg.d_s && o.horizon == cfg.horizon && o.sequences == cfg.sequences && o.rollouts_per_sequence == cfg.rollouts_per_sequence && o.buffer_bytes == cfg.buffer_bytes && o.seed == cfg.seed;
+        if !same {
+            return Err(MlpError::Config(format!(
+                "retraining needs the data's own plan: d_T {}, d_S {}, horizon {}, sequences {}, rollouts {}, buffer {} bytes, seed {}",
+                o.d_t, o.d_s, o.horizon, o.sequences, o.rollouts_per_sequence, o.buffer_bytes, o.seed
+            )));
+        }
+        let mut t = Trainer::new(cfg, self.device)?;
+        t.buffer = self.buffer;
+        t.src_sum = self.src_sum;
+        t.src_sumsq = self.src_sumsq;
+        t.src = self.src;
+        t.psi = self.psi;
+        t.src_step = self.src_step;
+        t.run_meta = self.run_meta;
+        Ok(t)
     }
 
     /// Replaces the weights (and resets Adam's moments), e.g. to start from given ones;
@@ -711,12 +1104,15 @@ impl Trainer {
         self.params = values.iter().zip(&shapes).map(|(v, s)| Tensor::from_slice(v).view(s.as_slice()).to_device(self.device).set_requires_grad(true)).collect();
         self.adam_m = self.params.iter().map(|p| p.zeros_like()).collect();
         self.adam_v = self.params.iter().map(|p| p.zeros_like()).collect();
+        *self.extrapolation.borrow_mut() = None;
         Ok(())
     }
 
-    /// The trained map in the plain map-file format.
+    /// The trained map in the plain map-file format: the exported weights
+    /// ([`export_params`](Self::export_params)), the skip matrix of the residual
+    /// architecture and, when configured, the linear tail ([`extrapolation`](Self::extrapolation)).
     pub fn to_map(&self, task: &str, source: &str, metadata: serde_json::Value) -> Result<MlpUndoMap, MlpError> {
-        let host = self.params_host()?;
+        let host: Vec<Vec<f32>> = self.export_params().iter().map(|p| Ok(Vec::<f32>::try_from(p.detach().flatten(0, -1).to_device(Device::Cpu))?)).collect::<Result<_, MlpError>>()?;
         let shapes = layer_shapes(&self.cfg);
         let layers = shapes
             .iter()
@@ -737,12 +1133,18 @@ impl Trainer {
         let training = MlpTraining {
             epochs: self.state.epochs,
             steps: self.state.steps,
-            sequences: self.ready().len(),
+            sequences: self.train_ready().len(),
             final_loss,
             lr: self.cfg.lr,
             weight_decay: self.cfg.weight_decay,
         };
-        let map = MlpUndoMap::new(task, source, self.cfg.activation.name(), input_norm, output_norm, layers, training, self.target_samples(), metadata);
+        let skip = (self.cfg.arch == Arch::Residual).then(|| {
+            let w = &host[host.len() - 1];
+            MlpSkip { w: w.chunks(self.cfg.d_t).map(|r| r.iter().map(|&x| f64::from(x)).collect()).collect() }
+        });
+        let map = MlpUndoMap::new(task, source, self.cfg.activation.name(), input_norm, output_norm, layers, training, self.target_samples(), metadata)
+            .with_skip(skip)
+            .with_extrapolation(self.extrapolation()?);
         map.validate()?;
         Ok(map)
     }

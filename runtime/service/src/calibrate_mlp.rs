@@ -20,7 +20,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use lumos_mlp::tch::Device;
-use lumos_mlp::{checkpoint, Activation, DeviceChoice, LossSummary, StepBudget, Trainer, TrainerConfig};
+use lumos_mlp::{checkpoint, Activation, Arch, BestWeights, DeviceChoice, LossForm, LossSummary, StepBudget, Trainer, TrainerConfig};
 use lumos_stats::map_file::Undo;
 use lumos_wire::Role;
 use serde::Serialize;
@@ -77,6 +77,19 @@ pub struct MlpCalibrateConfig {
     pub input_norm: bool,
     /// Scale outputs by the source observations' statistics.
     pub output_norm: bool,
+    /// Network architecture.
+    pub arch: Arch,
+    /// Loss form.
+    pub loss: LossForm,
+    /// Fraction of the sequences held out for model selection (0 = none).
+    pub holdout: f64,
+    /// Stop after this many epochs without a better held-out loss (0 = never).
+    pub patience: u64,
+    /// Export a linear tail beyond the training data's box.
+    pub extrapolate: bool,
+    /// With `resume`: keep the checkpoint's data but train a fresh network under these
+    /// settings (the checkpoint's own weights and schedule are discarded).
+    pub retrain: bool,
 }
 
 impl MlpCalibrateConfig {
@@ -108,6 +121,12 @@ impl MlpCalibrateConfig {
             if !r.is_file() {
                 return bad(format!("--resume {}: no such file", r.display()));
             }
+        }
+        if self.retrain && self.resume.is_none() {
+            return bad("--retrain needs --resume CHECKPOINT (the data to retrain on)".into());
+        }
+        if !(0.0..0.9).contains(&self.holdout) {
+            return bad(format!("--holdout must be in [0, 0.9), got {}", self.holdout));
         }
         Ok(())
     }
@@ -204,8 +223,35 @@ pub struct MlpCalibrationReport {
     pub steps_during_sampling: u64,
     /// The loss curve in brief (per-step minibatch losses).
     pub loss: LossSummary,
-    /// The eq. 9 objective over all sequences at the final weights.
+    /// The configured loss over the training sequences at the exported weights.
     pub final_loss: f64,
+    /// The paper's eq. 9 objective over the training sequences at the exported weights
+    /// (comparable across loss forms).
+    pub final_loss_eq9: f64,
+    /// Network architecture (`plain` or `residual`).
+    pub arch: String,
+    /// Loss form (`cumulative` = eq. 9, or `per-step`).
+    pub loss_form: String,
+    /// Sequences held out of the gradient for model selection.
+    pub holdout_sequences: usize,
+    /// Where the lowest held-out loss was seen: the exported weights (`None` without
+    /// held-out sequences: the last weights are exported).
+    pub best: Option<BestWeights>,
+    /// The held-out loss at the last weights.
+    pub holdout_loss_last: Option<f64>,
+    /// The held-out loss at every evaluation, `(epochs, loss)`.
+    pub holdout_curve: Vec<(f64, f64)>,
+    /// Training stopped because the held-out loss stopped improving (`--patience`).
+    pub stopped_early: bool,
+    /// The residual architecture's closed-form start: equations, condition number, rank.
+    pub residual_init: Option<serde_json::Value>,
+    /// Whether the map carries a linear tail beyond the training data's box.
+    pub extrapolation: bool,
+    /// Held-out verification observations outside that box (a component beyond it),
+    /// as a fraction.
+    pub verification_outside_box: Option<f64>,
+    /// This run retrained a fresh network on a checkpoint's data (`--retrain`).
+    pub retrained: bool,
     /// Kept target rollouts pushed through forward and backward passes per second of
     /// training compute (`kept rollouts x epochs / train_compute_s`).
     pub train_rollouts_per_s: f64,
@@ -478,6 +524,31 @@ fn verify(trainer: &Trainer, obs: &[f32], d_t: usize, d_s: usize, truth: &(Strin
     })
 }
 
+/// The trainer's settings from a calibration's.
+fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usize, task: &str) -> TrainerConfig {
+    let base = &cfg.base;
+    let mut tc = TrainerConfig::paper(d_t, d_s, horizon, base.sequences, base.rollouts, paper_hidden(task));
+    if let Some(h) = &cfg.hidden {
+        tc.hidden = h.clone();
+    }
+    tc.activation = cfg.activation;
+    tc.lr = cfg.lr;
+    tc.weight_decay = cfg.weight_decay;
+    tc.epochs = cfg.epochs;
+    tc.final_epochs = cfg.final_epochs;
+    tc.batch_sequences = cfg.batch_sequences;
+    tc.buffer_bytes = cfg.buffer_bytes;
+    tc.seed = base.seed;
+    tc.input_norm = cfg.input_norm;
+    tc.output_norm = cfg.output_norm;
+    tc.arch = cfg.arch;
+    tc.loss = cfg.loss;
+    tc.holdout_fraction = cfg.holdout;
+    tc.patience = cfg.patience;
+    tc.extrapolate = cfg.extrapolate;
+    tc
+}
+
 /// Runs a LUMOS calibration end to end and writes the MLP map to `cfg.base.out`.
 pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn Progress) -> Result<MlpCalibrationReport, CalibrateError> {
     cfg.validate()?;
@@ -551,25 +622,19 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
                 )));
             }
             let mut t = t;
-            // The one setting a resume may change: how long to train.
-            t.set_schedule(cfg.epochs, cfg.final_epochs).map_err(|e| CalibrateError::Config(e.to_string()))?;
-            t
+            if cfg.retrain {
+                // The checkpoint's data, a fresh network under this run's settings.
+                let mut tc = trainer_config(cfg, d_t, d_s, horizon, &task.label);
+                tc.buffer_bytes = t.config().buffer_bytes;
+                t.retrain(tc).map_err(|e| CalibrateError::Config(e.to_string()))?
+            } else {
+                // The one setting a resume may change: how long to train.
+                t.set_schedule(cfg.epochs, cfg.final_epochs).map_err(|e| CalibrateError::Config(e.to_string()))?;
+                t
+            }
         }
         None => {
-            let mut tc = TrainerConfig::paper(d_t, d_s, horizon, base.sequences, base.rollouts, paper_hidden(&task.label));
-            if let Some(h) = &cfg.hidden {
-                tc.hidden = h.clone();
-            }
-            tc.activation = cfg.activation;
-            tc.lr = cfg.lr;
-            tc.weight_decay = cfg.weight_decay;
-            tc.epochs = cfg.epochs;
-            tc.final_epochs = cfg.final_epochs;
-            tc.batch_sequences = cfg.batch_sequences;
-            tc.buffer_bytes = cfg.buffer_bytes;
-            tc.seed = base.seed;
-            tc.input_norm = cfg.input_norm;
-            tc.output_norm = cfg.output_norm;
+            let tc = trainer_config(cfg, d_t, d_s, horizon, &task.label);
             let mut t = Trainer::new(tc, device).map_err(|e| CalibrateError::Config(e.to_string()))?;
             t.set_run_meta(run_meta);
             t
@@ -646,6 +711,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
 
     // --- verification on held-out rollouts, only now that training is done.
     let truth = task.spec.as_ref().and_then(truth_fn);
+    let mut outside_box = None;
     let (verification, verify_samples) = match (&truth, cfg.verify_rollouts) {
         (Some(truth), n) if n > 0 => {
             progress.phase("verification");
@@ -657,6 +723,12 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
             let chunks: Vec<ChunkSpec> = (0..vseqs).map(|job| ChunkSpec { job, role: Role::Target, rollout_begin: first, worlds: per as u32 }).collect();
             let mut vs = VerifySink { obs: Vec::new(), dim: d_t };
             let o = session.sample_chunks(&seqs, horizon, &chunks, &mut vs, progress)?;
+            let e = trainer.extrapolation().map_err(|e| CalibrateError::Fit(e.to_string()))?;
+            outside_box = e.map(|e| {
+                let n = vs.obs.len() / d_t;
+                let out = vs.obs.chunks(d_t).filter(|x| x.iter().enumerate().any(|(j, &v)| f64::from(v) < e.lo[j] || f64::from(v) > e.hi[j])).count();
+                out as f64 / n.max(1) as f64
+            });
             (Some(verify(&trainer, &vs.obs, d_t, d_s, truth)?), o.target.accumulated)
         }
         _ => (None, 0),
@@ -701,6 +773,18 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         steps_during_sampling: steps_during,
         loss: trainer.loss_summary(),
         final_loss: trainer.full_loss().map_err(|e| CalibrateError::Fit(e.to_string()))?,
+        final_loss_eq9: trainer.loss_of(LossForm::Cumulative, false).map_err(|e| CalibrateError::Fit(e.to_string()))?,
+        arch: trainer.config().arch.name().into(),
+        loss_form: trainer.config().loss.name().into(),
+        holdout_sequences: trainer.holdout_ready().len(),
+        best: st.best.clone(),
+        holdout_loss_last: trainer.holdout_loss().map_err(|e| CalibrateError::Fit(e.to_string()))?,
+        holdout_curve: st.holdout_curve.clone(),
+        stopped_early: st.stopped_early,
+        residual_init: st.residual_init.as_ref().map(|r| serde_json::json!({"equations": r.equations, "condition_number": r.condition_number, "rank": r.rank})),
+        extrapolation: trainer.config().extrapolate,
+        verification_outside_box: outside_box,
+        retrained: cfg.retrain,
         train_rollouts_per_s: kept as f64 * st.epochs / st.train_seconds.max(1e-9),
         epochs_per_s: st.epochs / st.train_seconds.max(1e-9),
         ingest_rollouts_per_s: outcome.target.rollouts as f64 / outcome.sampling_s.max(1e-9),

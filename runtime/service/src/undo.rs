@@ -115,14 +115,42 @@ impl Undo for LinearUndo {
 pub struct MlpUndo {
     layers: Vec<(Linear, Activation)>,
     scratch: Vec<Vec<f32>>,
+    extra: Option<MlpExtra>,
+}
+
+/// The optional parts of a map file beyond the layers, in raw units: the box the network
+/// is evaluated in, the skip connection and the slope beyond the box.
+pub struct MlpExtra {
+    /// Box edges (`d_t` each); `None` = no clamping.
+    pub bounds: Option<(Vec<f32>, Vec<f32>)>,
+    /// `y += S c` (raw skip, its offset folded into the last layer's bias).
+    pub skip: Option<Linear>,
+    /// `y += L (x - c)` beyond the box.
+    pub slope: Option<Linear>,
+    clamped: Vec<f32>,
+    outside: Vec<f32>,
+    add: Vec<f32>,
+}
+
+impl MlpExtra {
+    /// From its parts (`d_t` inputs, `d_s` outputs).
+    pub fn new(d_t: usize, d_s: usize, bounds: Option<(Vec<f32>, Vec<f32>)>, skip: Option<Linear>, slope: Option<Linear>) -> Self {
+        MlpExtra { bounds, skip, slope, clamped: vec![0.0; d_t], outside: vec![0.0; d_t], add: vec![0.0; d_s] }
+    }
 }
 
 impl MlpUndo {
     /// From layers `(weights row-major out × in, bias, activation after the layer)`.
     pub fn new(layers: Vec<(Linear, Activation)>) -> Self {
+        Self::with_extra(layers, None)
+    }
+
+    /// As [`new`](Self::new), with the box, skip and slope of a residual or
+    /// extrapolating map.
+    pub fn with_extra(layers: Vec<(Linear, Activation)>, extra: Option<MlpExtra>) -> Self {
         let hidden = layers.len().saturating_sub(1);
         let scratch = layers.iter().take(hidden).map(|(l, _)| vec![0.0; l.rows()]).collect();
-        MlpUndo { layers, scratch }
+        MlpUndo { layers, scratch, extra }
     }
 }
 
@@ -137,7 +165,19 @@ impl Undo for MlpUndo {
         let (dt, ds) = (self.d_t(), self.d_s());
         let last = self.layers.len() - 1;
         for r in 0..n {
-            let xr = &x[r * dt..(r + 1) * dt];
+            let mut xr = &x[r * dt..(r + 1) * dt];
+            if let Some(e) = &mut self.extra {
+                match &e.bounds {
+                    Some((lo, hi)) => {
+                        for j in 0..dt {
+                            e.clamped[j] = xr[j].clamp(lo[j], hi[j]);
+                            e.outside[j] = xr[j] - e.clamped[j];
+                        }
+                    }
+                    None => e.clamped.copy_from_slice(xr),
+                }
+                xr = &e.clamped;
+            }
             for (k, (lin, act)) in self.layers.iter().enumerate() {
                 // Layer k reads scratch[k - 1] (or the input) and writes scratch[k] (or the output).
                 let (before, from_k) = self.scratch.split_at_mut(k);
@@ -149,11 +189,31 @@ impl Undo for MlpUndo {
                 };
                 res.expect("lift shapes checked at setup");
             }
+            if let Some(e) = &mut self.extra {
+                let yr = &mut y[r * ds..(r + 1) * ds];
+                if let Some(skip) = &e.skip {
+                    skip.apply_act(&e.clamped, &mut e.add, Activation::Identity).expect("lift shapes checked at setup");
+                    yr.iter_mut().zip(&e.add).for_each(|(o, a)| *o += a);
+                }
+                if let (Some(slope), Some(_)) = (&e.slope, &e.bounds) {
+                    slope.apply_act(&e.outside, &mut e.add, Activation::Identity).expect("lift shapes checked at setup");
+                    yr.iter_mut().zip(&e.add).for_each(|(o, a)| *o += a);
+                }
+            }
         }
     }
     fn describe(&self) -> String {
         let dims: Vec<String> = std::iter::once(self.d_t().to_string()).chain(self.layers.iter().map(|(l, _)| l.rows().to_string())).collect();
-        format!("mlp {}", dims.join("->"))
+        let mut d = format!("mlp {}", dims.join("->"));
+        if let Some(e) = &self.extra {
+            if e.skip.is_some() {
+                d.push_str(" +skip");
+            }
+            if e.bounds.is_some() {
+                d.push_str(" +linear tail");
+            }
+        }
+        d
     }
 }
 
@@ -169,6 +229,7 @@ pub fn mlp_from_map(map: &MlpUndoMap) -> Result<MlpUndo, String> {
     if n == 0 {
         return Err("field `layers` is empty".into());
     }
+    let skip_raw = raw_skip(map)?;
     let mut out = Vec::with_capacity(n);
     for (k, layer) in map.layers.iter().enumerate() {
         let rows = layer.w.len();
@@ -201,10 +262,52 @@ pub fn mlp_from_map(map: &MlpUndoMap) -> Result<MlpUndo, String> {
                 }
             }
         }
+        if k == n - 1 {
+            if let Some(skip) = &skip_raw {
+                // The raw skip S c replaces sigma_o W_s (c - m) / s: its offset -S m joins b.
+                for i in 0..rows {
+                    b[i] += skip.1[i];
+                }
+            }
+        }
         let lin = Linear::from_fn(rows, cols, |i, j| w[i * cols + j] as f32, |i| b[i] as f32);
         out.push((lin, if k == n - 1 { Activation::Identity } else { act }));
     }
-    Ok(MlpUndo::new(out))
+    if map.skip.is_none() && map.extrapolation.is_none() {
+        return Ok(MlpUndo::new(out));
+    }
+    let (dt, ds) = (map.d_t, map.d_s);
+    let skip = skip_raw.map(|(s, _)| Linear::from_fn(ds, dt, |i, j| s[i * dt + j] as f32, |_| 0.0));
+    let (bounds, slope) = match &map.extrapolation {
+        Some(e) => (
+            Some((e.lo.iter().map(|&v| v as f32).collect(), e.hi.iter().map(|&v| v as f32).collect())),
+            Some(Linear::from_fn(ds, dt, |i, j| e.slope[i][j] as f32, |_| 0.0)),
+        ),
+        None => (None, None),
+    };
+    Ok(MlpUndo::with_extra(out, Some(MlpExtra::new(dt, ds, bounds, skip, slope))))
+}
+
+/// The skip connection of `map` in raw units: `(S, offset)` with `S` row-major `d_s x d_t`
+/// and `offset = -S m`, so that `S c + offset = sigma_o W_s (c - m) / s`.
+fn raw_skip(map: &MlpUndoMap) -> Result<Option<(Vec<f64>, Vec<f64>)>, String> {
+    let Some(skip) = &map.skip else { return Ok(None) };
+    let (dt, ds) = (map.d_t, map.d_s);
+    if skip.w.len() != ds || skip.w.iter().any(|r| r.len() != dt) {
+        return Err(format!("field `skip.w` is not a {ds}x{dt} matrix"));
+    }
+    let mut s = vec![0.0; ds * dt];
+    let mut offset = vec![0.0; ds];
+    for i in 0..ds {
+        let so = map.output_norm.as_ref().map_or(1.0, |n| n.std[i]);
+        for j in 0..dt {
+            let (m, sd) = map.input_norm.as_ref().map_or((0.0, 1.0), |n| (n.mean[j], n.std[j]));
+            let v = so * skip.w[i][j] / sd;
+            s[i * dt + j] = v;
+            offset[i] -= v * m;
+        }
+    }
+    Ok(Some((s, offset)))
 }
 
 /// Loads `path` (either kind) for deployment on `task` (`d_t → d_s`); `task = None` skips
@@ -236,7 +339,7 @@ pub fn load_undo(path: &Path, task: Option<&str>, d_t: usize, d_s: usize) -> Res
 #[cfg(test)]
 mod tests {
     use super::*;
-    use lumos_stats::map_file::{MlpLayer, MlpTraining, Normalisation, Undo as MapUndo};
+    use lumos_stats::map_file::{MlpExtrapolation, MlpLayer, MlpSkip, MlpTraining, Normalisation, Undo as MapUndo};
 
     fn lcg(seed: &mut u64) -> f64 {
         *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
@@ -251,9 +354,16 @@ mod tests {
         let layer = |o: usize, i: usize, seed: &mut u64| MlpLayer { w: (0..o).map(|_| (0..i).map(|_| lcg(seed) * 0.3).collect()).collect(), b: (0..o).map(|_| lcg(seed) * 0.1).collect() };
         let layers = vec![layer(h, dt, &mut seed), layer(ds, h, &mut seed)];
         let norm = |d: usize, seed: &mut u64| Normalisation { mean: (0..d).map(|_| lcg(seed)).collect(), std: (0..d).map(|_| 0.5 + lcg(seed).abs()).collect() };
-        for act in ["relu", "tanh"] {
+        let mat = |seed: &mut u64| (0..ds).map(|_| (0..dt).map(|_| lcg(seed) * 0.2).collect()).collect::<Vec<Vec<f64>>>();
+        let skip = MlpSkip { w: mat(&mut seed) };
+        // A box narrower than the inputs (|x| < 3), so rows hit both edges.
+        let extra = MlpExtrapolation { lo: (0..dt).map(|_| -1.0 - lcg(&mut seed).abs()).collect(), hi: (0..dt).map(|_| 1.0 + lcg(&mut seed).abs()).collect(), slope: mat(&mut seed) };
+        let variants = [("relu", false, false), ("tanh", false, false), ("relu", true, false), ("relu", false, true), ("tanh", true, true)];
+        for (act, with_skip, with_extra) in variants {
             let training = MlpTraining { epochs: 1.0, steps: 1, sequences: 1, final_loss: 0.0, lr: 1e-3, weight_decay: 0.0 };
-            let map = MlpUndoMap::new("t", "s", act, Some(norm(dt, &mut seed)), Some(norm(ds, &mut seed)), layers.clone(), training, 0, serde_json::Value::Null);
+            let map = MlpUndoMap::new("t", "s", act, Some(norm(dt, &mut seed)), Some(norm(ds, &mut seed)), layers.clone(), training, 0, serde_json::Value::Null)
+                .with_skip(with_skip.then(|| skip.clone()))
+                .with_extrapolation(with_extra.then(|| extra.clone()));
             let mut fast = mlp_from_map(&map).unwrap();
             let n = 5;
             let x: Vec<f32> = (0..n * dt).map(|_| (lcg(&mut seed) * 3.0) as f32).collect();
@@ -263,7 +373,7 @@ mod tests {
                 let xr: Vec<f64> = x[r * dt..(r + 1) * dt].iter().map(|v| *v as f64).collect();
                 let want = MapUndo::lift(&map, &xr).unwrap();
                 for j in 0..ds {
-                    assert!((y[r * ds + j] as f64 - want[j]).abs() < 1e-4 * (1.0 + want[j].abs()), "{act} row {r} comp {j}: {} vs {}", y[r * ds + j], want[j]);
+                    assert!((y[r * ds + j] as f64 - want[j]).abs() < 1e-4 * (1.0 + want[j].abs()), "{act} skip {with_skip} extra {with_extra} row {r} comp {j}: {} vs {}", y[r * ds + j], want[j]);
                 }
             }
         }

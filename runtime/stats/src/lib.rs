@@ -32,7 +32,7 @@ pub use fit::{
     fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit,
     LinFitOptions, RowSpace, UndoError,
 };
-pub use map_file::{AnyUndoMap, MapFileError, MlpLayer, MlpTraining, MlpUndoMap, Normalisation, Undo, UndoMap};
+pub use map_file::{AnyUndoMap, MapFileError, MlpExtrapolation, MlpLayer, MlpSkip, MlpTraining, MlpUndoMap, Normalisation, Undo, UndoMap};
 
 #[cfg(test)]
 mod tests;

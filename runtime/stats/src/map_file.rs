@@ -490,6 +490,35 @@ pub struct MlpLayer {
     pub b: Vec<f64>,
 }
 
+/// A linear skip connection of an [`MlpUndoMap`] (the residual architecture): `z += W h_0`,
+/// from the normalised input `h_0` straight to the network's raw output `z`, so the map is
+/// an affine part plus a non-linear correction.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MlpSkip {
+    /// `d_s` rows of `d_t` entries.
+    pub w: Vec<Vec<f64>>,
+}
+
+/// How an [`MlpUndoMap`] is evaluated outside the box its training data filled.
+///
+/// The network is evaluated at `c(x) = clamp(x, lo, hi)` (per component), and the part of
+/// `x` outside the box is carried linearly: `y = U(c(x)) + slope (x - c(x))`. Inside the
+/// box this is the plain network. Why: training data says nothing about `U` outside the
+/// box, and a ReLU network's own extrapolation there follows whatever slopes its last
+/// linear regions happen to have; `slope` is instead the network's mean Jacobian over
+/// the training data, its global linear trend.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MlpExtrapolation {
+    /// Per target component, the lower edge of the box (raw units).
+    pub lo: Vec<f64>,
+    /// Per target component, the upper edge, `>= lo`.
+    pub hi: Vec<f64>,
+    /// `d_s` rows of `d_t` entries: `dy/dx` beyond the box (raw units).
+    pub slope: Vec<Vec<f64>>,
+}
+
 /// How the training that produced an [`MlpUndoMap`] went.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -522,14 +551,22 @@ pub struct MlpTraining {
 ///   `out_last = d_s`); the values are the f32 weights the network was trained with,
 ///   written as JSON numbers (exact as f64, so casting back to f32 is lossless);
 /// * `input_norm`, `output_norm`: a [`Normalisation`] or `null`;
+/// * `skip` (optional, [`MlpSkip`]): `{ "w": [[...], ...] }`, `d_s` rows of `d_t`;
+/// * `extrapolation` (optional, [`MlpExtrapolation`]): `{ "lo": [...], "hi": [...],
+///   "slope": [[...], ...] }`, `lo`/`hi` of `d_t` entries, `slope` `d_s` rows of `d_t`;
 /// * `training`, `target_samples`, `created`, `metadata`: provenance.
 ///
-/// Evaluation, for one target observation `x` (what [`Undo::lift_into`] computes in f64):
+/// Files without `skip` and `extrapolation` (all files before they existed) evaluate as
+/// before. Evaluation, for one target observation `x` (what [`Undo::lift_into`] computes
+/// in f64):
 ///
 /// ```text
-/// h_0 = (x - input_norm.mean) / input_norm.std        (h_0 = x without input_norm)
+/// c = clamp(x, extrapolation.lo, extrapolation.hi)    (c = x without extrapolation)
+/// h_0 = (c - input_norm.mean) / input_norm.std        (h_0 = c without input_norm)
 /// h_{l+1} = act(W_l h_l + b_l)   for l < last,   z = W_last h_last + b_last
+/// z = z + skip.w h_0                                  (only with skip)
 /// y = output_norm.mean + output_norm.std * z          (y = z without output_norm)
+/// y = y + extrapolation.slope (x - c)                 (only with extrapolation)
 /// ```
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -556,6 +593,12 @@ pub struct MlpUndoMap {
     pub output_norm: Option<Normalisation>,
     /// The layers, input first.
     pub layers: Vec<MlpLayer>,
+    /// Linear skip connection (residual architecture); absent in plain MLPs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skip: Option<MlpSkip>,
+    /// Evaluation outside the training data's box; absent = the network everywhere.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub extrapolation: Option<MlpExtrapolation>,
     /// Training summary.
     pub training: MlpTraining,
     /// Accepted target observations the training used.
@@ -604,11 +647,25 @@ impl MlpUndoMap {
             input_norm,
             output_norm,
             layers,
+            skip: None,
+            extrapolation: None,
             training,
             target_samples,
             created: now_rfc3339(),
             metadata,
         }
+    }
+
+    /// The same map with a skip connection (see [`MlpSkip`]).
+    pub fn with_skip(mut self, skip: Option<MlpSkip>) -> Self {
+        self.skip = skip;
+        self
+    }
+
+    /// The same map with an extrapolation rule (see [`MlpExtrapolation`]).
+    pub fn with_extrapolation(mut self, extrapolation: Option<MlpExtrapolation>) -> Self {
+        self.extrapolation = extrapolation;
+        self
     }
 
     /// Hidden layer widths (empty for a single affine layer).
@@ -692,6 +749,37 @@ impl MlpUndoMap {
             if let Some(j) = n.std.iter().position(|s| *s <= 0.0) {
                 return Err(problem(format!("{field}.std"), format!("entry {j} is {}, expected > 0", n.std[j])));
             }
+        }
+        let matrix = |field: &str, m: &[Vec<f64>]| -> Result<(), Problem> {
+            if m.len() != self.d_s {
+                return Err(problem(field, format!("has {} rows, expected d_s = {}", m.len(), self.d_s)));
+            }
+            for (i, row) in m.iter().enumerate() {
+                if row.len() != self.d_t {
+                    return Err(problem(field, format!("row {i} has {} entries, expected d_t = {}", row.len(), self.d_t)));
+                }
+                if let Some(j) = first_non_finite(row) {
+                    return Err(problem(field, format!("row {i} entry {j} is not finite")));
+                }
+            }
+            Ok(())
+        };
+        if let Some(skip) = &self.skip {
+            matrix("skip.w", &skip.w)?;
+        }
+        if let Some(e) = &self.extrapolation {
+            for (part, v) in [("lo", &e.lo), ("hi", &e.hi)] {
+                if v.len() != self.d_t {
+                    return Err(problem(format!("extrapolation.{part}"), format!("has {} entries, expected d_t = {}", v.len(), self.d_t)));
+                }
+                if let Some(j) = first_non_finite(v) {
+                    return Err(problem(format!("extrapolation.{part}"), format!("entry {j} is not finite")));
+                }
+            }
+            if let Some(j) = (0..self.d_t).find(|&j| e.lo[j] > e.hi[j]) {
+                return Err(problem("extrapolation.hi", format!("entry {j} is {}, below lo = {}", e.hi[j], e.lo[j])));
+            }
+            matrix("extrapolation.slope", &e.slope)?;
         }
         Ok(())
     }
@@ -882,10 +970,15 @@ impl Undo for MlpUndoMap {
         // Validated maps only reach here through load/validate; an unknown name would
         // have been refused there, so relu is only a defensive fallback.
         let act = activation_fn(&self.activation).unwrap_or(|x: f64| x.max(0.0));
-        let mut h: Vec<f64> = match &self.input_norm {
-            Some(n) => phi_t.iter().zip(&n.mean).zip(&n.std).map(|((x, m), s)| (x - m) / s).collect(),
+        let c: Vec<f64> = match &self.extrapolation {
+            Some(e) => phi_t.iter().zip(e.lo.iter().zip(&e.hi)).map(|(x, (lo, hi))| x.clamp(*lo, *hi)).collect(),
             None => phi_t.to_vec(),
         };
+        let h0: Vec<f64> = match &self.input_norm {
+            Some(n) => c.iter().zip(&n.mean).zip(&n.std).map(|((x, m), s)| (x - m) / s).collect(),
+            None => c.clone(),
+        };
+        let mut h = h0.clone();
         let last = self.layers.len() - 1;
         for (l, layer) in self.layers.iter().enumerate() {
             let mut z: Vec<f64> = layer
@@ -899,6 +992,11 @@ impl Undo for MlpUndoMap {
             }
             h = z;
         }
+        if let Some(skip) = &self.skip {
+            for (z, row) in h.iter_mut().zip(&skip.w) {
+                *z += row.iter().zip(&h0).map(|(w, x)| w * x).sum::<f64>();
+            }
+        }
         match &self.output_norm {
             Some(n) => {
                 for (((o, z), m), s) in out.iter_mut().zip(&h).zip(&n.mean).zip(&n.std) {
@@ -906,6 +1004,11 @@ impl Undo for MlpUndoMap {
                 }
             }
             None => out.copy_from_slice(&h),
+        }
+        if let Some(e) = &self.extrapolation {
+            for (o, row) in out.iter_mut().zip(&e.slope) {
+                *o += row.iter().zip(phi_t.iter().zip(&c)).map(|(w, (x, cx))| w * (x - cx)).sum::<f64>();
+            }
         }
         Ok(())
     }

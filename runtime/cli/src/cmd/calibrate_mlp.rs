@@ -8,7 +8,7 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use lumos_mlp::{Activation, DeviceChoice};
+use lumos_mlp::{Activation, Arch, DeviceChoice, LossForm};
 use lumos_service::actions::ActionPlan;
 use lumos_service::calibrate::{CalibrateConfig, Progress};
 use lumos_service::calibrate_mlp::{calibrate_mlp, MlpCalibrateConfig, MlpCalibrationReport};
@@ -63,6 +63,32 @@ pub struct MlpArgs {
     /// [mlp] Do not scale the network's outputs by the source statistics.
     #[arg(long)]
     pub no_output_norm: bool,
+    /// [mlp] Architecture: `residual` (an affine skip started at the closed-form
+    /// LUMOS-LIN fit of the same data, plus the MLP; trains after sampling) or `plain`
+    /// (the paper's MLP).
+    #[arg(long, default_value = "residual", value_parser = ["plain", "residual"])]
+    pub mlp_arch: String,
+    /// [mlp] Loss: `per-step` (eq. 9's moment conditions step by step) or `cumulative`
+    /// (the paper's eq. 9 on cumulative feature sums).
+    #[arg(long, default_value = "per-step", value_parser = ["per-step", "cumulative"])]
+    pub mlp_loss: String,
+    /// [mlp] Fraction of the action sequences held out of the gradient; the weights with
+    /// the lowest held-out loss are exported (0 = none: the last weights).
+    #[arg(long, default_value_t = 0.1)]
+    pub holdout: f64,
+    /// [mlp] Stop once the held-out loss has not improved for this many epochs (0 = train
+    /// the whole schedule).
+    #[arg(long, default_value_t = 0)]
+    pub patience: u64,
+    /// [mlp] Beyond the box of the training observations: `linear` (the network at the
+    /// clamped input plus its mean Jacobian times the excess) or `none` (the network).
+    #[arg(long, default_value = "linear", value_parser = ["linear", "none"])]
+    pub extrapolate: String,
+    /// [mlp] With --resume: keep the checkpoint's sampled data and train a fresh network
+    /// under this run's flags (nothing is sampled again; no checkpoint is written unless
+    /// --checkpoint names one).
+    #[arg(long)]
+    pub retrain: bool,
 }
 
 /// The paper's sampling plan for `--method mlp` on a task (Appendix D).
@@ -124,8 +150,9 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
         buffer_bytes: a.buffer_mb << 20,
         device,
         train_threads: a.train_threads,
-        // Resuming keeps writing the file it resumed from unless --checkpoint names another.
-        checkpoint: ck.checkpoint.clone().or_else(|| ck.resume.clone()),
+        // Resuming keeps writing the file it resumed from unless --checkpoint names another;
+        // a retrain leaves the file it read alone.
+        checkpoint: if a.retrain { ck.checkpoint.clone() } else { ck.checkpoint.clone().or_else(|| ck.resume.clone()) },
         checkpoint_every: ck.every.unwrap_or(1000).max(1),
         checkpoint_interval: ck.interval.unwrap_or(Duration::from_secs(30)),
         resume: ck.resume.clone(),
@@ -133,6 +160,12 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
         verify_rollouts: a.verify_rollouts,
         input_norm: !a.no_input_norm,
         output_norm: !a.no_output_norm,
+        arch: if a.mlp_arch == "plain" { Arch::Plain } else { Arch::Residual },
+        loss: if a.mlp_loss == "cumulative" { LossForm::Cumulative } else { LossForm::PerStep },
+        holdout: a.holdout,
+        patience: a.patience,
+        extrapolate: a.extrapolate == "linear",
+        retrain: a.retrain,
     })
 }
 
@@ -144,11 +177,15 @@ fn print_table(r: &MlpCalibrationReport) {
         ("target samples", format!("{} ({} rollouts; {} kept, {} dropped by the cap, {} quarantined)", r.target_samples, r.target_rollouts, r.target_rollouts_kept, r.target_rollouts_dropped_by_cap, r.target_rollouts_quarantined)),
         ("source samples", format!("{}", r.source_samples)),
         ("buffer", format!("{} rollouts per sequence, {:.1} MiB", r.buffer_quota, r.buffer_bytes as f64 / 1048576.0)),
-        ("training", format!("{:.0} epochs, {} steps ({} while sampling), lr {}, wd {}", r.epochs, r.steps, r.steps_during_sampling, r.lr, r.weight_decay)),
-        ("loss", format!("first {:.4e}, 10% {:.4e}, 50% {:.4e}, last {:.4e}, final full {:.4e}", r.loss.first, r.loss.at_10, r.loss.at_50, r.loss.last, r.final_loss)),
+        ("training", format!("{:.0} epochs, {} steps ({} while sampling), lr {}, wd {}, {} arch, {} loss", r.epochs, r.steps, r.steps_during_sampling, r.lr, r.weight_decay, r.arch, r.loss_form)),
+        ("loss", format!("first {:.4e}, 10% {:.4e}, 50% {:.4e}, last {:.4e}, final full {:.4e} (eq. 9: {:.4e})", r.loss.first, r.loss.at_10, r.loss.at_50, r.loss.last, r.final_loss, r.final_loss_eq9)),
         ("throughput", format!("{:.3e} rollouts/s, {:.2} epochs/s in training; ingest {:.0} target rollouts/s", r.train_rollouts_per_s, r.epochs_per_s, r.ingest_rollouts_per_s)),
         ("time", format!("sampling {:.2} s, training after sampling {:.2} s (compute {:.2} s)", r.sampling_s, r.training_after_sampling_s, r.train_compute_s)),
     ];
+    match &r.best {
+        Some(b) => rows.push(("held out", format!("{} sequences; best loss {:.4e} at epoch {:.0} (exported), last {:.4e}{}", r.holdout_sequences, b.loss, b.epochs, r.holdout_loss_last.unwrap_or(f64::NAN), if r.stopped_early { ", stopped early" } else { "" }))),
+        None => rows.push(("held out", "none (the last weights are exported)".into())),
+    }
     match &r.verification {
         Some(v) => rows.push(("|U - U*| lifted", format!("rms {:.4e}, max {:.4e}, relative rms {:.4} ({} held-out obs, {} truth)", v.rms, v.max_abs, v.relative_rms, v.samples, v.truth))),
         None => rows.push(("|U - U*| lifted", "n/a (no closed-form ground truth)".into())),
