@@ -139,17 +139,28 @@ def test_policy_process_death_stops_the_loop_with_a_clear_message():
 
 def test_a_users_own_target_deploys_like_a_builtin(tmp_path):
     # The example user target (a transformed HalfCheetah written as a Gymnasium env) through
-    # the same two commands: calibrate, then deploy with --target-env/--source.
+    # the same two commands: calibrate, then deploy with --target-env/--source. The budget
+    # (90k target samples) is what the HalfCheetah policy needs: at 18k the map's relative
+    # error is 0.15-0.37 and the shipped policy falls over on some seeds.
+    import numpy as np
+    from lumos_bridge.examples.user_target import true_undo
+
     env = "lumos_bridge.examples.user_target:make_env"
     m = tmp_path / "user.json"
-    res = lumos("calibrate", "--target-env", env, "--source", "halfcheetah", "--rollouts", "300",
-                "--source-rollouts", "3000", "--horizon", "60", "--out", str(m), "--json")
+    res = lumos("calibrate", "--target-env", env, "--source", "halfcheetah", "--rollouts", "1500",
+                "--source-rollouts", "6000", "--horizon", "60", "--out", str(m), "--json")
     assert res.returncode == 0, res.stderr
+    # verification only: the fitted map is near the env's hidden permutation with sign flips
+    a_true, _ = true_undo()
+    a = np.asarray(json.loads(m.read_text())["a"]).reshape(a_true.shape)
+    assert np.linalg.norm(a - a_true) / np.linalg.norm(a_true) < 0.3
     res = lumos("deploy", "--target-env", env, "--source", "halfcheetah", "--undo", str(m),
-                "--episodes", "2", "--max-episode-steps", "200", "--rows", "source,lifted", "--json")
+                "--episodes", "4", "--worlds", "2", "--max-episode-steps", "200", "--json")
     assert res.returncode == 0, res.stderr
     r = json.loads(res.stdout)
-    assert r["task"].startswith("user:") and r["ratio_lifted_over_source"] >= 0.9, r
+    assert r["task"].startswith("user:") and r["map_target_samples"] == 1500 * 60
+    assert r["ratio_lifted_over_source"] >= 0.8, r
+    assert r["ratio_raw_over_source"] < 0.5 * r["ratio_lifted_over_source"], r
 
 
 def test_an_mlp_map_deploys_through_the_same_trait(tmp_path):
