@@ -188,6 +188,11 @@ impl ReplayBuffer {
         &self.meta.committed[job]
     }
 
+    /// An independent copy (tensors copied, not shared).
+    pub(crate) fn deep_copy(&self) -> Self {
+        Self { sequences: self.sequences, horizon: self.horizon, d_t: self.d_t, meta: self.meta.clone(), obs: self.obs.copy(), mask: self.mask.copy() }
+    }
+
     pub(crate) fn meta(&self) -> &BufferMeta {
         &self.meta
     }

@@ -170,6 +170,11 @@ pub struct TrainerConfig {
     /// whole schedule.
     #[serde(default)]
     pub patience: u64,
+    /// Ensemble member index: perturbs only the initial weights and the minibatch order
+    /// (the data, the held-out split and the buffer's subsample stay those of `seed`);
+    /// member 0 is the single network.
+    #[serde(default)]
+    pub member: u64,
     /// Export the map with a linear tail beyond the box of the training data (see
     /// `lumos_stats::MlpExtrapolation`); otherwise the network is used everywhere.
     #[serde(default)]
@@ -209,6 +214,7 @@ impl TrainerConfig {
             holdout_fraction: 0.0,
             holdout_every: default_holdout_every(),
             patience: 0,
+            member: 0,
             extrapolate: false,
         }
     }

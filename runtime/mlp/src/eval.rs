@@ -62,35 +62,39 @@ impl TchUndo {
             return Err(MlpError::Shape { what: format!("observations of dimension d_T {}", self.d_t), expected: obs.len() / self.d_t * self.d_t, got: obs.len() });
         }
         let x = Tensor::from_slice(obs).view([-1, self.d_t as i64]).to_device(self.device);
-        let y = tch::no_grad(|| {
-            // The evaluation documented on `MlpUndoMap`.
-            let c = match &self.extrapolation {
-                Some((lo, hi, _)) => x.maximum(lo).minimum(hi),
-                None => x.shallow_clone(),
-            };
-            let mut h = c.shallow_clone();
-            if let Some((m, s)) = &self.input {
-                h = (h - m) / s;
-            }
-            let h0 = h.shallow_clone();
-            let last = self.layers.len() - 1;
-            for (l, (w, b)) in self.layers.iter().enumerate() {
-                h = h.linear(w, Some(b));
-                if l < last {
-                    h = if self.tanh { h.tanh() } else { h.relu() };
-                }
-            }
-            if let Some(w) = &self.skip {
-                h = h + h0.linear::<&Tensor>(w, None);
-            }
-            if let Some((m, s)) = &self.output {
-                h = h * s + m;
-            }
-            if let Some((_, _, slope)) = &self.extrapolation {
-                h = h + (&x - &c).linear::<&Tensor>(slope, None);
-            }
-            h.to_kind(Kind::Float)
-        });
+        let y = tch::no_grad(|| self.forward(&x));
         Ok(Vec::<f32>::try_from(y.flatten(0, -1).to_device(Device::Cpu))?)
+    }
+
+    /// `U(x)` of a `[N, d_t]` f32 tensor on this evaluator's device (differentiable;
+    /// wrap in `tch::no_grad` for plain evaluation).
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        // The evaluation documented on `MlpUndoMap`.
+        let c = match &self.extrapolation {
+            Some((lo, hi, _)) => x.maximum(lo).minimum(hi),
+            None => x.shallow_clone(),
+        };
+        let mut h = c.shallow_clone();
+        if let Some((m, s)) = &self.input {
+            h = (h - m) / s;
+        }
+        let h0 = h.shallow_clone();
+        let last = self.layers.len() - 1;
+        for (l, (w, b)) in self.layers.iter().enumerate() {
+            h = h.linear(w, Some(b));
+            if l < last {
+                h = if self.tanh { h.tanh() } else { h.relu() };
+            }
+        }
+        if let Some(w) = &self.skip {
+            h = h + h0.linear::<&Tensor>(w, None);
+        }
+        if let Some((m, s)) = &self.output {
+            h = h * s + m;
+        }
+        if let Some((_, _, slope)) = &self.extrapolation {
+            h = h + (x - &c).linear::<&Tensor>(slope, None);
+        }
+        h.to_kind(Kind::Float)
     }
 }

@@ -220,7 +220,7 @@ pub(crate) fn layer_shapes(cfg: &TrainerConfig) -> Vec<(usize, usize)> {
 /// a zero skip matrix: until the closed-form start is set, it is the zero map, and
 /// afterwards exactly the linear fit (a zero last layer hides the hidden layer).
 pub(crate) fn init_params(cfg: &TrainerConfig) -> Vec<Vec<f32>> {
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x1A11_0F00_D5EE_D000);
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x1A11_0F00_D5EE_D000 ^ cfg.member.wrapping_mul(0xD1B5_4A32_D192_ED03));
     let mut out: Vec<Vec<f32>> = Vec::new();
     for (o, i) in layer_shapes(cfg) {
         let bound = 1.0 / (i as f32).sqrt();
@@ -719,6 +719,23 @@ impl Trainer {
     /// The loss of form `form` over the sequences `idx` with the weights `params`: eq. 9
     /// (cumulative) or its per-step form (see [`LossForm`]).
     fn loss_with(&self, params: &[Tensor], idx: &[usize], form: LossForm) -> Result<Tensor, MlpError> {
+        self.loss_by(&|x| self.forward_with(params, x), idx, form)
+    }
+
+    /// The loss of form `form` of the map `undo` (e.g. a merged ensemble) on this
+    /// trainer's data: the training sequences, or (`holdout`) the held-out ones.
+    pub fn loss_of_undo(&self, undo: &crate::TchUndo, form: LossForm, holdout: bool) -> Result<f64, MlpError> {
+        let idx = if holdout { self.holdout_ready() } else { self.train_ready() };
+        if idx.is_empty() {
+            return Err(MlpError::NoData);
+        }
+        let l = tch::no_grad(|| self.loss_by(&|x| undo.forward(x), &idx, form))?;
+        Ok(l.double_value(&[]))
+    }
+
+    /// The loss of form `form` over the sequences `idx` of the map `f` (`[N, d_t]` to
+    /// `[N, d_s]` on the training device).
+    fn loss_by(&self, f: &dyn Fn(&Tensor) -> Tensor, idx: &[usize], form: LossForm) -> Result<Tensor, MlpError> {
         let (s, k, h, d_t, d_s) = (self.cfg.sequences as i64, self.buffer.quota_per_sequence() as i64, self.cfg.horizon as i64, self.cfg.d_t as i64, self.cfg.d_s as i64);
         let all = idx.len() == self.cfg.sequences;
         let obs = self.buffer.obs().view([s, k, h, d_t]);
@@ -733,7 +750,7 @@ impl Trainer {
             (obs.f_index_select(0, &it)?, self.buffer.mask().f_index_select(0, &it)?, target.f_index_select(0, &it)?)
         };
         let b = idx.len() as i64;
-        let y = self.forward_with(params, &x.view([-1, d_t])).view([b, k, h, d_s]);
+        let y = f(&x.view([-1, d_t])).view([b, k, h, d_s]);
         let weight = &mask / mask.sum_dim_intlist(1, true, Kind::Float).clamp_min(1.0);
         let m = (y * weight.view([b, k, 1, 1])).sum_dim_intlist(1, false, Kind::Float);
         let undone = match form {
@@ -889,7 +906,7 @@ impl Trainer {
         }
         if self.state.epoch_pos >= self.state.epoch_order.len() {
             let mut order = ready;
-            let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0xE90C_4000_0000_0000 ^ self.state.epoch_index.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0xE90C_4000_0000_0000 ^ self.state.epoch_index.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ self.cfg.member.wrapping_mul(0x8CB9_2BA7_2F3D_8DD7));
             order.shuffle(&mut rng);
             self.state.epoch_order = order;
             self.state.epoch_pos = 0;
@@ -908,23 +925,40 @@ impl Trainer {
         self.step_capped(None)
     }
 
-    /// [`step`](Self::step) on at most `cap` sequences (`None`: the configured batch).
-    fn step_capped(&mut self, cap: Option<usize>) -> Result<Option<f64>, MlpError> {
+    /// Starts training if it has not started: freezes the normalisation and, in the
+    /// residual architecture, sets the closed-form start. `false` while too little data
+    /// is ready (fewer than `warmup_sequences`, or, for the residual architecture, before
+    /// [`finish_ingest`](Self::finish_ingest): its start needs all the data). The first
+    /// gradient step calls it; call it directly to inspect the starting point.
+    pub fn start(&mut self) -> Result<bool, MlpError> {
+        if self.norms.is_some() {
+            return Ok(true);
+        }
         let residual = self.cfg.arch == Arch::Residual;
         if residual && !self.state.ingest_finished {
-            // Its closed-form start needs all the data: no online steps.
-            return Ok(None);
+            return Ok(false);
         }
-        if self.norms.is_none() {
-            let ready = self.train_ready();
-            let warm = self.cfg.warmup_sequences.min(self.cfg.sequences);
-            if ready.is_empty() || (ready.len() < warm && !self.state.ingest_finished) {
-                return Ok(None);
+        let ready = self.train_ready();
+        let warm = self.cfg.warmup_sequences.min(self.cfg.sequences);
+        if ready.is_empty() || (ready.len() < warm && !self.state.ingest_finished) {
+            return Ok(false);
+        }
+        self.freeze_norms(&ready)?;
+        if residual {
+            if let Err(e) = self.residual_start() {
+                // Not started: a later call tries again rather than train from zero.
+                self.norms = None;
+                self.norm_t = None;
+                return Err(e);
             }
-            self.freeze_norms(&ready)?;
-            if residual {
-                self.residual_start()?;
-            }
+        }
+        Ok(true)
+    }
+
+    /// [`step`](Self::step) on at most `cap` sequences (`None`: the configured batch).
+    fn step_capped(&mut self, cap: Option<usize>) -> Result<Option<f64>, MlpError> {
+        if !self.start()? {
+            return Ok(None);
         }
         if self.state.ingest_finished && self.state.epochs + 1e-9 >= self.state.next_holdout_epoch {
             // Before the step: the first evaluation sees the starting weights (for the
@@ -1062,6 +1096,33 @@ impl Trainer {
     /// the skip matrix `[d_s][d_t]` in the residual architecture.
     pub fn params_host(&self) -> Result<Vec<Vec<f32>>, MlpError> {
         self.params.iter().map(|p| Ok(Vec::<f32>::try_from(p.detach().flatten(0, -1).to_device(Device::Cpu))?)).collect()
+    }
+
+    /// A fresh network on a copy of this trainer's data, as [`retrain`](Self::retrain)
+    /// but leaving this trainer as it is (ensemble members).
+    pub fn fork(&self, cfg: TrainerConfig) -> Result<Trainer, MlpError> {
+        let copy = Trainer {
+            cfg: self.cfg.clone(),
+            device: self.device,
+            buffer: self.buffer.deep_copy(),
+            src_sum: self.src_sum.clone(),
+            src_sumsq: self.src_sumsq.clone(),
+            src: self.src.clone(),
+            psi: self.psi.copy(),
+            norms: None,
+            norm_t: None,
+            params: Vec::new(),
+            adam_m: Vec::new(),
+            adam_v: Vec::new(),
+            state: self.state.clone(),
+            run_meta: self.run_meta.clone(),
+            sec_per_seq: None,
+            src_step: self.src_step.copy(),
+            holdout: self.holdout.clone(),
+            best_params: None,
+            extrapolation: std::cell::RefCell::new(None),
+        };
+        copy.retrain(cfg)
     }
 
     /// A fresh network on this trainer's data: the buffer and source statistics are kept,

@@ -20,7 +20,8 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use lumos_mlp::tch::Device;
-use lumos_mlp::{checkpoint, Activation, Arch, BestWeights, DeviceChoice, LossForm, LossSummary, StepBudget, Trainer, TrainerConfig};
+use lumos_mlp::{checkpoint, Activation, Arch, BestWeights, DeviceChoice, LossForm, LossSummary, StepBudget, TchUndo, Trainer, TrainerConfig};
+use lumos_stats::map_file::MlpUndoMap;
 use lumos_stats::map_file::Undo;
 use lumos_wire::Role;
 use serde::Serialize;
@@ -90,6 +91,10 @@ pub struct MlpCalibrateConfig {
     /// With `resume`: keep the checkpoint's data but train a fresh network under these
     /// settings (the checkpoint's own weights and schedule are discarded).
     pub retrain: bool,
+    /// Networks trained on the same data from different initial weights and minibatch
+    /// orders (member 0 is the checkpointed one); the map is their mean, merged into one
+    /// wider network (`MlpUndoMap::ensemble`).
+    pub ensemble: usize,
 }
 
 impl MlpCalibrateConfig {
@@ -127,6 +132,9 @@ impl MlpCalibrateConfig {
         }
         if !(0.0..0.9).contains(&self.holdout) {
             return bad(format!("--holdout must be in [0, 0.9), got {}", self.holdout));
+        }
+        if !(1..=64).contains(&self.ensemble) {
+            return bad(format!("--ensemble must be in 1..=64, got {}", self.ensemble));
         }
         Ok(())
     }
@@ -252,6 +260,13 @@ pub struct MlpCalibrationReport {
     pub verification_outside_box: Option<f64>,
     /// This run retrained a fresh network on a checkpoint's data (`--retrain`).
     pub retrained: bool,
+    /// Networks averaged into the map (1 = a single network).
+    pub ensemble: usize,
+    /// Per member: where its lowest held-out loss was seen (its exported weights).
+    pub member_best: Vec<Option<BestWeights>>,
+    /// The configured loss of the exported map over the held-out sequences (`None`
+    /// without held-out sequences).
+    pub holdout_loss: Option<f64>,
     /// Kept target rollouts pushed through forward and backward passes per second of
     /// training compute (`kept rollouts x epochs / train_compute_s`).
     pub train_rollouts_per_s: f64,
@@ -488,8 +503,8 @@ fn truth_fn(spec: &TaskSpec) -> Option<(String, Box<dyn Fn(&[f64]) -> Vec<f64>>)
     }
 }
 
-fn verify(trainer: &Trainer, obs: &[f32], d_t: usize, d_s: usize, truth: &(String, Box<dyn Fn(&[f64]) -> Vec<f64>>)) -> Result<Verification, CalibrateError> {
-    let y = trainer.lift(obs).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+fn verify(undo: &TchUndo, obs: &[f32], d_t: usize, d_s: usize, truth: &(String, Box<dyn Fn(&[f64]) -> Vec<f64>>)) -> Result<Verification, CalibrateError> {
+    let y = undo.lift_batch(obs).map_err(|e| CalibrateError::Fit(e.to_string()))?;
     let n = obs.len() / d_t;
     let mut truths: Vec<Vec<f64>> = Vec::with_capacity(n);
     for x in obs.chunks(d_t) {
@@ -692,6 +707,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     progress.phase("training");
     let mut last_report = Instant::now();
     let every_steps = if cfg.batch_sequences == 0 { 10 } else { 50 };
+    let every_steps: u64 = every_steps;
     trainer
         .train_to_end(every_steps, |t| {
             if let Some(c) = &mut ckpt {
@@ -707,6 +723,38 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     if let Some(c) = &mut ckpt {
         c.maybe_save(&trainer, true).map_err(|e| CalibrateError::Fit(e.to_string()))?;
     }
+    // Further ensemble members: fresh networks on copies of the same data. Each is a
+    // deterministic function of the data and its index, so a resumed run retrains them
+    // to the very weights of a straight run.
+    let mut members: Vec<Trainer> = Vec::new();
+    for m in 1..cfg.ensemble {
+        let mut tc = trainer.config().clone();
+        tc.member = m as u64;
+        let mut t = trainer.fork(tc).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+        t.finish_ingest();
+        let n = cfg.ensemble;
+        t.train_to_end(every_steps, |t| {
+            if last_report.elapsed() > Duration::from_millis(500) {
+                last_report = Instant::now();
+                progress.phase(&format!("ensemble member {}/{n}: {:.0}/{} epochs, loss {:.3e}", m + 1, t.state().epochs, t.config().epochs, t.state().losses.last().copied().unwrap_or(f32::NAN)));
+            }
+            Ok(true)
+        })
+        .map_err(|e| CalibrateError::Fit(e.to_string()))?;
+        members.push(t);
+    }
+    let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
+    let mut map = trainer.to_map(&task.label, &task.source, serde_json::Value::Null).map_err(fit_err)?;
+    if !members.is_empty() {
+        let mut maps = vec![map];
+        for t in &members {
+            maps.push(t.to_map(&task.label, &task.source, serde_json::Value::Null).map_err(fit_err)?);
+        }
+        map = MlpUndoMap::ensemble(&maps).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+    }
+    let undo = TchUndo::from_map(&map, device).map_err(fit_err)?;
+    let final_loss = trainer.loss_of_undo(&undo, trainer.config().loss, false).map_err(fit_err)?;
+    map.training.final_loss = final_loss;
     let training_after_s = sampling_done.elapsed().as_secs_f64();
 
     // --- verification on held-out rollouts, only now that training is done.
@@ -723,13 +771,12 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
             let chunks: Vec<ChunkSpec> = (0..vseqs).map(|job| ChunkSpec { job, role: Role::Target, rollout_begin: first, worlds: per as u32 }).collect();
             let mut vs = VerifySink { obs: Vec::new(), dim: d_t };
             let o = session.sample_chunks(&seqs, horizon, &chunks, &mut vs, progress)?;
-            let e = trainer.extrapolation().map_err(|e| CalibrateError::Fit(e.to_string()))?;
-            outside_box = e.map(|e| {
+            outside_box = map.extrapolation.as_ref().map(|e| {
                 let n = vs.obs.len() / d_t;
                 let out = vs.obs.chunks(d_t).filter(|x| x.iter().enumerate().any(|(j, &v)| f64::from(v) < e.lo[j] || f64::from(v) > e.hi[j])).count();
                 out as f64 / n.max(1) as f64
             });
-            (Some(verify(&trainer, &vs.obs, d_t, d_s, truth)?), o.target.accumulated)
+            (Some(verify(&undo, &vs.obs, d_t, d_s, truth)?), o.target.accumulated)
         }
         _ => (None, 0),
     };
@@ -772,8 +819,8 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         epochs_during_sampling: epochs_during,
         steps_during_sampling: steps_during,
         loss: trainer.loss_summary(),
-        final_loss: trainer.full_loss().map_err(|e| CalibrateError::Fit(e.to_string()))?,
-        final_loss_eq9: trainer.loss_of(LossForm::Cumulative, false).map_err(|e| CalibrateError::Fit(e.to_string()))?,
+        final_loss,
+        final_loss_eq9: trainer.loss_of_undo(&undo, LossForm::Cumulative, false).map_err(fit_err)?,
         arch: trainer.config().arch.name().into(),
         loss_form: trainer.config().loss.name().into(),
         holdout_sequences: trainer.holdout_ready().len(),
@@ -785,6 +832,9 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         extrapolation: trainer.config().extrapolate,
         verification_outside_box: outside_box,
         retrained: cfg.retrain,
+        ensemble: cfg.ensemble,
+        member_best: std::iter::once(&trainer).chain(&members).map(|t| t.state().best.clone()).collect(),
+        holdout_loss: if trainer.holdout_ready().is_empty() { None } else { Some(trainer.loss_of_undo(&undo, trainer.config().loss, true).map_err(fit_err)?) },
         train_rollouts_per_s: kept as f64 * st.epochs / st.train_seconds.max(1e-9),
         epochs_per_s: st.epochs / st.train_seconds.max(1e-9),
         ingest_rollouts_per_s: outcome.target.rollouts as f64 / outcome.sampling_s.max(1e-9),
@@ -803,9 +853,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         seed: base.seed,
         out: base.out.display().to_string(),
     };
-    let map = trainer
-        .to_map(&task.label, &task.source, serde_json::to_value(&report).unwrap_or_default())
-        .map_err(|e| CalibrateError::Fit(e.to_string()))?;
+    map.metadata = serde_json::to_value(&report).unwrap_or_default();
     map.save(&base.out).map_err(|e| CalibrateError::MapFile(e.to_string()))?;
     debug_assert_eq!(map.d_t(), d_t);
     Ok(report)

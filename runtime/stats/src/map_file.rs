@@ -668,6 +668,69 @@ impl MlpUndoMap {
         self
     }
 
+    /// One map computing the mean of `members`' outputs: an ensemble of networks trained
+    /// on the same data (so with the same normalisations and box), merged exactly into one
+    /// wider network. The first layers are stacked, deeper hidden layers block-diagonal,
+    /// the last layers concatenated and divided by `n`; skips and tail slopes averaged.
+    /// Provenance (`training`, `metadata`, ...) is the first member's.
+    pub fn ensemble(members: &[MlpUndoMap]) -> Result<MlpUndoMap, MapFileError> {
+        let bad = |field: &str, problem: String| MapFileError::Invalid { path: None, field: field.to_string(), problem };
+        let first = members.first().ok_or_else(|| bad("(ensemble)", "has no members".into()))?;
+        for (i, m) in members.iter().enumerate() {
+            m.validate()?;
+            if (m.d_t, m.d_s, m.layers.len(), &m.activation) != (first.d_t, first.d_s, first.layers.len(), &first.activation) {
+                return Err(bad("(ensemble)", format!("member {i} has another shape or activation than member 0")));
+            }
+            if m.input_norm != first.input_norm || m.output_norm != first.output_norm {
+                return Err(bad("(ensemble)", format!("member {i} has other normalisations than member 0 (trained on other data?)")));
+            }
+            if m.skip.is_some() != first.skip.is_some() || m.extrapolation.as_ref().map(|e| (&e.lo, &e.hi)) != first.extrapolation.as_ref().map(|e| (&e.lo, &e.hi)) {
+                return Err(bad("(ensemble)", format!("member {i} differs from member 0 in its skip or its box")));
+            }
+        }
+        let n = members.len() as f64;
+        let last = first.layers.len() - 1;
+        let mut layers = Vec::with_capacity(first.layers.len());
+        for l in 0..=last {
+            let layer = if l == last {
+                // Concatenated inputs, averaged outputs.
+                let w = (0..first.d_s).map(|i| members.iter().flat_map(|m| m.layers[l].w[i].iter().map(|v| v / n)).collect()).collect();
+                let b = (0..first.d_s).map(|i| members.iter().map(|m| m.layers[l].b[i]).sum::<f64>() / n).collect();
+                MlpLayer { w, b }
+            } else if l == 0 {
+                MlpLayer { w: members.iter().flat_map(|m| m.layers[0].w.iter().cloned()).collect(), b: members.iter().flat_map(|m| m.layers[0].b.iter().copied()).collect() }
+            } else {
+                // Block-diagonal: member k's rows read only member k's previous units.
+                let widths: Vec<usize> = members.iter().map(|m| m.layers[l - 1].w.len()).collect();
+                let total: usize = widths.iter().sum();
+                let mut w = Vec::new();
+                let mut offset = 0;
+                for (m, width) in members.iter().zip(&widths) {
+                    for row in &m.layers[l].w {
+                        let mut r = vec![0.0; total];
+                        r[offset..offset + width].copy_from_slice(row);
+                        w.push(r);
+                    }
+                    offset += width;
+                }
+                MlpLayer { w, b: members.iter().flat_map(|m| m.layers[l].b.iter().copied()).collect() }
+            };
+            layers.push(layer);
+        }
+        let mean_matrix = |get: &dyn Fn(&MlpUndoMap) -> &Vec<Vec<f64>>| -> Vec<Vec<f64>> {
+            (0..first.d_s).map(|i| (0..first.d_t).map(|j| members.iter().map(|m| get(m)[i][j]).sum::<f64>() / n).collect()).collect()
+        };
+        let skip = first.skip.as_ref().map(|_| MlpSkip { w: mean_matrix(&|m| &m.skip.as_ref().expect("checked above").w) });
+        let extrapolation = first.extrapolation.as_ref().map(|e| MlpExtrapolation {
+            lo: e.lo.clone(),
+            hi: e.hi.clone(),
+            slope: mean_matrix(&|m| &m.extrapolation.as_ref().expect("checked above").slope),
+        });
+        let map = MlpUndoMap { layers, skip, extrapolation, created: now_rfc3339(), ..first.clone() };
+        map.validate()?;
+        Ok(map)
+    }
+
     /// Hidden layer widths (empty for a single affine layer).
     pub fn hidden(&self) -> Vec<usize> {
         let n = self.layers.len().saturating_sub(1);

@@ -91,3 +91,97 @@ fn any_map_loads_a_linear_map_and_lifts_it() {
     assert!((y[0] - want[0]).abs() < 1e-12);
     assert!(MlpUndoMap::load(&p).unwrap_err().to_string().contains("expected `mlp`"));
 }
+
+fn tiny_residual() -> MlpUndoMap {
+    use crate::map_file::{MlpExtrapolation, MlpSkip};
+    tiny()
+        .with_skip(Some(MlpSkip { w: vec![vec![0.5, -1.0]] }))
+        .with_extrapolation(Some(MlpExtrapolation { lo: vec![-2.0, -1.0], hi: vec![4.0, 1.0], slope: vec![vec![2.0, -3.0]] }))
+}
+
+#[test]
+fn skip_and_extrapolation_round_trip_and_lift_as_documented() {
+    let dir = TempDir::new("mlp-residual");
+    let path = dir.path().join("m.json");
+    let m = tiny_residual();
+    m.save(&path).unwrap();
+    let any = AnyUndoMap::load(&path).unwrap();
+    assert_eq!(any, AnyUndoMap::Mlp(m.clone()));
+    // Inside the box, x = (3, 0): the plain network gives z = 6.125 from h0 = (1, 2); the
+    // skip adds 0.5 * 1 - 1.0 * 2 = -1.5, so z = 4.625 and y = 10 + 3 * 4.625 = 23.875.
+    assert_eq!(any.lift(&[3.0, 0.0]).unwrap(), vec![23.875]);
+    // x = (6, -3) is clamped to c = (4, -1): h0 = (1.5, 0), h1 = relu(1.5, 0.5, 1.25),
+    // z = 1.5 + 1 - 1.25 + 0.125 + 0.75 (skip) = 2.125, y = 10 + 3 * 2.125 = 16.375, and
+    // the tail adds 2 * (6 - 4) - 3 * (-3 + 1) = 10.
+    assert_eq!(any.lift(&[6.0, -3.0]).unwrap(), vec![26.375]);
+}
+
+#[test]
+fn map_files_without_skip_or_extrapolation_load_as_before() {
+    // A file written before those fields existed: no `skip`, no `extrapolation` key.
+    let dir = TempDir::new("mlp-old");
+    let mut v = serde_json::to_value(tiny()).unwrap();
+    assert!(v.get("skip").is_none() && v.get("extrapolation").is_none(), "absent parts are not written");
+    v["metadata"] = json!({"written by": "an older lumos"});
+    let p = dir.path().join("old.json");
+    std::fs::write(&p, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
+    let m = MlpUndoMap::load(&p).unwrap();
+    assert!(m.skip.is_none() && m.extrapolation.is_none());
+    assert_eq!(AnyUndoMap::load(&p).unwrap().lift(&[3.0, 0.0]).unwrap(), vec![28.375]);
+    let again = dir.path().join("again.json");
+    m.save(&again).unwrap();
+    let back: Value = serde_json::from_slice(&std::fs::read(&again).unwrap()).unwrap();
+    assert!(back.get("skip").is_none() && back.get("extrapolation").is_none());
+}
+
+#[test]
+fn invalid_skip_and_extrapolation_name_the_field() {
+    let dir = TempDir::new("mlp-residual-invalid");
+    let good = serde_json::to_value(tiny_residual()).unwrap();
+    let cases: Vec<(Box<dyn Fn(&mut Value)>, &str)> = vec![
+        (Box::new(|v| v["skip"]["w"] = json!([[1.0, 2.0], [3.0, 4.0]])), "skip.w` has 2 rows, expected d_s = 1"),
+        (Box::new(|v| v["skip"]["w"] = json!([[1.0]])), "skip.w` row 0 has 1 entries, expected d_t = 2"),
+        (Box::new(|v| v["extrapolation"]["lo"] = json!([0.0])), "extrapolation.lo` has 1 entries, expected d_t = 2"),
+        (Box::new(|v| v["extrapolation"]["hi"] = json!([-5.0, 1.0])), "extrapolation.hi` entry 0 is -5, below lo = -2"),
+        (Box::new(|v| v["extrapolation"]["slope"] = json!([[1.0, 2.0, 3.0]])), "extrapolation.slope` row 0 has 3 entries"),
+        (Box::new(|v| v["skip"]["extra"] = json!(1)), "unknown field `extra`"),
+    ];
+    for (mutate, want) in cases {
+        let mut v = good.clone();
+        mutate(&mut v);
+        let p = write(&dir, &v);
+        let e = AnyUndoMap::load(&p).unwrap_err().to_string();
+        assert!(e.contains(want) && e.contains("bad.json") && !e.contains('\n'), "want `{want}`, got: {e}");
+    }
+}
+
+#[test]
+fn an_ensemble_map_lifts_to_the_mean_of_its_members() {
+    let a = tiny_residual();
+    let mut b = tiny_residual();
+    b.layers[0].w[1] = vec![-0.5, 2.0];
+    b.layers[1].b = vec![-1.0];
+    b.skip.as_mut().unwrap().w = vec![vec![0.25, 0.0]];
+    b.extrapolation.as_mut().unwrap().slope = vec![vec![0.0, 1.0]];
+    // Two hidden layers too: the deeper one becomes block-diagonal.
+    let deep = |m: &MlpUndoMap, k: f64| {
+        let mut d = m.clone();
+        d.layers.insert(1, MlpLayer { w: vec![vec![1.0, -k, 0.5], vec![k, 1.0, -1.0]], b: vec![0.1, -0.2] });
+        d.layers[2] = MlpLayer { w: vec![vec![1.0, k]], b: vec![k] };
+        d
+    };
+    for (x, y) in [(a.clone(), b.clone()), (deep(&a, 0.5), deep(&b, -2.0))] {
+        let e = MlpUndoMap::ensemble(&[x.clone(), y.clone()]).unwrap();
+        assert_eq!(e.hidden(), x.hidden().iter().map(|w| 2 * w).collect::<Vec<_>>());
+        for p in [[3.0, 0.0], [6.0, -3.0], [-5.0, 0.25], [0.5, 0.5]] {
+            let want = (x.lift(&p).unwrap()[0] + y.lift(&p).unwrap()[0]) / 2.0;
+            let got = e.lift(&p).unwrap()[0];
+            assert!((got - want).abs() < 1e-12, "{p:?}: {got} vs {want}");
+        }
+    }
+    let mut other = b.clone();
+    other.extrapolation.as_mut().unwrap().hi = vec![5.0, 1.0];
+    let err = MlpUndoMap::ensemble(&[a.clone(), other]).unwrap_err().to_string();
+    assert!(err.contains("member 1 differs from member 0 in its skip or its box"), "{err}");
+    assert!(MlpUndoMap::ensemble(&[]).unwrap_err().to_string().contains("no members"));
+}
