@@ -243,6 +243,67 @@ def test_obs_dim_mismatch(tmp_path):
     assert "obs_dim" in line and "(8)" in line and "rotated-swimmer.json" in line
 
 
+def lifted_rel_error(task: str, m: dict) -> np.ndarray:
+    """Per-dimension RMS error of the map on fresh target observations (same seeds in both
+    roles, so the same states), over each source dimension's spread."""
+    from lumos_bridge.tasks import make_simulator
+    a, b = np.asarray(m["a"]), np.asarray(m["b"])
+    src = make_simulator(task, "source", 1)
+    tgt = make_simulator(task, "target", 1)
+    act = np.random.default_rng(5).uniform(src.act_low, src.act_high, (60, src.act_dim))
+    seeds = [(99, 7, 0, i) for i in range(16)]
+    phi_s, phi_t = src.open_loop(act, seeds, 60), tgt.open_loop(act, seeds, 60)
+    err = phi_t @ a.T + b - phi_s
+    return np.sqrt((err ** 2).mean(axis=(0, 1))) / phi_s.std(axis=(0, 1))
+
+
+def test_target_on_source_fits_fusion_from_a_short_horizon(tmp_path):
+    # --regress target-on-source solves for the forward map (18 unknowns per target row)
+    # and inverts it, so 24 equations are well-posed where the paper's direction has 171
+    # unknowns per row (it is then underdetermined and only its minimum-norm solution is
+    # left; on Fusion that happens to work too, both measured 0.041 here). 400 x 24 =
+    # 9,600 target samples.
+    out = tmp_path / "m.json"
+    r = calibrate_json("--task", "fusion-halfcheetah", "--rollouts", "400", "--horizon", "24",
+                       "--source-rollouts", "2000", "--seed", "3", "--sims", "2",
+                       "--regress", "target-on-source", "--out", str(out))
+    assert r["regress"] == "target-on-source" and r["forward_rank"] == 17
+    assert r["unknowns"] == 18 and r["rank"] == 18 and r["equations"] == 24
+    assert r["target_samples"] == 400 * 24
+    assert_balanced(r)
+    m = json.loads(out.read_text())
+    assert m["diagnostics"]["forward_rank"] == 17
+    rel = lifted_rel_error("fusion-halfcheetah", m)
+    assert rel.max() < 0.2, rel
+
+
+def test_a_checkpoint_is_refitted_in_the_other_direction_without_new_samples(tmp_path):
+    # The regression direction is a fit-only setting: --resume of a finished run refits
+    # the same samples, so the two directions can be compared on identical data.
+    ck, fwd, rev = tmp_path / "c.ck", tmp_path / "f.json", tmp_path / "r.json"
+    common = ["--task", "rotated-swimmer", "--rollouts", "500", "--source-rollouts", "4000",
+              "--horizon", "40", "--seed", "1"]
+    a = calibrate_json(*common, "--checkpoint", str(ck), "--out", str(fwd))
+    b = calibrate_json(*common, "--resume", str(ck), "--regress", "target-on-source", "--out", str(rev))
+    assert a["regress"] == "source-on-target" and "forward_rank" not in a
+    assert b["regress"] == "target-on-source" and b["forward_rank"] == 8
+    assert b["target_samples"] == a["target_samples"] == 500 * 40
+    assert b["carried_over"] is not None and b["sampling_s"] < a["sampling_s"] + 1.0
+    for r in (a, b):
+        assert r["undo_error_max"] < 0.3, r
+    assert json.loads(fwd.read_text())["a"] != json.loads(rev.read_text())["a"]
+
+
+def test_regress_errors_are_one_line(tmp_path):
+    line = one_line_error(lumos("calibrate", "--task", "polar-halfcheetah", "--method", "mlp",
+                                "--regress", "target-on-source"))
+    assert "--regress is for --method lin" in line
+    cfg = tmp_path / "c.json"
+    cfg.write_text('{"task": "rotated-swimmer", "regress": "sideways"}')
+    line = one_line_error(lumos("calibrate", "--config", str(cfg)))
+    assert "field `regress`" in line and "sideways" in line
+
+
 def test_unknown_config_key(tmp_path):
     cfg = tmp_path / "c.json"
     cfg.write_text('{"task": "rotated-swimmer", "rollout": 5}')

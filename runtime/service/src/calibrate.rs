@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
-use lumos_stats::fit::{fit_lin, undo_error_max, Equations, LinFit, LinFitOptions};
+use lumos_stats::fit::{fit_lin, undo_error_max, Equations, LinFit, LinFitOptions, Regress};
 use lumos_stats::map_file::UndoMap;
 use lumos_wire::Role;
 use serde::Serialize;
@@ -59,6 +59,9 @@ pub struct CalibrateConfig {
     pub affine: bool,
     /// Ridge penalty (0 = plain least squares, minimum-norm where rank-deficient).
     pub ridge: f64,
+    /// Which side of the feature-sum equations is regressed on which
+    /// (`lumos_stats::fit::Regress`; the paper's source-on-target by default).
+    pub regress: Regress,
     /// Rollouts per job chunk; `None` = chosen from the observation size.
     pub chunk_worlds: Option<usize>,
     /// Where the map is written.
@@ -244,6 +247,11 @@ pub struct CalibrationReport {
     pub affine: bool,
     /// Ridge penalty.
     pub ridge: f64,
+    /// `source-on-target` (the paper's) or `target-on-source`.
+    pub regress: String,
+    /// `target-on-source` only: rank of the fitted forward map (d_s when identified).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub forward_rank: Option<usize>,
     /// λ_min(Σ) of the regression's design.
     pub lambda_min: f64,
     /// λ_max(Σ).
@@ -361,6 +369,8 @@ impl CalibrationReport {
             actions: actions_name(cfg.actions).into(),
             affine: cfg.affine,
             ridge: cfg.ridge,
+            regress: cfg.regress.name().into(),
+            forward_rank: d.forward_rank,
             lambda_min: d.lambda_min,
             lambda_max: d.lambda_max,
             condition_number: d.condition_number,
@@ -656,7 +666,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
     progress.phase("fitting");
     let t_fit = Instant::now();
     let eq = sink.equations(cfg.sequences, d_s, d_t, cfg.affine)?;
-    let opts = LinFitOptions { affine: cfg.affine, ridge: cfg.ridge, ..LinFitOptions::default() };
+    let opts = LinFitOptions { affine: cfg.affine, ridge: cfg.ridge, regress: cfg.regress, ..LinFitOptions::default() };
     let fit = fit_lin(&eq, &opts).map_err(|e| CalibrateError::Fit(e.to_string()))?;
     let fit_s = t_fit.elapsed().as_secs_f64();
 

@@ -11,6 +11,15 @@
 //! rank-deficient. That is an expected situation, not an error: in the Fusion tasks the
 //! target features span only a `d_s`-dimensional subspace of `R^{d_t}`. What the data does
 //! identify is described by [`LinFit::row_space`] and measured by [`undo_error_max`].
+//!
+//! [`Regress::TargetOnSource`] solves the same equations the other way round: the forward
+//! map `psihat^T_h ~= M psibar^S_h (+ h c)` by least squares on the design `Z` (rows
+//! `psibar^S_h`, plus `h`), then `A = M^+`, `b = -A c`. The target sums are the noisy side
+//! (few expensive rollouts) and the source sums the nearly exact side (many free ones);
+//! least squares is unbiased for noise in the response but shrinks the slope for noise in
+//! the regressor (errors in variables), so this direction puts the target noise where it
+//! does no systematic harm. It also needs only `d_s + 1` equations instead of `d_t + 1`,
+//! which for the Fusion tasks (`d_t = 10 d_s`) is a tenth of the horizon.
 
 use faer::Mat;
 use serde::{Deserialize, Serialize};
@@ -25,6 +34,9 @@ pub struct LinFitOptions {
     pub ridge: f64,
     /// Singular values `<= rcond * s_max` count as zero; in `[0, 1)`.
     pub rcond: f64,
+    /// Which side of the equations is regressed on which (the paper's is the default).
+    #[serde(default)]
+    pub regress: Regress,
 }
 
 impl Default for LinFitOptions {
@@ -33,6 +45,38 @@ impl Default for LinFitOptions {
             affine: false,
             ridge: 0.0,
             rcond: 1e-10,
+            regress: Regress::SourceOnTarget,
+        }
+    }
+}
+
+/// The direction of the least-squares regression in [`fit_lin`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Regress {
+    /// The paper's: `psibar^S_h` on `psihat^T_h`, which gives the undo map directly.
+    #[default]
+    SourceOnTarget,
+    /// `psihat^T_h` on `psibar^S_h` (the forward map `M`, `c`), then `A = M^+`,
+    /// `b = -A c`; see the [module docs](self).
+    TargetOnSource,
+}
+
+impl Regress {
+    /// The flag spelling: `source-on-target` or `target-on-source`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Regress::SourceOnTarget => "source-on-target",
+            Regress::TargetOnSource => "target-on-source",
+        }
+    }
+
+    /// Parses [`Regress::name`]'s spelling.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "source-on-target" => Some(Regress::SourceOnTarget),
+            "target-on-source" => Some(Regress::TargetOnSource),
+            _ => None,
         }
     }
 }
@@ -290,6 +334,12 @@ pub struct FitDiagnostics {
     pub rcond: f64,
     /// All `min(N, p)` singular values of `X`, largest first.
     pub singular_values: Vec<f64>,
+    /// [`Regress::TargetOnSource`] only: the numerical rank of the fitted forward map `M`
+    /// (`d_s` when the target observations determine the source ones). In that mode the
+    /// fields above describe the regression actually solved: `Z` (source sums) stands for
+    /// `X`, and `p = d_s (+1)`; the residuals are still those of the undo equations.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub forward_rank: Option<usize>,
 }
 
 /// JSON has no infinity, and serde_json would write `null` and then fail to read it back;
@@ -457,25 +507,21 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
 
     let x = Mat::<f64>::from_fn(n, p, |i, j| eq.x[i * p + j]);
     let y = Mat::<f64>::from_fn(n, d_s, |i, j| eq.y[i * d_s + j]);
-    let svd = x
-        .thin_svd()
-        .map_err(|_| FitError::SvdNoConvergence { rows: n, cols: p })?;
-    let s: Vec<f64> = svd.S().column_vector().iter().copied().collect();
-    let s_max = s.first().copied().unwrap_or(0.0);
-    let cutoff = opts.rcond * s_max;
-    // Sorted largest first, so the kept values are a prefix.
-    let rank = s.iter().take_while(|&&v| v > cutoff && v > 0.0).count();
-
-    let u_r = svd.U().subcols(0, rank);
-    let v_r = svd.V().subcols(0, rank);
-    let mut coef = u_r.transpose() * y.as_ref();
-    for (i, &si) in s.iter().take(rank).enumerate() {
-        let f = si / (si * si + opts.ridge);
-        for j in 0..d_s {
-            coef[(i, j)] *= f;
+    let xs = Svd::of(&x, opts.rcond)?;
+    // `w` is the p x d_s solution of `Y ~= X W` in both directions; `reg` is the SVD of
+    // the regression actually solved, for the diagnostics.
+    let (w, reg, forward_rank) = match opts.regress {
+        Regress::SourceOnTarget => (xs.solve(&y, opts.ridge), None, None),
+        Regress::TargetOnSource => {
+            let q = d_s + usize::from(eq.affine);
+            let z = Mat::<f64>::from_fn(n, q, |i, j| if j < d_s { eq.y[i * d_s + j] } else { eq.x[i * p + d_t] });
+            let t = Mat::<f64>::from_fn(n, d_t, |i, j| eq.x[i * p + j]);
+            let zs = Svd::of(&z, opts.rcond)?;
+            let forward = zs.solve(&t, opts.ridge); // q x d_t: psi^T_h = M psi^S_h (+ h c)
+            let (w, rank_m) = invert_forward(&forward, d_s, d_t, eq.affine, opts.rcond)?;
+            (w, Some((zs, q)), Some(rank_m))
         }
-    }
-    let w = v_r * coef.as_ref();
+    };
 
     let pred = x.as_ref() * w.as_ref();
     let (mut sq, mut residual_max) = (0.0f64, 0.0f64);
@@ -489,9 +535,14 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
     let residual_rms = (sq / (n * d_s) as f64).sqrt();
 
     let nf = n as f64;
+    let (s, rank, cols) = match &reg {
+        None => (&xs.s, xs.rank, p),
+        Some((zs, q)) => (&zs.s, zs.rank, *q),
+    };
+    let s_max = s.first().copied().unwrap_or(0.0);
     let lambda_max = s_max * s_max / nf;
-    let lambda_min = if n < p { 0.0 } else { s[p - 1] * s[p - 1] / nf };
-    let condition_number = if rank < p {
+    let lambda_min = if n < cols { 0.0 } else { s[cols - 1] * s[cols - 1] / nf };
+    let condition_number = if rank < cols {
         f64::INFINITY
     } else {
         lambda_max / lambda_min
@@ -503,8 +554,8 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
         .collect();
     let b = eq.affine.then(|| (0..d_s).map(|i| w[(d_t, i)]).collect());
     let basis = (0..p)
-        .flat_map(|i| (0..rank).map(move |k| (i, k)))
-        .map(|(i, k)| v_r[(i, k)])
+        .flat_map(|i| (0..xs.rank).map(move |k| (i, k)))
+        .map(|(i, k)| xs.v[(i, k)])
         .collect();
 
     Ok(LinFit {
@@ -515,24 +566,94 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
         diagnostics: FitDiagnostics {
             equations: n,
             jobs: eq.jobs,
-            unknowns_per_row: p,
+            unknowns_per_row: cols,
             lambda_min,
             lambda_max,
             condition_number,
             rank,
-            underdetermined: n < p,
+            underdetermined: n < cols,
             residual_rms,
             residual_max,
             ridge: opts.ridge,
             rcond: opts.rcond,
-            singular_values: s,
+            singular_values: s.clone(),
+            forward_rank,
         },
         row_space: RowSpace {
             dim: p,
-            rank,
+            rank: xs.rank,
             basis,
         },
     })
+}
+
+/// A thin SVD with the singular values above `rcond * s_max` counted as the rank.
+struct Svd {
+    /// Left singular vectors of the kept values (rows x rank).
+    u: Mat<f64>,
+    /// Right singular vectors of the kept values (cols x rank).
+    v: Mat<f64>,
+    /// All `min(rows, cols)` singular values, largest first.
+    s: Vec<f64>,
+    rank: usize,
+}
+
+impl Svd {
+    fn of(x: &Mat<f64>, rcond: f64) -> Result<Self, FitError> {
+        let (rows, cols) = (x.nrows(), x.ncols());
+        let svd = x.thin_svd().map_err(|_| FitError::SvdNoConvergence { rows, cols })?;
+        let s: Vec<f64> = svd.S().column_vector().iter().copied().collect();
+        let cutoff = rcond * s.first().copied().unwrap_or(0.0);
+        // Sorted largest first, so the kept values are a prefix.
+        let rank = s.iter().take_while(|&&v| v > cutoff && v > 0.0).count();
+        Ok(Self {
+            u: svd.U().subcols(0, rank).to_owned(),
+            v: svd.V().subcols(0, rank).to_owned(),
+            s,
+            rank,
+        })
+    }
+
+    /// `V diag(s / (s^2 + ridge)) U^T y`: least squares (minimum norm where the matrix
+    /// is rank-deficient), or ridge regression.
+    fn solve(&self, y: &Mat<f64>, ridge: f64) -> Mat<f64> {
+        let mut coef = self.u.transpose() * y.as_ref();
+        for (i, &si) in self.s.iter().take(self.rank).enumerate() {
+            let f = si / (si * si + ridge);
+            for j in 0..coef.ncols() {
+                coef[(i, j)] *= f;
+            }
+        }
+        self.v.as_ref() * coef.as_ref()
+    }
+}
+
+/// From the forward fit (`q x d_t`, rows: the coefficients of `psi^S` components, then of
+/// `h`) to the undo map in the p x d_s layout of the source-on-target solution:
+/// `A = M^+` (singular values of `M` below `rcond * s_max` dropped), `b = -A c`. Returns
+/// it with the rank of `M`.
+fn invert_forward(forward: &Mat<f64>, d_s: usize, d_t: usize, affine: bool, rcond: f64) -> Result<(Mat<f64>, usize), FitError> {
+    let m = Mat::<f64>::from_fn(d_t, d_s, |i, j| forward[(j, i)]);
+    let ms = Svd::of(&m, rcond)?;
+    // M^+ = V diag(1/s) U^T, d_s x d_t; W wants its transpose (d_t x d_s) on top.
+    let mut u_scaled = ms.u.clone();
+    for k in 0..ms.rank {
+        let inv = 1.0 / ms.s[k];
+        for i in 0..d_t {
+            u_scaled[(i, k)] *= inv;
+        }
+    }
+    let a_t = u_scaled.as_ref() * ms.v.transpose(); // (M^+)^T, d_t x d_s
+    let p = d_t + usize::from(affine);
+    let w = Mat::<f64>::from_fn(p, d_s, |i, j| {
+        if i < d_t {
+            a_t[(i, j)]
+        } else {
+            // b_j = -(A c)_j = -sum_k A[j, k] c_k
+            -(0..d_t).map(|k| a_t[(k, j)] * forward[(d_s, k)]).sum::<f64>()
+        }
+    });
+    Ok((w, ms.rank))
 }
 
 /// How far an estimated undo map is from a reference one (e.g. the ground truth known

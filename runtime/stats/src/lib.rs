@@ -30,7 +30,7 @@ pub use bound::{jackknife_max_bound, student_t_quantile, BoundError, MaxErrorBou
 pub use criterion::{score, Criterion, Score};
 pub use fit::{
     fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit,
-    LinFitOptions, RowSpace, UndoError,
+    LinFitOptions, Regress, RowSpace, UndoError,
 };
 pub use map_file::{AnyUndoMap, MapFileError, MlpExtrapolation, MlpLayer, MlpSkip, MlpTraining, MlpUndoMap, Normalisation, Undo, UndoMap};
 

@@ -304,15 +304,27 @@ impl UndoMap {
             }
             (None, false) => {}
         }
-        let p = self.d_t + usize::from(self.affine);
+        // A target-on-source fit (it has a forward_rank) solved for d_s (+1) unknowns.
+        let (p, what) = match self.diagnostics.forward_rank {
+            None => (self.d_t + usize::from(self.affine), "d_t + affine"),
+            Some(_) => (self.d_s + usize::from(self.affine), "d_s + affine (a target-on-source fit)"),
+        };
         if self.diagnostics.unknowns_per_row != p {
             return Err(problem(
                 "diagnostics.unknowns_per_row",
                 format!(
-                    "is {}, expected d_t + affine = {p}",
+                    "is {}, expected {what} = {p}",
                     self.diagnostics.unknowns_per_row
                 ),
             ));
+        }
+        if let Some(r) = self.diagnostics.forward_rank {
+            if r > self.d_s {
+                return Err(problem(
+                    "diagnostics.forward_rank",
+                    format!("is {r}, more than d_s = {}", self.d_s),
+                ));
+            }
         }
         Ok(())
     }

@@ -8,6 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use lumos_service::actions::ActionPlan;
 use lumos_service::design::DesignConfig;
 use lumos_stats::criterion::Criterion;
+use lumos_stats::fit::Regress;
 use lumos_service::calibrate::{calibrate, CalibrateConfig, CalibrationReport, Progress, ProgressState};
 use lumos_service::project::Project;
 use serde::Deserialize;
@@ -79,6 +80,12 @@ pub struct Args {
     /// Ridge penalty (default 0).
     #[arg(long)]
     ridge: Option<f64>,
+    /// Regression direction: `source-on-target` (the paper's: source sums on target sums)
+    /// or `target-on-source` (target sums on the nearly noise-free source sums, then the
+    /// fitted forward map is inverted; unbiased for noisy target sums, and it needs only
+    /// d_S + 1 equations) [default: source-on-target].
+    #[arg(long, value_parser = ["source-on-target", "target-on-source"])]
+    regress: Option<String>,
     /// Rollouts per job chunk.
     #[arg(long)]
     chunk_worlds: Option<usize>,
@@ -144,6 +151,7 @@ struct FileConfig {
     design_rollouts: Option<u64>,
     affine: Option<bool>,
     ridge: Option<f64>,
+    regress: Option<String>,
     chunk_worlds: Option<usize>,
     out: Option<PathBuf>,
     checkpoint: Option<PathBuf>,
@@ -199,6 +207,13 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         anyhow::bail!("invalid configuration: --actions design is for --method lin (its criterion is LUMOS-LIN's design matrix)");
     }
     let design = design_config(args, &design_file, actions)?;
+    if mlp.is_some() && (args.regress.is_some() || file.regress.is_some()) {
+        anyhow::bail!("invalid configuration: --regress is for --method lin (the MLP is trained on eq. 9's loss)");
+    }
+    let regress = match args.regress.clone().or(file.regress.clone()) {
+        None => Regress::SourceOnTarget,
+        Some(r) => Regress::parse(&r).ok_or_else(|| anyhow::anyhow!("config: field `regress` must be \"source-on-target\" or \"target-on-source\", got \"{r}\""))?,
+    };
     let target_env = args.target_env.clone().or(file.target_env);
     let checkpoint_secs = args.checkpoint_secs.or(file.checkpoint_secs).unwrap_or(30.0);
     if !(checkpoint_secs > 0.0 && checkpoint_secs <= 86_400.0) {
@@ -224,6 +239,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         design,
         affine: if args.no_affine { false } else { file.affine.unwrap_or(true) },
         ridge: args.ridge.or(file.ridge).unwrap_or(0.0),
+        regress,
         chunk_worlds: args.chunk_worlds.or(file.chunk_worlds),
         out: args.out.clone().or(file.out).unwrap_or_else(|| project.models().join("maps").join(format!("{label}.json"))),
         stall_timeout: Duration::from_secs(120),
@@ -274,7 +290,7 @@ fn fmt_opt(v: Option<f64>) -> String {
 fn print_table(r: &CalibrationReport) {
     let rows: Vec<(&str, String)> = vec![
         ("task", format!("{} (source {})", r.task, r.source)),
-        ("method", format!("{} ({} actions, affine {}, ridge {})", r.method, r.actions, r.affine, r.ridge)),
+        ("method", format!("{} ({} actions, affine {}, ridge {}, regress {})", r.method, r.actions, r.affine, r.ridge, r.regress)),
         ("dimensions", format!("d_T {} -> d_S {}, horizon {}, sequences {}", r.d_t, r.d_s, r.horizon, r.sequences)),
         ("target samples", format!("{} ({} rollouts)", r.target_samples, r.target_rollouts)),
         ("source samples", format!("{}", r.source_samples)),

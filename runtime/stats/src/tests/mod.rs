@@ -5,3 +5,4 @@ mod map_file;
 mod util;
 mod map_file_mlp;
 mod criterion;
+mod regress;
