@@ -1,4 +1,4 @@
-use super::util::{matmul, max_abs_diff, solve, transpose, Rng};
+use super::util::{matmul, max_abs_diff, random_feature_sums, solve, transpose, Rng};
 use crate::fit::{
     fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit,
     LinFitOptions,
@@ -25,16 +25,6 @@ fn source_sums(psi_t: &[f64], a: &[f64], b: Option<&[f64]>, d_s: usize, d_t: usi
     psi_s
 }
 
-/// Cumulative sums of random per-step features, as a real job's feature sums are.
-fn random_feature_sums(rng: &mut Rng, h_len: usize, dim: usize) -> Vec<f64> {
-    let mut out = rng.sym_vec(h_len * dim);
-    for h in 1..h_len {
-        for k in 0..dim {
-            out[h * dim + k] += out[(h - 1) * dim + k];
-        }
-    }
-    out
-}
 
 #[test]
 fn recovers_a_linear_map_exactly() {

@@ -64,13 +64,7 @@ fn invalid_mlp_maps_name_the_field() {
         (Box::new(|v| { v.as_object_mut().unwrap().remove("kind"); }), "kind` is missing"),
         (Box::new(|v| v["surprise"] = json!(1)), "unknown field `surprise`"),
     ];
-    for (mutate, want) in cases {
-        let mut v = good.clone();
-        mutate(&mut v);
-        let p = write(&dir, &v);
-        let e = AnyUndoMap::load(&p).unwrap_err().to_string();
-        assert!(e.contains(want) && e.contains("bad.json") && !e.contains('\n'), "want `{want}`, got: {e}");
-    }
+    assert_each_mutation_is_named(&dir, &good, cases);
     let p = write(&dir, &json!([1, 2]));
     assert!(AnyUndoMap::load(&p).unwrap_err().to_string().contains("not a JSON object"));
 }
@@ -146,13 +140,7 @@ fn invalid_skip_and_extrapolation_name_the_field() {
         (Box::new(|v| v["extrapolation"]["slope"] = json!([[1.0, 2.0, 3.0]])), "extrapolation.slope` row 0 has 3 entries"),
         (Box::new(|v| v["skip"]["extra"] = json!(1)), "unknown field `extra`"),
     ];
-    for (mutate, want) in cases {
-        let mut v = good.clone();
-        mutate(&mut v);
-        let p = write(&dir, &v);
-        let e = AnyUndoMap::load(&p).unwrap_err().to_string();
-        assert!(e.contains(want) && e.contains("bad.json") && !e.contains('\n'), "want `{want}`, got: {e}");
-    }
+    assert_each_mutation_is_named(&dir, &good, cases);
 }
 
 #[test]
@@ -184,4 +172,15 @@ fn an_ensemble_map_lifts_to_the_mean_of_its_members() {
     let err = MlpUndoMap::ensemble(&[a.clone(), other]).unwrap_err().to_string();
     assert!(err.contains("member 1 differs from member 0 in its skip or its box"), "{err}");
     assert!(MlpUndoMap::ensemble(&[]).unwrap_err().to_string().contains("no members"));
+}
+
+/// Each mutation of the good map file is refused with a one-line error naming the field.
+fn assert_each_mutation_is_named(dir: &TempDir, good: &Value, cases: Vec<(Box<dyn Fn(&mut Value)>, &str)>) {
+    for (mutate, want) in cases {
+        let mut v = good.clone();
+        mutate(&mut v);
+        let p = write(dir, &v);
+        let e = AnyUndoMap::load(&p).unwrap_err().to_string();
+        assert!(e.contains(want) && e.contains("bad.json") && !e.contains('\n'), "want `{want}`, got: {e}");
+    }
 }

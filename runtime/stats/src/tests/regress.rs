@@ -5,23 +5,13 @@
 //! zero (errors in variables) and the reverse one is not; on a Fusion design the reverse
 //! one needs d_s + 1 equations instead of d_t + 1.
 
-use super::util::{matmul, transpose, Rng};
+use super::util::{matmul, random_feature_sums as sums, transpose, Rng};
 use crate::fit::{fit_lin, undo_error_max, Equations, FitDiagnostics, LinFitOptions, Regress};
 
 fn opts(affine: bool, regress: Regress) -> LinFitOptions {
     LinFitOptions { affine, regress, ..LinFitOptions::default() }
 }
 
-/// Cumulative sums of random per-step features (H x dim), as a job's feature sums are.
-fn sums(rng: &mut Rng, h_len: usize, dim: usize) -> Vec<f64> {
-    let mut out = rng.sym_vec(h_len * dim);
-    for h in 1..h_len {
-        for k in 0..dim {
-            out[h * dim + k] += out[(h - 1) * dim + k];
-        }
-    }
-    out
-}
 
 /// A random well-conditioned d x d forward map (identity plus a perturbation) and offset.
 fn forward_map(rng: &mut Rng, d_t: usize, d_s: usize) -> (Vec<f64>, Vec<f64>) {

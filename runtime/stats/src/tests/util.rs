@@ -141,3 +141,14 @@ impl Drop for TempDir {
         let _ = std::fs::remove_dir_all(&self.0);
     }
 }
+
+/// Cumulative sums of random per-step features, as a real job's feature sums are.
+pub fn random_feature_sums(rng: &mut Rng, h_len: usize, dim: usize) -> Vec<f64> {
+    let mut out = rng.sym_vec(h_len * dim);
+    for h in 1..h_len {
+        for k in 0..dim {
+            out[h * dim + k] += out[(h - 1) * dim + k];
+        }
+    }
+    out
+}
