@@ -129,6 +129,20 @@ def test_source_anchored_sequences_from_the_shipped_policy(tmp_path):
     assert_balanced(r)
 
 
+def test_many_source_anchored_sequences_do_not_deadlock(tmp_path):
+    # 300 policy rollouts over 2 simulators: the runtime keeps a few in flight per simulator
+    # (sending all at once deadlocked from ~24 sequences on: the job service's back-pressure
+    # against a simulator blocked on answers nobody read). Each sequence is its own
+    # policy rollout (distinct seeds), so the sequences differ.
+    out = tmp_path / "m.json"
+    r = calibrate_json("--task", "rotated-swimmer", "--actions", "source", "--sequences", "300",
+                       "--rollouts", "2", "--source-rollouts", "2", "--horizon", "6", "--sims", "2",
+                       "--out", str(out), timeout=180)
+    assert r["actions"] == "source" and r["sequences"] == 300
+    assert r["target_samples"] == 300 * 2 * 6
+    assert_balanced(r)
+
+
 def _models_copy(tmp_path: Path, policy_bytes: bytes | None) -> dict:
     models = tmp_path / "models"
     shutil.copytree(ROOT / "models/tasks", models / "tasks")

@@ -601,19 +601,28 @@ impl Session {
     pub fn policy_sequences(&mut self, count: usize, horizon: usize) -> Result<Vec<Vec<f32>>, CalibrateError> {
         // Rollout index u32::MAX keeps the policy's initial state apart from every open-loop rollout's.
         const POLICY_ROLLOUT: u64 = u32::MAX as u64;
+        // A bounded number of jobs in flight per simulator: sending all of them at once
+        // blocks (the job service delivers with back-pressure) while the simulator blocks on
+        // its answers that nobody reads, a deadlock from ~OBS_BUFFER + JOB_BUFFER jobs on.
+        const MAX_INFLIGHT: usize = 4;
         let live: Vec<usize> = (0..self.cfg.sims).filter(|s| self.alive[*s]).collect();
-        for job in 0..count {
-            let sim = live[job % live.len()];
-            let h = self.job_header(JobKind::PolicyRollout, Role::Source, sim, job, u64::MAX - job as u64, POLICY_ROLLOUT, 1, horizon as u32);
-            self.transport.send_job(sim, h, &[])?;
-        }
+        let sim_of = |job: usize| live[job % live.len()];
+        let mut in_flight = vec![0usize; self.cfg.sims];
+        let mut next = 0usize;
         let act_dim = self.task.act_dim;
         let mut out: Vec<Option<Vec<f32>>> = vec![None; count];
-        let started = Instant::now();
+        let mut last_progress = Instant::now();
         while out.iter().any(Option::is_none) {
+            while next < count && in_flight[sim_of(next)] < MAX_INFLIGHT {
+                let sim = sim_of(next);
+                let h = self.job_header(JobKind::PolicyRollout, Role::Source, sim, next, u64::MAX - next as u64, POLICY_ROLLOUT, 1, horizon as u32);
+                self.transport.send_job(sim, h, &[])?;
+                in_flight[sim] += 1;
+                next += 1;
+            }
             let Some(sample) = self.transport.receive()? else {
                 self.fleet.check_alive()?;
-                if started.elapsed() > self.cfg.stall_timeout {
+                if last_progress.elapsed() > self.cfg.stall_timeout {
                     return Err(CalibrateError::Stalled { seconds: self.cfg.stall_timeout.as_secs_f64(), done: out.iter().flatten().count(), total: count });
                 }
                 std::thread::sleep(Duration::from_millis(1));
@@ -635,7 +644,10 @@ impl Session {
                     if p.iter().any(|x| !x.is_finite()) {
                         return Err(CalibrateError::Simulator { sim: h.sim_id, message: format!("source policy produced non-finite actions for sequence {job}") });
                     }
-                    out[job] = Some(p.to_vec());
+                    if out[job].replace(p.to_vec()).is_none() {
+                        in_flight[sim_of(job)] -= 1;
+                        last_progress = Instant::now();
+                    }
                 }
                 Some(BatchKind::Error) => return Err(CalibrateError::Simulator { sim: h.sim_id, message: read_error_message(&h, sample.payload()) }),
                 _ => {}
