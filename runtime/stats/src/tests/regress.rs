@@ -34,12 +34,13 @@ fn target_sums(psi_s: &[f64], m: &[f64], c: &[f64], d_s: usize, d_t: usize) -> V
     t
 }
 
-/// The true undo of a square forward map: A* = M^-1, b* = -M^-1 c (by fitting exact data).
-fn exact_equations(rng: &mut Rng, m: &[f64], c: &[f64], d: usize, jobs: usize, h_len: usize) -> Equations {
-    let mut eq = Equations::new(d, d, true);
+/// Noise-free equations of `jobs` random jobs of `h_len` steps seen through the forward map
+/// `(m, c)` (d_t x d_s): the source sums and their exact target images.
+fn exact_equations(rng: &mut Rng, m: &[f64], c: &[f64], d_s: usize, d_t: usize, jobs: usize, h_len: usize) -> Equations {
+    let mut eq = Equations::new(d_s, d_t, true);
     for _ in 0..jobs {
-        let s = sums(rng, h_len, d);
-        eq.push_job(&s, &target_sums(&s, m, c, d, d)).unwrap();
+        let s = sums(rng, h_len, d_s);
+        eq.push_job(&s, &target_sums(&s, m, c, d_s, d_t)).unwrap();
     }
     eq
 }
@@ -49,7 +50,7 @@ fn both_directions_agree_on_exact_data() {
     let mut rng = Rng::new(11);
     let d = 4;
     let (m, c) = forward_map(&mut rng, d, d);
-    let eq = exact_equations(&mut rng, &m, &c, d, 3, 8);
+    let eq = exact_equations(&mut rng, &m, &c, d, d, 3, 8);
     let fwd = fit_lin(&eq, &opts(true, Regress::SourceOnTarget)).unwrap();
     let rev = fit_lin(&eq, &opts(true, Regress::TargetOnSource)).unwrap();
     for (x, y) in fwd.a.iter().zip(&rev.a) {
@@ -82,7 +83,7 @@ fn noise_on_the_target_side_biases_only_the_papers_direction() {
     for trial in 0..30 {
         let mut rng = Rng::new(100 + trial);
         let (m, c) = forward_map(&mut rng, d, d);
-        let truth = fit_lin(&exact_equations(&mut rng, &m, &c, d, 2, 10), &opts(true, Regress::SourceOnTarget)).unwrap();
+        let truth = fit_lin(&exact_equations(&mut rng, &m, &c, d, d, 2, 10), &opts(true, Regress::SourceOnTarget)).unwrap();
         let mut eq = Equations::new(d, d, true);
         for _ in 0..20 {
             let s = sums(&mut rng, 10, d);
@@ -100,15 +101,13 @@ fn noise_on_the_target_side_biases_only_the_papers_direction() {
 
 #[test]
 fn fusion_needs_only_d_s_plus_one_equations() {
-    // d_t = 4 d_s sensors of d_s coordinates: 10 equations identify the forward map (11
-    // unknowns per target row would not be enough for the paper's direction with
-    // d_t + 1 = 21 unknowns per source row).
+    // d_t = 4 d_s sensors of d_s coordinates: 10 equations identify the forward map
+    // (d_s + 1 = 6 unknowns per target row), while the paper's direction has d_t + 1 = 21
+    // unknowns per source row and is underdetermined.
     let (d_s, d_t) = (5, 20);
     let mut rng = Rng::new(7);
     let (m, c) = forward_map(&mut rng, d_t, d_s);
-    let mut eq = Equations::new(d_s, d_t, true);
-    let s = sums(&mut rng, 10, d_s);
-    eq.push_job(&s, &target_sums(&s, &m, &c, d_s, d_t)).unwrap();
+    let eq = exact_equations(&mut rng, &m, &c, d_s, d_t, 1, 10);
     let rev = fit_lin(&eq, &opts(true, Regress::TargetOnSource)).unwrap();
     assert!(!rev.diagnostics.underdetermined && rev.diagnostics.forward_rank == Some(d_s));
     assert!(fit_lin(&eq, &opts(true, Regress::SourceOnTarget)).unwrap().diagnostics.underdetermined);
@@ -131,9 +130,7 @@ fn a_forward_map_that_loses_a_coordinate_reports_its_rank() {
     let (d_s, d_t) = (2, 2);
     let m = vec![1.0, 1.0, 1.0, 1.0];
     let mut rng = Rng::new(3);
-    let mut eq = Equations::new(d_s, d_t, true);
-    let s = sums(&mut rng, 6, d_s);
-    eq.push_job(&s, &target_sums(&s, &m, &[0.0, 0.0], d_s, d_t)).unwrap();
+    let eq = exact_equations(&mut rng, &m, &[0.0, 0.0], d_s, d_t, 1, 6);
     let rev = fit_lin(&eq, &opts(true, Regress::TargetOnSource)).unwrap();
     assert_eq!(rev.diagnostics.forward_rank, Some(1));
     assert!(rev.a.iter().all(|v| v.is_finite()));
@@ -147,7 +144,7 @@ fn options_and_diagnostics_without_the_new_fields_still_load() {
     assert_eq!(o.regress, Regress::TargetOnSource);
     let mut rng = Rng::new(5);
     let (m, c) = forward_map(&mut rng, 2, 2);
-    let eq = exact_equations(&mut rng, &m, &c, 2, 1, 6);
+    let eq = exact_equations(&mut rng, &m, &c, 2, 2, 1, 6);
     for regress in [Regress::SourceOnTarget, Regress::TargetOnSource] {
         let d = fit_lin(&eq, &opts(true, regress)).unwrap().diagnostics;
         let json = serde_json::to_string(&d).unwrap();
@@ -167,9 +164,7 @@ fn a_target_on_source_map_file_round_trips_and_is_checked() {
     let (d_s, d_t) = (3, 9);
     let mut rng = Rng::new(21);
     let (m, c) = forward_map(&mut rng, d_t, d_s);
-    let mut eq = Equations::new(d_s, d_t, true);
-    let s = sums(&mut rng, 6, d_s);
-    eq.push_job(&s, &target_sums(&s, &m, &c, d_s, d_t)).unwrap();
+    let eq = exact_equations(&mut rng, &m, &c, d_s, d_t, 1, 6);
     let fit = fit_lin(&eq, &opts(true, Regress::TargetOnSource)).unwrap();
     let map = UndoMap::from_fit("fusion-x", "X-v5", &fit, 60, serde_json::json!({}));
     let dir = TempDir::new("regress");
