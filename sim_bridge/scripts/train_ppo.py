@@ -74,6 +74,14 @@ class Args:
     """free text stored in metadata.json (e.g. why this checkpoint was exported)"""
     smoke: bool = False
     """tiny end-to-end run: 1024 steps, 1 eval episode, no checkpoints"""
+    variant: str = "zoo"
+    """hyperparameter set: "zoo" (the task's rl-baselines3-zoo settings) or one of VARIANTS[task]"""
+    n_envs: int = 0
+    """parallel envs (0: the variant's); n_steps is rescaled so each update sees as many samples"""
+    vec: str = "dummy"
+    """"dummy" (envs stepped in this process) or "subproc" (one process per env)"""
+    device: str = "cpu"
+    """torch device for the PPO update ("cpu", "cuda", "auto")"""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -84,11 +92,18 @@ def parse_args(argv: list[str] | None = None) -> Args:
             p.add_argument(flag, action="store_true", default=f.default)
         elif f.name == "task":
             p.add_argument(flag, choices=TASKS, default=f.default)
+        elif f.name == "vec":
+            p.add_argument(flag, choices=("dummy", "subproc"), default=f.default)
         elif f.type in ("int", int):
             p.add_argument(flag, type=lambda s: int(float(s)), default=f.default)
         else:
             p.add_argument(flag, type=str, default=f.default)
     args = Args(**vars(p.parse_args(argv)))
+    if args.variant != "zoo" and args.variant not in VARIANTS.get(args.task, {}):
+        known = ", ".join(["zoo", *VARIANTS.get(args.task, {})])
+        p.error(f"--variant {args.variant!r} is not defined for task {args.task} (known: {known})")
+    if args.n_envs < 0:
+        p.error(f"--n-envs must be >= 0, got {args.n_envs}")
     if args.smoke:
         args.total_timesteps = min(args.total_timesteps, 1024)
         args.eval_episodes = min(args.eval_episodes, 1)
@@ -161,6 +176,55 @@ TASK_CONFIGS: dict[str, dict[str, Any]] = {
         obs_indices=[1, 3],  # keep pole angle, pole angular velocity
     ),
 }
+
+
+# Beyond the zoo: named variants for tasks whose zoo settings miss the quality bar.
+# Each entry overrides keys of TASK_CONFIGS[task]; "ppo" entries update the zoo's dict,
+# "lr_schedule": "linear" anneals learning_rate to 0 over the run. Ant-v5 with the zoo's
+# settings plateaus at 300-470 over two seeds (docs/POLICIES.md): its surviving episodes
+# stand still and its moving ones hop over healthy_z 1.0. The variants lower the initial
+# action noise, which is what the zoo does for its tuned MuJoCo tasks.
+VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
+    "ant": {
+        # SB3 defaults, but the tuned tasks' policy: log_std -2, no orthogonal init, ReLU 256x256
+        "lowstd": dict(n_envs=8, ppo=dict(n_steps=256), policy_kwargs=ZOO_POLICY_KWARGS),
+        # the HalfCheetah zoo set as a whole, applied to Ant
+        "hc": dict(n_envs=1, ppo=dict(TASK_CONFIGS["halfcheetah"]["ppo"]), policy_kwargs=ZOO_POLICY_KWARGS),
+        # Tianshou's MuJoCo PPO benchmark settings (Ant-v3 3258 at 1M): 64x64 tanh, log_std
+        # -0.5, value coefficient 0.25, 16 envs x 128 steps, learning rate annealed to 0
+        "tianshou": dict(n_envs=16, ppo=dict(n_steps=128, vf_coef=0.25, max_grad_norm=0.5),
+                         policy_kwargs=dict(log_std_init=-0.5), lr_schedule="linear"),
+        # the same with the tuned tasks' 256x256 ReLU policy and log_std -1
+        "tianshou-256": dict(n_envs=16, ppo=dict(n_steps=128, vf_coef=0.25, max_grad_norm=0.5),
+                             policy_kwargs=dict(log_std_init=-1.0, ortho_init=False, activation_fn="ReLU",
+                                                net_arch=dict(pi=[256, 256], vf=[256, 256])),
+                             lr_schedule="linear"),
+    },
+}
+
+
+def task_config(task: str, variant: str, n_envs: int = 0) -> dict[str, Any]:
+    """The zoo config of the task with a variant's overrides and an n_envs override applied.
+
+    Changing n_envs rescales n_steps (per env) so one update still sees n_steps * n_envs
+    samples, the quantity the zoo's settings were tuned for."""
+    cfg = dict(TASK_CONFIGS[task])
+    cfg["ppo"] = dict(cfg["ppo"])
+    cfg["variant"] = variant
+    if variant != "zoo":
+        over = VARIANTS[task][variant]
+        for k, v in over.items():
+            if k == "ppo":
+                cfg["ppo"].update(v)
+            else:
+                cfg[k] = v
+    if n_envs and n_envs != cfg["n_envs"]:
+        per_update = cfg["ppo"].get("n_steps", 2048) * cfg["n_envs"]
+        if per_update % n_envs:
+            raise ValueError(f"--n-envs {n_envs} does not divide the {per_update} samples per update")
+        cfg["ppo"]["n_steps"] = per_update // n_envs
+        cfg["n_envs"] = n_envs
+    return cfg
 
 
 class ObsIndexWrapper(gym.ObservationWrapper):
@@ -291,7 +355,7 @@ def evaluate(task: str, act_fn, mean: np.ndarray, var: np.ndarray, episodes: int
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     torch.set_num_threads(1)
-    cfg = TASK_CONFIGS[args.task]
+    cfg = task_config(args.task, args.variant, args.n_envs)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_dir = Path(args.checkpoint_dir)
@@ -300,7 +364,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"task {args.task} ({cfg['env_id']}), seed {args.seed}, {args.total_timesteps} steps -> {out}",
           flush=True)
 
-    venv = make_vec_env(lambda: make_env(args.task), n_envs=cfg["n_envs"], seed=args.seed)
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    vec_cls = SubprocVecEnv if args.vec == "subproc" else DummyVecEnv
+    venv = make_vec_env(lambda: make_env(args.task), n_envs=cfg["n_envs"], seed=args.seed, vec_env_cls=vec_cls)
     gamma = cfg["ppo"].get("gamma", 0.99)
     if args.resume:
         ckpt = Path(args.resume)
@@ -308,13 +374,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         vn_path = ckpt.with_name(ckpt.name.replace(f"_{steps}_steps.zip", f"_vecnormalize_{steps}_steps.pkl"))
         venv = VecNormalize.load(str(vn_path), venv)
         venv.training, venv.norm_reward = True, True
-        model = PPO.load(str(ckpt), env=venv, device="cpu")
+        model = PPO.load(str(ckpt), env=venv, device=args.device)
         print(f"resumed from {ckpt} at {model.num_timesteps} steps", flush=True)
     else:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=gamma,
                             clip_obs=CLIP_OBS, epsilon=NORM_EPSILON)
-        model = PPO("MlpPolicy", venv, seed=args.seed, device="cpu", verbose=0,
-                    policy_kwargs=resolve_policy_kwargs(cfg["policy_kwargs"]), **cfg["ppo"])
+        ppo_kwargs = dict(cfg["ppo"])
+        if cfg.get("lr_schedule") == "linear":
+            lr0 = ppo_kwargs.get("learning_rate", 3e-4)
+            ppo_kwargs["learning_rate"] = lambda progress_remaining: lr0 * progress_remaining
+        model = PPO("MlpPolicy", venv, seed=args.seed, device=args.device, verbose=0,
+                    policy_kwargs=resolve_policy_kwargs(cfg["policy_kwargs"]), **ppo_kwargs)
 
     progress = ProgressCallback(min(args.log_every, max(args.total_timesteps // 4, 1)), args.total_timesteps)
     callbacks: list[BaseCallback] = [progress]
@@ -358,12 +428,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "n_steps": model.n_steps, "batch_size": model.batch_size, "n_epochs": model.n_epochs,
         "gamma": model.gamma, "gae_lambda": model.gae_lambda,
         "learning_rate": cfg["ppo"].get("learning_rate", 3e-4),
+        "lr_schedule": cfg.get("lr_schedule", "constant"),
+        "variant": cfg["variant"],
         "ent_coef": model.ent_coef, "clip_range": cfg["ppo"].get("clip_range", 0.2),
         "max_grad_norm": model.max_grad_norm, "vf_coef": model.vf_coef,
         "policy": "MlpPolicy", "policy_kwargs": cfg["policy_kwargs"] or "SB3 defaults (pi/vf [64, 64], Tanh, log_std_init 0, ortho_init True)",
         "vecnormalize": {"norm_obs": True, "norm_reward": True, "gamma": gamma,
                          "clip_obs": CLIP_OBS, "clip_reward": 10.0, "epsilon": NORM_EPSILON},
         "zoo_key": cfg["zoo_key"],
+        "vec_env": args.vec, "device": args.device,
     }
     metadata = {
         "task": args.task,
@@ -373,7 +446,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "action_dim": int(low.shape[0]),
         "action_low": low.tolist(),
         "action_high": high.tolist(),
-        "algorithm": "PPO (stable-baselines3), rl-baselines3-zoo hyperparameters",
+        "algorithm": "PPO (stable-baselines3), rl-baselines3-zoo hyperparameters" if cfg["variant"] == "zoo" else f"PPO (stable-baselines3), variant {cfg['variant']} of train_ppo.VARIANTS",
         "command": command,
         "seed": args.seed,
         "total_timesteps": int(model.num_timesteps),
