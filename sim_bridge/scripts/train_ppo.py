@@ -104,6 +104,10 @@ def parse_args(argv: list[str] | None = None) -> Args:
         p.error(f"--variant {args.variant!r} is not defined for task {args.task} (known: {known})")
     if args.n_envs < 0:
         p.error(f"--n-envs must be >= 0, got {args.n_envs}")
+    try:
+        task_config(args.task, args.variant, args.n_envs)
+    except ValueError as e:
+        p.error(str(e))
     if args.smoke:
         args.total_timesteps = min(args.total_timesteps, 1024)
         args.eval_episodes = min(args.eval_episodes, 1)

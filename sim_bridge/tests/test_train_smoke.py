@@ -104,3 +104,44 @@ def test_eval_checkpoints_ranks_a_runs_checkpoints(tmp_path: Path):
     assert json.loads(out.read_text())["ranked"][0]["steps"] == ranked[0]["steps"]
     with pytest.raises(SystemExit, match="no ppo_<N>_steps.zip"):
         eval_checkpoints.main(["--task", "invertedpendulum-masked", "--dir", str(tmp_path)])
+
+
+def test_variant_with_linear_schedule_and_n_envs_override(tmp_path: Path):
+    """A named variant (Ant "tianshou": lr annealed, log_std -0.5) with --n-envs 4: the
+    update still sees 16 x 128 samples, the schedule is recorded, and a resumed run keeps
+    annealing from where it stopped."""
+    cfg = train_ppo.task_config("ant", "tianshou", 4)
+    assert cfg["n_envs"] == 4 and cfg["ppo"]["n_steps"] == 512 and cfg["lr_schedule"] == "linear"
+    assert train_ppo.TASK_CONFIGS["ant"]["ppo"] == {}  # overrides never leak into the zoo set
+    ckpt = tmp_path / "runs"
+    argv = ["--task", "ant", "--variant", "tianshou", "--n-envs", "2", "--seed", "0",
+            "--total-timesteps", "2048", "--eval-episodes", "1", "--out", str(tmp_path / "m"),
+            "--checkpoint-dir", str(ckpt), "--checkpoint-every", "1024", "--log-every", "1024"]
+    meta = train_ppo.main(argv)
+    hp = meta["hyperparameters"]
+    assert hp["variant"] == "tianshou" and hp["lr_schedule"] == "linear" and hp["n_envs"] == 2
+    assert hp["n_steps"] == 1024 and meta["total_timesteps"] == 2048
+    assert meta["algorithm"].endswith("variant tianshou of train_ppo.VARIANTS")
+
+    from stable_baselines3 import PPO
+
+    model = PPO.load(str(ckpt / "ppo_1024_steps.zip"), device="cpu")
+    assert model.policy.log_std.detach().numpy() == pytest.approx(-0.5, abs=0.05)
+    # the schedule is linear in the progress that remains: half-way, half the rate
+    assert model.lr_schedule(0.5) == pytest.approx(1.5e-4)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "halfcheetah", "--variant", "tianshou"], "not defined for task halfcheetah"),
+    (["--task", "ant", "--n-envs", "-1"], "--n-envs must be >= 0"),
+    (["--task", "halfcheetah", "--n-envs", "3"], "--n-envs 3 does not divide the 512 samples per update"),
+])
+def test_bad_variant_arguments_are_refused(argv: list[str], message: str, capsys):
+    with pytest.raises(SystemExit):
+        train_ppo.parse_args(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_n_envs_that_does_not_divide_the_update_is_refused():
+    with pytest.raises(ValueError, match="does not divide"):
+        train_ppo.task_config("halfcheetah", "zoo", 3)
