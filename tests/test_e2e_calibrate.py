@@ -143,6 +143,49 @@ def test_many_source_anchored_sequences_do_not_deadlock(tmp_path):
     assert_balanced(r)
 
 
+def test_extreme_sequences_calibrate_resume_and_refuse_another_plan(tmp_path):
+    # Bang-bang sequences (every action at a corner of the box) excite the swimmer harder
+    # than uniform ones: at this budget (seed 1) lambda_min 4.1e-4 against 2.0e-5 for
+    # --actions random, undo error 0.098 against 0.165. The assertion keeps a wide margin
+    # on both (a float-level difference across machines must not fail it) while still
+    # failing a plan that silently fell back to uniform actions (lambda_min 20x lower).
+    common = ["--task", "rotated-swimmer", "--rollouts", "500", "--source-rollouts", "4000",
+              "--horizon", "40", "--seed", "1"]
+    ck = tmp_path / "e.ck"
+    ext = calibrate_json(*common, "--actions", "extreme", "--checkpoint", str(ck), "--out", str(tmp_path / "e.json"))
+    rnd = calibrate_json(*common, "--actions", "random", "--out", str(tmp_path / "r.json"))
+    assert ext["actions"] == "extreme" and rnd["actions"] == "random"
+    assert ext["undo_error_max"] < 0.2, ext
+    assert ext["lambda_min"] > 5 * rnd["lambda_min"], (ext["lambda_min"], rnd["lambda_min"])
+    assert_balanced(ext)
+    # resuming regenerates the seeded sequences and checks them against the checkpoint's
+    again = calibrate_json(*common, "--actions", "extreme", "--resume", str(ck), "--out", str(tmp_path / "e2.json"))
+    assert again["target_samples"] == ext["target_samples"] and again["carried_over"] is not None
+    line = one_line_error(lumos("calibrate", *common, "--actions", "mixed", "--resume", str(ck),
+                                "--out", str(tmp_path / "m.json")))
+    assert "--actions" in line and '"extreme"' in line and '"mixed"' in line
+
+
+def test_mixed_sequences_alternate_random_and_extreme(tmp_path):
+    # Sequence 0 of --actions mixed is sequence 0 of --actions random (same seed), so a
+    # one-sequence mixed run is the random run, sample for sample.
+    common = ["--task", "rotated-swimmer", "--rollouts", "200", "--source-rollouts", "400",
+              "--horizon", "20", "--seed", "2"]
+    mixed = calibrate_json(*common, "--actions", "mixed", "--out", str(tmp_path / "m.json"))
+    rnd = calibrate_json(*common, "--actions", "random", "--out", str(tmp_path / "r.json"))
+    assert mixed["actions"] == "mixed"
+    assert json.loads((tmp_path / "m.json").read_text())["a"] == json.loads((tmp_path / "r.json").read_text())["a"]
+    two = calibrate_json(*common, "--actions", "mixed", "--sequences", "2", "--out", str(tmp_path / "m2.json"))
+    assert two["sequences"] == 2 and two["target_samples"] == 2 * mixed["target_samples"]
+
+
+def test_unknown_action_plan_in_a_config_names_the_choices(tmp_path):
+    cfg = tmp_path / "c.json"
+    cfg.write_text('{"task": "rotated-swimmer", "actions": "bang"}')
+    line = one_line_error(lumos("calibrate", "--config", str(cfg)))
+    assert "field `actions`" in line and '"bang"' in line and '"extreme"' in line and '"mixed"' in line
+
+
 def _models_copy(tmp_path: Path, policy_bytes: bytes | None) -> dict:
     models = tmp_path / "models"
     shutil.copytree(ROOT / "models/tasks", models / "tasks")

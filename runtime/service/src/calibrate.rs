@@ -15,7 +15,7 @@ use lumos_stats::map_file::UndoMap;
 use lumos_wire::Role;
 use serde::Serialize;
 
-use crate::actions::{random_sequences, ActionPlan};
+use crate::actions::{seeded_sequences, ActionPlan};
 use crate::checkpoint::{remaining_chunks, CheckpointError, CheckpointPolicy, CheckpointingSink, LinCheckpoint, RunFingerprint};
 use crate::fleet::FleetError;
 use crate::project::Project;
@@ -593,9 +593,8 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
     let sequences = match (&resumed, cfg.actions) {
         (Some((p, ck)), actions) => {
             ck.check_matches(p, &fingerprint)?;
-            if actions == ActionPlan::Random {
-                // Regenerated from the seed: must be the checkpoint's, bit for bit.
-                let fresh = random_sequences(cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high());
+            // Regenerated from the seed: must be the checkpoint's, bit for bit.
+            if let Some(fresh) = seeded_sequences(actions, cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()) {
                 if fresh != ck.sequences {
                     return Err(CheckpointError::Mismatch { path: p.clone(), field: "action sequences", checkpoint: "stored sequences".into(), run: "other sequences from the same seed (action bounds differ?)".into() }.into());
                 }
@@ -703,7 +702,9 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
 /// anytime calibration.
 pub(crate) fn fresh_sequences(session: &mut Session, cfg: &CalibrateConfig, horizon: usize, progress: &dyn Progress) -> Result<(Vec<Vec<f32>>, Option<crate::design::DesignReport>), CalibrateError> {
     Ok(match cfg.actions {
-        ActionPlan::Random => (random_sequences(cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()), None),
+        plan @ (ActionPlan::Random | ActionPlan::Extreme | ActionPlan::Mixed) => {
+            (seeded_sequences(plan, cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()).expect("a seeded plan"), None)
+        }
         ActionPlan::Source => {
             progress.phase("source policy rollouts");
             (session.policy_sequences(cfg.sequences, horizon)?, None)

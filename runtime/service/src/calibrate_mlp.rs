@@ -26,7 +26,7 @@ use lumos_stats::map_file::Undo;
 use lumos_wire::Role;
 use serde::Serialize;
 
-use crate::actions::{random_sequences, ActionPlan};
+use crate::actions::{random_sequences, seeded_sequences, ActionPlan};
 use crate::calibrate::{Accounting, CalibrateConfig, CalibrateError, Progress};
 use crate::project::Project;
 use crate::sampler::{default_chunk_worlds, AddOutcome, ChunkMeta, ChunkSink, ChunkSpec, SamplingPlan, Session, SinkError};
@@ -599,7 +599,9 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     // The paper: horizon d_T for the Polar tasks, 5 for the pixel task.
     let horizon = base.horizon.unwrap_or(if task.spec.as_ref().is_some_and(|s| s.family == "pixel") { 5 } else { d_t });
     let sequences = match base.actions {
-        ActionPlan::Random => random_sequences(base.seed, base.sequences, horizon, session.act_low(), session.act_high()),
+        plan @ (ActionPlan::Random | ActionPlan::Extreme | ActionPlan::Mixed) => {
+            seeded_sequences(plan, base.seed, base.sequences, horizon, session.act_low(), session.act_high()).expect("a seeded plan")
+        }
         ActionPlan::Source => {
             progress.phase("source policy rollouts");
             session.policy_sequences(base.sequences, horizon)?

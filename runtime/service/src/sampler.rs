@@ -20,6 +20,15 @@ use lumos_wire::{task_hash, BatchHeader, BatchKind, JobHeader, JobKind, Role, Se
 use serde::{Deserialize, Serialize};
 
 use crate::calibrate::CalibrateError;
+
+// Jobs in flight per simulator. Job delivery is back-pressured (`JOB_BUFFER` jobs per
+// simulator), and a simulator blocks on answers nobody reads (`OBS_BUFFER` batches): sending
+// every job at once deadlocks from about OBS_BUFFER + JOB_BUFFER jobs on. A small cap per
+// simulator keeps each one busy (the next job is queued while it runs one) and the runtime
+// reading. A rollout chunk runs long enough that one more queued behind it keeps the
+// simulator busy; policy rollouts are short, so four hide the round trip.
+const MAX_CHUNKS_IN_FLIGHT: usize = 2;
+const MAX_POLICY_ROLLOUTS_IN_FLIGHT: usize = 4;
 use crate::fleet::{Fleet, FleetError, SimLaunch};
 use crate::project::Project;
 use crate::task::TaskSpec;
@@ -601,10 +610,6 @@ impl Session {
     pub fn policy_sequences(&mut self, count: usize, horizon: usize) -> Result<Vec<Vec<f32>>, CalibrateError> {
         // Rollout index u32::MAX keeps the policy's initial state apart from every open-loop rollout's.
         const POLICY_ROLLOUT: u64 = u32::MAX as u64;
-        // A bounded number of jobs in flight per simulator: sending all of them at once
-        // blocks (the job service delivers with back-pressure) while the simulator blocks on
-        // its answers that nobody reads, a deadlock from ~OBS_BUFFER + JOB_BUFFER jobs on.
-        const MAX_INFLIGHT: usize = 4;
         let live: Vec<usize> = (0..self.cfg.sims).filter(|s| self.alive[*s]).collect();
         let sim_of = |job: usize| live[job % live.len()];
         let mut in_flight = vec![0usize; self.cfg.sims];
@@ -613,7 +618,7 @@ impl Session {
         let mut out: Vec<Option<Vec<f32>>> = vec![None; count];
         let mut last_progress = Instant::now();
         while out.iter().any(Option::is_none) {
-            while next < count && in_flight[sim_of(next)] < MAX_INFLIGHT {
+            while next < count && in_flight[sim_of(next)] < MAX_POLICY_ROLLOUTS_IN_FLIGHT {
                 let sim = sim_of(next);
                 let h = self.job_header(JobKind::PolicyRollout, Role::Source, sim, next, u64::MAX - next as u64, POLICY_ROLLOUT, 1, horizon as u32);
                 self.transport.send_job(sim, h, &[])?;
@@ -687,7 +692,6 @@ impl Session {
         let mut source = Accounting::default();
         let mut dead: Vec<String> = std::mem::take(&mut self.dead_at_start);
         let mut discarded_chunks: HashSet<u64> = HashSet::new();
-        const MAX_INFLIGHT: usize = 2;
 
         progress.phase("sampling");
         let t0 = Instant::now();
@@ -696,13 +700,13 @@ impl Session {
         let mut last_alive_check = Instant::now();
         let mut idle_polls = 0u32;
         while done_chunks < total_chunks {
-            // Dispatch: keep every simulator busy with up to MAX_INFLIGHT chunks, least loaded first.
+            // Dispatch: keep every simulator busy with up to MAX_CHUNKS_IN_FLIGHT chunks, least loaded first.
             while let Some(&spec) = pending.front() {
                 let alive = &self.alive;
                 let Some((sim, load)) = inflight.iter().enumerate().filter(|(s, _)| alive[*s]).min_by_key(|(_, l)| **l).map(|(s, l)| (s, *l)) else {
                     break;
                 };
-                if load >= MAX_INFLIGHT {
+                if load >= MAX_CHUNKS_IN_FLIGHT {
                     break;
                 }
                 pending.pop_front();

@@ -118,24 +118,34 @@ pub struct MlpUndo {
     extra: Option<MlpExtra>,
 }
 
-/// The optional parts of a map file beyond the layers, in raw units: the box the network
-/// is evaluated in, the skip connection and the slope beyond the box.
+/// The optional parts of a map file beyond the layers, in raw units: the skip connection,
+/// and the box the network is evaluated in with the linear tail beyond it.
 pub struct MlpExtra {
-    /// Box edges (`d_t` each); `None` = no clamping.
-    pub bounds: Option<(Vec<f32>, Vec<f32>)>,
     /// `y += S c` (raw skip, its offset folded into the last layer's bias).
     pub skip: Option<Linear>,
-    /// `y += L (x - c)` beyond the box.
-    pub slope: Option<Linear>,
+    /// The box and the slope beyond it; `None` = no clamping.
+    pub tail: Option<LinearTail>,
     clamped: Vec<f32>,
     outside: Vec<f32>,
     add: Vec<f32>,
 }
 
+/// An extrapolating map's box `[lo, hi]` (`d_t` each): the network sees `c = clamp(x, lo,
+/// hi)` and the output gains `L (x - c)`, linear beyond the box instead of the network's
+/// guess.
+pub struct LinearTail {
+    /// Lower box edges.
+    pub lo: Vec<f32>,
+    /// Upper box edges.
+    pub hi: Vec<f32>,
+    /// `L`, `d_s × d_t`.
+    pub slope: Linear,
+}
+
 impl MlpExtra {
     /// From its parts (`d_t` inputs, `d_s` outputs).
-    pub fn new(d_t: usize, d_s: usize, bounds: Option<(Vec<f32>, Vec<f32>)>, skip: Option<Linear>, slope: Option<Linear>) -> Self {
-        MlpExtra { bounds, skip, slope, clamped: vec![0.0; d_t], outside: vec![0.0; d_t], add: vec![0.0; d_s] }
+    pub fn new(d_t: usize, d_s: usize, skip: Option<Linear>, tail: Option<LinearTail>) -> Self {
+        MlpExtra { skip, tail, clamped: vec![0.0; d_t], outside: vec![0.0; d_t], add: vec![0.0; d_s] }
     }
 }
 
@@ -167,8 +177,8 @@ impl Undo for MlpUndo {
         for r in 0..n {
             let mut xr = &x[r * dt..(r + 1) * dt];
             if let Some(e) = &mut self.extra {
-                match &e.bounds {
-                    Some((lo, hi)) => {
+                match &e.tail {
+                    Some(LinearTail { lo, hi, .. }) => {
                         for j in 0..dt {
                             e.clamped[j] = xr[j].clamp(lo[j], hi[j]);
                             e.outside[j] = xr[j] - e.clamped[j];
@@ -195,7 +205,7 @@ impl Undo for MlpUndo {
                     skip.apply_act(&e.clamped, &mut e.add, Activation::Identity).expect("lift shapes checked at setup");
                     yr.iter_mut().zip(&e.add).for_each(|(o, a)| *o += a);
                 }
-                if let (Some(slope), Some(_)) = (&e.slope, &e.bounds) {
+                if let Some(LinearTail { slope, .. }) = &e.tail {
                     slope.apply_act(&e.outside, &mut e.add, Activation::Identity).expect("lift shapes checked at setup");
                     yr.iter_mut().zip(&e.add).for_each(|(o, a)| *o += a);
                 }
@@ -209,7 +219,7 @@ impl Undo for MlpUndo {
             if e.skip.is_some() {
                 d.push_str(" +skip");
             }
-            if e.bounds.is_some() {
+            if e.tail.is_some() {
                 d.push_str(" +linear tail");
             }
         }
@@ -278,14 +288,12 @@ pub fn mlp_from_map(map: &MlpUndoMap) -> Result<MlpUndo, String> {
     }
     let (dt, ds) = (map.d_t, map.d_s);
     let skip = skip_raw.map(|(s, _)| Linear::from_fn(ds, dt, |i, j| s[i * dt + j] as f32, |_| 0.0));
-    let (bounds, slope) = match &map.extrapolation {
-        Some(e) => (
-            Some((e.lo.iter().map(|&v| v as f32).collect(), e.hi.iter().map(|&v| v as f32).collect())),
-            Some(Linear::from_fn(ds, dt, |i, j| e.slope[i][j] as f32, |_| 0.0)),
-        ),
-        None => (None, None),
-    };
-    Ok(MlpUndo::with_extra(out, Some(MlpExtra::new(dt, ds, bounds, skip, slope))))
+    let tail = map.extrapolation.as_ref().map(|e| LinearTail {
+        lo: e.lo.iter().map(|&v| v as f32).collect(),
+        hi: e.hi.iter().map(|&v| v as f32).collect(),
+        slope: Linear::from_fn(ds, dt, |i, j| e.slope[i][j] as f32, |_| 0.0),
+    });
+    Ok(MlpUndo::with_extra(out, Some(MlpExtra::new(dt, ds, skip, tail))))
 }
 
 /// The skip connection of `map` in raw units: `(S, offset)` with `S` row-major `d_s x d_t`

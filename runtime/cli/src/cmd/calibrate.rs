@@ -53,9 +53,11 @@ pub struct Args {
     /// Simulator backend: `cpu` (MuJoCo C, mujoco.rollout) or `warp` (mujoco-warp).
     #[arg(long, value_parser = ["cpu", "warp"])]
     backend: Option<String>,
-    /// Action sequences: `random` (seeded uniform), `source` (a rollout of the source
-    /// policy) or `design` (searched on the source task for a well-conditioned design; lin).
-    #[arg(long, value_parser = ["random", "source", "design"])]
+    /// Action sequences: `random` (seeded uniform), `extreme` (seeded corners of the
+    /// action box, bang-bang: reaches the speeds a trained policy does), `mixed` (random
+    /// and extreme alternating), `source` (a rollout of the source policy) or `design`
+    /// (searched on the source task for a well-conditioned design; lin).
+    #[arg(long, value_parser = ["random", "extreme", "mixed", "source", "design"])]
     actions: Option<String>,
     /// [design] What the search maximises: `min-eig` (λ_min of Σ), `logdet` (ln det Σ) or
     /// `snr` (λ_min of Σ against the per-rollout noise of the feature sums)
@@ -197,10 +199,10 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
     let rollouts = args.rollouts.or(file.rollouts).unwrap_or(mlp.map_or(5000, |p| p.rollouts));
     let actions = match args.actions.clone().or(file.actions.clone()).as_deref() {
         None => mlp.map_or(ActionPlan::Random, |p| p.actions),
-        Some("random") => ActionPlan::Random,
-        Some("source") => ActionPlan::Source,
-        Some("design") => ActionPlan::Design,
-        Some(other) => anyhow::bail!("config: field `actions` must be \"random\", \"source\" or \"design\", got \"{other}\""),
+        Some(name) => ActionPlan::parse(name).ok_or_else(|| {
+            let known: Vec<String> = ActionPlan::ALL.iter().map(|p| format!("\"{}\"", p.name())).collect();
+            anyhow::anyhow!("config: field `actions` must be one of {}, got \"{name}\"", known.join(", "))
+        })?,
     };
     if mlp.is_some() && actions == ActionPlan::Design {
         // Checked here, before the design budget (sized for LIN's few sequences) is.

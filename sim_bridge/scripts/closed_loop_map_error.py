@@ -1,0 +1,159 @@
+#!/usr/bin/env python
+"""Where an undo map fails on the states the transferred policy visits (verification only).
+
+Runs pi_S(U^(phi_T)) in a target task whose ground truth is known (the built-in polar and
+rotated tasks) and, at every step, compares the lifted observation U^(phi_T(s)) with the
+true source observation phi_S(s) of the same state. Reports per component the RMS error,
+normalised by the spread of the true component (so 0.1 = a tenth of that component's
+range), the fraction of steps whose target observation lies outside the map's training box
+(the `extrapolation` box of an MLP map), and the same error inside and outside the box.
+Nothing here feeds back into calibration: the truth is read only to measure.
+
+    .venv/bin/python sim_bridge/scripts/closed_loop_map_error.py --task polar-halfcheetah \
+        --undo MAP.json --episodes 3 --out report.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "sim_bridge"))
+
+
+@dataclass
+class Args:
+    task: str = "polar-halfcheetah"
+    undo: str = ""
+    """map file (kind mlp or lin)"""
+    episodes: int = 3
+    seed: int = 0
+    max_steps: int = 1000
+    box_quantile: float = -1.0
+    """study: replace an MLP map's box by the [q, 1-q] quantiles of fresh calibration-like
+    target observations (uniform-random open-loop rollouts of d_T steps); -1 keeps the map's"""
+    box_rollouts: int = 2000
+    write_map: str | None = None
+    """with --box-quantile: write the re-boxed map there (for `lumos deploy`) and stop"""
+    out: str | None = None
+
+
+def parse_args(argv=None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(Args):
+        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default) if f.default is not None else str,
+                       default=f.default)
+    args = Args(**vars(p.parse_args(argv)))
+    if not args.undo:
+        p.error("--undo MAP is required")
+    return args
+
+
+def lift(m: dict, x: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The documented evaluation of a map file (runtime/stats map_file.rs); also whether x
+    lies outside an MLP map's box."""
+    x = x.astype(np.float64)
+    if m["kind"] == "lin":
+        y = np.array(m["a"]) @ x
+        return (y + np.array(m["b"]) if m.get("b") is not None else y), False
+    ex = m.get("extrapolation")
+    c = np.clip(x, np.array(ex["lo"]), np.array(ex["hi"])) if ex else x
+    h = c
+    if m["input_norm"]:
+        h = (h - np.array(m["input_norm"]["mean"])) / np.array(m["input_norm"]["std"])
+    h0 = h
+    for i, layer in enumerate(m["layers"]):
+        h = np.array(layer["w"]) @ h + np.array(layer["b"])
+        if i + 1 < len(m["layers"]):
+            h = np.maximum(h, 0) if m["activation"] == "relu" else np.tanh(h)
+    if m.get("skip"):
+        h = h + np.array(m["skip"]["w"]) @ h0
+    if m["output_norm"]:
+        h = np.array(m["output_norm"]["mean"]) + np.array(m["output_norm"]["std"]) * h
+    if ex:
+        h = h + np.array(ex["slope"]) @ (x - c)
+    return h, bool(np.any(x != c))
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    from lumos_bridge.gym_env import TaskEnv
+    from lumos_bridge.policy import SourcePolicy
+    from lumos_bridge.tasks import true_undo
+
+    m = json.loads(Path(args.undo).read_text())
+    if m.get("task") not in (None, args.task):
+        raise SystemExit(f"{args.undo}: a map for task {m.get('task')}, not {args.task}")
+    env = TaskEnv(args.task)
+    policy = SourcePolicy(m["source"], env.action_space.low, env.action_space.high)
+    if args.box_quantile >= 0 and m.get("extrapolation"):
+        rng = np.random.default_rng(12345)
+        xs = []
+        for k in range(args.box_rollouts):
+            o, _ = env.reset(seed=10_000_000 + k)
+            xs.append(o)
+            for _ in range(m["d_t"] - 1):
+                o, _, te, tr, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+                xs.append(o)
+                if te or tr:
+                    break
+        xs = np.array(xs)
+        q = args.box_quantile
+        m["extrapolation"]["lo"] = np.quantile(xs, q, axis=0).tolist()
+        m["extrapolation"]["hi"] = np.quantile(xs, 1 - q, axis=0).tolist()
+        if args.write_map:
+            m.setdefault("metadata", {})["rebox"] = {"quantile": q, "rollouts": args.box_rollouts,
+                                                     "samples": int(len(xs)), "from": args.undo}
+            Path(args.write_map).write_text(json.dumps(m) + "\n")
+            print(f"wrote {args.write_map} (box from {len(xs)} target observations, q = {q})")
+            return {}
+    lifted, true, outside, returns = [], [], [], []
+    t0 = time.time()
+    for ep in range(args.episodes):
+        obs, _ = env.reset(seed=args.seed + ep)
+        total = 0.0
+        for _ in range(args.max_steps):
+            y, out = lift(m, np.asarray(obs))
+            lifted.append(y)
+            true.append(true_undo(args.task, np.asarray(obs)))
+            outside.append(out)
+            obs, r, term, trunc, _ = env.step(policy.act(y[None])[0])
+            total += float(r)
+            if term or trunc:
+                break
+        returns.append(total)
+    lifted, true, outside = np.array(lifted), np.array(true), np.array(outside)
+    spread = true.std(axis=0) + 1e-9
+    err = (lifted - true) / spread
+
+    def rms(mask):
+        return np.sqrt((err[mask] ** 2).mean(axis=0)).round(4).tolist() if mask.any() else None
+
+    report = {
+        "task": args.task, "undo": args.undo, "episodes": args.episodes, "steps": int(len(true)),
+        "box_quantile": args.box_quantile,
+        "returns": returns, "return_mean": float(np.mean(returns)),
+        "rel_rms_per_component": rms(np.ones(len(true), bool)),
+        "rel_rms_all": float(np.sqrt((err ** 2).mean())),
+        "outside_box_fraction": float(outside.mean()),
+        "rel_rms_inside_box": rms(~outside),
+        "rel_rms_outside_box": rms(outside),
+        "seconds": time.time() - t0,
+    }
+    print(json.dumps({k: v for k, v in report.items() if k != "rel_rms_per_component"}))
+    print("per component:", report["rel_rms_per_component"])
+    if args.out:
+        Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
+    return report
+
+
+if __name__ == "__main__":
+    main()
