@@ -61,7 +61,7 @@ def lift(m: dict, x: np.ndarray) -> tuple[np.ndarray, bool]:
     """The documented evaluation of a map file (runtime/stats map_file.rs); also whether x
     lies outside an MLP map's box."""
     x = x.astype(np.float64)
-    if m["kind"] == "lin":
+    if m["kind"] in ("lin", "linear"):
         y = np.array(m["a"]) @ x
         return (y + np.array(m["b"]) if m.get("b") is not None else y), False
     ex = m.get("extrapolation")

@@ -133,6 +133,8 @@ def run(ns: argparse.Namespace) -> None:
                    "--rollouts", str(r), "--horizon", str(h), "--sequences", str(m),
                    "--source-rollouts", str(preset["source_rollouts"]), "--seed", str(seed),
                    "--sims", str(ns.sims), "--out", str(map_path), "--json"]
+            if ns.actions != "random":
+                cal += ["--actions", ns.actions]
             if ns.threads:
                 cal += ["--threads", str(ns.threads)]
             if preset["method"] == "mlp":
@@ -149,6 +151,7 @@ def run(ns: argparse.Namespace) -> None:
             rows = {row["row"]: row for row in d["rows"]}
             rec = {
                 "kind": "lumos_budget", "task": ns.task, "method": preset["method"], "seed": seed,
+                "actions": ns.actions,
                 "target_samples": report["target_samples"], "rollouts": r, "horizon": h, "sequences": m,
                 "source_rollouts": preset["source_rollouts"],
                 "calibrate": {k: report.get(k) for k in ("target_samples", "undo_error_max", "undo_error_max_raw",
@@ -304,6 +307,8 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     r.add_argument("--rollouts", type=int, nargs="+", help="override the preset's rollouts per sequence")
     r.add_argument("--sims", type=int, default=1)
+    r.add_argument("--actions", default="random", choices=["random", "extreme", "mixed", "source", "design"],
+                   help="lumos calibrate --actions (give each plan its own --out)")
     r.add_argument("--threads", type=int, default=0, help="MuJoCo threads per simulator (0: lumos default)")
     r.add_argument("--episodes", type=int, default=10)
     r.add_argument("--deploy-seed", type=int, default=0)
