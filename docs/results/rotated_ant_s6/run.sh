@@ -10,7 +10,7 @@ D=docs/results/rotated_ant_s6; M=runs/rotated_ant_s6; mkdir -p $M
 NAME=$1; A=$2; H=$3; Q=$4; R=$5; S=${6:-0}
 tag=${NAME}_s$S
 target/release/lumos calibrate --task rotated-ant --actions $A --horizon $H --sequences $Q --rollouts $R \
-  --source-rollouts 2000 --seed $S --sims 2 --json --out $M/$tag.json > $D/$tag.calibrate.json 2> $M/$tag.err || { tail -2 $M/$tag.err; exit 1; }
+  --source-rollouts 2000 --seed $S --sims 2 --json --checkpoint $M/$tag.ck --out $M/$tag.json > $D/$tag.calibrate.json 2> $M/$tag.err || { tail -2 $M/$tag.err; exit 1; }
 target/release/lumos deploy --task rotated-ant --undo $M/$tag.json --episodes 50 --worlds 10 --seed 0 --wait polite --json > $D/$tag.deploy.json 2>/dev/null
 python3 sim_bridge/scripts/closed_loop_map_error.py --task rotated-ant --undo $M/$tag.json --episodes 3 --out $D/$tag.closed_loop_error.json > /dev/null 2>&1
 python3 -c "
