@@ -31,35 +31,7 @@ def one_line_error(res: subprocess.CompletedProcess) -> str:
     return _helpers.one_line_error(res, skip_notes=True)
 
 
-# --- the map file, evaluated independently of the runtime --------------------------------
-
-def lift_mlp(m: dict, x: np.ndarray) -> np.ndarray:
-    """The documented evaluation of a `kind = "mlp"` map file (runtime/stats map_file.rs)."""
-    x = x.astype(np.float64)
-    ex = m.get("extrapolation")
-    c = np.clip(x, np.array(ex["lo"]), np.array(ex["hi"])) if ex else x
-    h = c
-    if m["input_norm"]:
-        h = (h - np.array(m["input_norm"]["mean"])) / np.array(m["input_norm"]["std"])
-    h0 = h
-    layers = m["layers"]
-    for i, layer in enumerate(layers):
-        h = h @ np.array(layer["w"]).T + np.array(layer["b"])
-        if i + 1 < len(layers):
-            h = np.maximum(h, 0) if m["activation"] == "relu" else np.tanh(h)
-    if m.get("skip"):
-        h = h + h0 @ np.array(m["skip"]["w"]).T
-    if m["output_norm"]:
-        h = np.array(m["output_norm"]["mean"]) + np.array(m["output_norm"]["std"]) * h
-    if ex:
-        h = h + (x - c) @ np.array(ex["slope"]).T
-    return h
-
-
-def lift_lin(m: dict, x: np.ndarray) -> np.ndarray:
-    y = x.astype(np.float64) @ np.array(m["a"]).T
-    return y + np.array(m["b"]) if m["affine"] else y
-
+# --- the map file, evaluated independently of the runtime: lumos_bridge.map_file, numpy ---
 
 def held_out_target_obs(task: str, horizon: int, n_seq: int = 6, n_roll: int = 16, seed: int = 999) -> np.ndarray:
     """Fresh target rollouts under random actions (the distribution the map was trained on)."""
@@ -94,7 +66,8 @@ def test_mlp_and_faer_agree_on_a_linear_target(tmp_path):
     m_mlp = json.loads((tmp_path / "mlp.json").read_text())
     assert m_mlp["kind"] == "mlp" and m_mlp["d_t"] == 8 and m_mlp["d_s"] == 8
     x = held_out_target_obs("rotated-swimmer", 12)
-    y_lin, y_mlp = lift_lin(m_lin, x), lift_mlp(m_mlp, x)
+    from lumos_bridge.map_file import lift
+    y_lin, y_mlp = lift(m_lin, x), lift(m_mlp, x)
     spread = np.sqrt(((y_lin - y_lin.mean(0)) ** 2).mean())
     rel = np.sqrt(((y_lin - y_mlp) ** 2).mean()) / spread
     print(f"relative RMS difference MLP vs LIN: {rel:.4f}; runtime verification: {mlp['verification']}")

@@ -57,37 +57,12 @@ def parse_args(argv=None) -> Args:
     return args
 
 
-def lift(m: dict, x: np.ndarray) -> tuple[np.ndarray, bool]:
-    """The documented evaluation of a map file (runtime/stats map_file.rs); also whether x
-    lies outside an MLP map's box."""
-    x = x.astype(np.float64)
-    if m["kind"] in ("lin", "linear"):
-        y = np.array(m["a"]) @ x
-        return (y + np.array(m["b"]) if m.get("b") is not None else y), False
-    ex = m.get("extrapolation")
-    c = np.clip(x, np.array(ex["lo"]), np.array(ex["hi"])) if ex else x
-    h = c
-    if m["input_norm"]:
-        h = (h - np.array(m["input_norm"]["mean"])) / np.array(m["input_norm"]["std"])
-    h0 = h
-    for i, layer in enumerate(m["layers"]):
-        h = np.array(layer["w"]) @ h + np.array(layer["b"])
-        if i + 1 < len(m["layers"]):
-            h = np.maximum(h, 0) if m["activation"] == "relu" else np.tanh(h)
-    if m.get("skip"):
-        h = h + np.array(m["skip"]["w"]) @ h0
-    if m["output_norm"]:
-        h = np.array(m["output_norm"]["mean"]) + np.array(m["output_norm"]["std"]) * h
-    if ex:
-        h = h + np.array(ex["slope"]) @ (x - c)
-    return h, bool(np.any(x != c))
-
-
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    from lumos_bridge import map_file
     from lumos_bridge.gym_env import TaskEnv
     from lumos_bridge.policy import SourcePolicy
-    from lumos_bridge.tasks import true_undo
+    from lumos_bridge.tasks import task_info, true_undo
 
     m = json.loads(Path(args.undo).read_text())
     if m.get("task") not in (None, args.task):
@@ -115,16 +90,18 @@ def main(argv=None) -> dict:
             Path(args.write_map).write_text(json.dumps(m) + "\n")
             print(f"wrote {args.write_map} (box from {len(xs)} target observations, q = {q})")
             return {}
+    m = map_file.prepare(m)
+    info = task_info(args.task)  # read once: true_undo would load the task file every step
     lifted, true, outside, returns = [], [], [], []
     t0 = time.time()
     for ep in range(args.episodes):
         obs, _ = env.reset(seed=args.seed + ep)
         total = 0.0
         for _ in range(args.max_steps):
-            y, out = lift(m, np.asarray(obs))
+            y = map_file.lift(m, obs)
             lifted.append(y)
-            true.append(true_undo(args.task, np.asarray(obs)))
-            outside.append(out)
+            true.append(true_undo(info, obs))
+            outside.append(bool(map_file.outside_box(m, obs)))
             obs, r, term, trunc, _ = env.step(policy.act(y[None])[0])
             total += float(r)
             if term or trunc:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lumos_bridge.map_file import lift
 from lumos_bridge.tasks import make_simulator, task_info
 
 
@@ -28,32 +29,6 @@ class Args:
     sequences: int = 8
     rollouts: int = 32
     seed: int = 999
-
-
-def lift(m: dict, x: np.ndarray) -> np.ndarray:
-    """The documented evaluation of both map kinds (runtime/stats/src/map_file.rs)."""
-    if m["kind"] == "linear":
-        y = x @ np.array(m["a"]).T
-        return y + np.array(m["b"]) if m["affine"] else y
-    x = x.astype(np.float64)
-    ex = m.get("extrapolation")
-    c = np.clip(x, np.array(ex["lo"]), np.array(ex["hi"])) if ex else x
-    h = c
-    if m["input_norm"]:
-        h = (h - np.array(m["input_norm"]["mean"])) / np.array(m["input_norm"]["std"])
-    h0 = h
-    layers = m["layers"]
-    for i, layer in enumerate(layers):
-        h = h @ np.array(layer["w"]).T + np.array(layer["b"])
-        if i + 1 < len(layers):
-            h = np.maximum(h, 0) if m["activation"] == "relu" else np.tanh(h)
-    if m.get("skip"):
-        h = h + h0 @ np.array(m["skip"]["w"]).T
-    if m["output_norm"]:
-        h = np.array(m["output_norm"]["mean"]) + np.array(m["output_norm"]["std"]) * h
-    if ex:
-        h = h + (x - c) @ np.array(ex["slope"]).T
-    return h
 
 
 def true_undo(info: dict, x: np.ndarray) -> tuple[np.ndarray, list[int]]:
