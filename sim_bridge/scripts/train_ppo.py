@@ -42,7 +42,7 @@ import torch.nn as nn
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 TASKS = ("swimmer", "halfcheetah", "walker2d", "ant", "invertedpendulum-masked")
@@ -368,7 +368,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"task {args.task} ({cfg['env_id']}), seed {args.seed}, {args.total_timesteps} steps -> {out}",
           flush=True)
 
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
     vec_cls = SubprocVecEnv if args.vec == "subproc" else DummyVecEnv
     venv = make_vec_env(lambda: make_env(args.task), n_envs=cfg["n_envs"], seed=args.seed, vec_env_cls=vec_cls)
     gamma = cfg["ppo"].get("gamma", 0.99)

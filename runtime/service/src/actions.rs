@@ -64,10 +64,11 @@ pub fn seeded_sequences(plan: ActionPlan, seed: u64, count: usize, horizon: usiz
         (0..count)
             .map(|j| {
                 let mut rng = sequence_rng(seed, j);
+                let corners = extreme(j);
                 let mut seq = Vec::with_capacity(horizon * low.len());
                 for _ in 0..horizon {
                     for (l, h) in low.iter().zip(high) {
-                        seq.push(if extreme(j) {
+                        seq.push(if corners {
                             if rng.random_bool(0.5) { *h } else { *l }
                         } else {
                             rng.random_range(*l..=*h)

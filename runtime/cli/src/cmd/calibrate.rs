@@ -57,7 +57,7 @@ pub struct Args {
     /// action box, bang-bang: reaches the speeds a trained policy does), `mixed` (random
     /// and extreme alternating), `source` (a rollout of the source policy) or `design`
     /// (searched on the source task for a well-conditioned design; lin).
-    #[arg(long, value_parser = ["random", "extreme", "mixed", "source", "design"])]
+    #[arg(long, value_parser = ActionPlan::ALL.map(ActionPlan::name))]
     actions: Option<String>,
     /// [design] What the search maximises: `min-eig` (λ_min of Σ), `logdet` (ln det Σ) or
     /// `snr` (λ_min of Σ against the per-rollout noise of the feature sums)
