@@ -5,11 +5,17 @@ One file, cleanrl spirit: read it top to bottom.
 
     .venv/bin/python sim_bridge/scripts/scratch_ppo.py --task rotated-swimmer --seed 0 \
         --out runs/scratch/rotated-swimmer-s0 --max-minutes 9 --resume
+    .venv/bin/python sim_bridge/scripts/scratch_ppo.py --task rotated-ant --variant tianshou-256 \
+        --eval-every 50000 --eval-episodes 10 --out runs/scratch-ant/rotated-ant-s0 --resume
 
-The agent is SB3 PPO with the rl-baselines3-zoo settings of the target's SOURCE task
-(train_ppo.TASK_CONFIGS, imported, not copied: the same settings that trained π_S), trained
-on the target's own observations (lumos_bridge.gym_env.TaskEnv: the simulator that
-`lumos deploy` evaluates on), VecNormalize on observations and rewards as in train_ppo.py.
+The agent is SB3 PPO with the settings of the target's SOURCE task: its rl-baselines3-zoo
+settings (--variant zoo, the default) or one of train_ppo.VARIANTS[source] (--variant NAME,
+e.g. tianshou-256 for Ant, the variant that trained models/ant), taken from
+train_ppo.task_config(source, variant, n_envs), imported, not copied, and applied as
+train_ppo.py applies them (policy_kwargs, n_envs, a linear learning-rate schedule): the same
+settings that trained π_S. Trained on the target's own observations
+(lumos_bridge.gym_env.TaskEnv: the simulator that `lumos deploy` evaluates on), VecNormalize
+on observations and rewards as in train_ppo.py.
 
 Every --eval-every env steps (and at step 0) the deterministic policy is scored on
 --eval-episodes episodes whose initial states are those of `lumos deploy --seed
@@ -60,7 +66,8 @@ from stable_baselines3.common.vec_env import VecNormalize  # noqa: E402
 from lumos_bridge.gym_env import TaskEnv  # noqa: E402
 from lumos_bridge.machine import machine_info  # noqa: E402
 from lumos_bridge.tasks import TaskError, make_simulator, task_info, task_names  # noqa: E402
-from train_ppo import CLIP_OBS, NORM_EPSILON, TASK_CONFIGS, resolve_policy_kwargs  # noqa: E402
+from train_ppo import (CLIP_OBS, NORM_EPSILON, TASK_CONFIGS, VARIANTS, resolve_policy_kwargs,  # noqa: E402
+                       task_config)
 
 DEPLOY_TAG = 7  # lumos deploy's seed-tuple tag: world w of seed s starts from (s, 7, w)
 CURVE, CKPT, VECNORM = "curve.json", "checkpoint.zip", "vecnormalize.pkl"
@@ -92,6 +99,10 @@ class Args:
     """tiny run for tests: at most 2048 steps, 2 evaluations, 1 episode of <= 50 steps"""
     eval_max_steps: int = 0
     """cut evaluation episodes at this many steps (0: the task's own limit; tests only)"""
+    variant: str = "zoo"
+    """hyperparameter set of the source task: "zoo" or one of train_ppo.VARIANTS[source]"""
+    n_envs: int = 0
+    """parallel envs (0: the variant's); n_steps is rescaled as in train_ppo.task_config"""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -114,6 +125,17 @@ def parse_args(argv: list[str] | None = None) -> Args:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.max_minutes < 0 or not np.isfinite(args.max_minutes):
         p.error(f"--max-minutes must be >= 0, got {args.max_minutes}")
+    source = task_info(args.task)["source"]
+    if args.variant != "zoo" and args.variant not in VARIANTS.get(source, {}):
+        known = ", ".join(["zoo", *VARIANTS.get(source, {})])
+        p.error(f"--variant {args.variant!r} is not defined for source task {source} of {args.task} (known: {known})")
+    if args.n_envs < 0:
+        p.error(f"--n-envs must be >= 0, got {args.n_envs}")
+    if source in TASK_CONFIGS:
+        try:
+            task_config(source, args.variant, args.n_envs)
+        except ValueError as e:
+            p.error(str(e))
     if args.smoke:
         args.total_timesteps = min(args.total_timesteps, 2048)
         args.eval_every = min(args.eval_every, 1024)
@@ -254,6 +276,17 @@ class EvalCheckpointCallback(BaseCallback):
 STOP: dict[str, int | None] = {"signal": None}
 
 
+def ppo_kwargs(cfg: dict[str, Any]) -> dict[str, Any]:
+    """PPO keyword arguments of a train_ppo.task_config, as train_ppo.main builds them:
+    "lr_schedule": "linear" anneals learning_rate to 0 over the run (SB3's progress_remaining,
+    which a resumed learn() with reset_num_timesteps=False keeps counting over the whole run)."""
+    kw = dict(cfg["ppo"])
+    if cfg.get("lr_schedule") == "linear":
+        lr0 = kw.get("learning_rate", 3e-4)
+        kw["learning_rate"] = lambda progress_remaining: lr0 * progress_remaining
+    return kw
+
+
 def _on_signal(signum, _frame) -> None:
     STOP["signal"] = signum  # the callback saves and stops at the next env step
 
@@ -274,7 +307,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     source = info["source"]
     if source not in TASK_CONFIGS:
         raise SystemExit(f"scratch_ppo: no zoo settings for source '{source}' of task '{args.task}'")
-    cfg = TASK_CONFIGS[source]
+    cfg = task_config(source, args.variant, args.n_envs)
+    kwargs = ppo_kwargs(cfg)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     command = " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]) if argv is None \
@@ -289,6 +323,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for key in ("task", "seed"):
             if curve[key] != getattr(args, key):
                 raise SystemExit(f"scratch_ppo: {out} is a run of {key} {curve[key]!r}, not {getattr(args, key)!r}")
+        # curves written before --variant existed are zoo runs with their settings under "zoo"
+        was = curve.get("settings") or {"variant": "zoo", **curve["zoo"]}
+        for key, now in (("variant", args.variant), ("n_envs", cfg["n_envs"])):
+            if was[key] != now:
+                raise SystemExit(f"scratch_ppo: {out} is a run of {key} {was[key]!r}, not {now!r}")
     # a resumed invocation gets new env seeds, else it would replay the first one's episodes
     env_seed = args.seed + 100_003 * len(curve.get("invocations", []))
     venv = make_vec_env(lambda: TaskEnv(args.task), n_envs=cfg["n_envs"], seed=env_seed)
@@ -296,7 +335,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if resuming:
         venv = VecNormalize.load(str(out / VECNORM), venv)
         venv.training, venv.norm_reward = True, True
-        model = PPO.load(str(out / CKPT), env=venv, device="cpu")
+        # the schedule is rebuilt from the settings rather than unpickled from the archive
+        model = PPO.load(str(out / CKPT), env=venv, device="cpu",
+                         custom_objects={"learning_rate": kwargs["learning_rate"]} if "learning_rate" in kwargs else None)
         # a kill between the checkpoint and the curve write: drop points past the checkpoint
         curve["points"] = [p for p in curve["points"] if p["steps"] <= model.num_timesteps]
         print(f"resumed {out} at {model.num_timesteps} steps", flush=True)
@@ -304,13 +345,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=gamma,
                             clip_obs=CLIP_OBS, epsilon=NORM_EPSILON)
         model = PPO("MlpPolicy", venv, seed=args.seed, device="cpu", verbose=0,
-                    policy_kwargs=resolve_policy_kwargs(cfg["policy_kwargs"]), **cfg["ppo"])
+                    policy_kwargs=resolve_policy_kwargs(cfg["policy_kwargs"]), **kwargs)
         curve = {
             "kind": "scratch_ppo", "task": args.task, "source": source, "seed": args.seed,
             "family": info["family"], "obs_dim": info["obs_dim"],
-            "algorithm": f"PPO (stable-baselines3) from scratch on the target, zoo settings of '{source}' "
-                         f"({cfg['zoo_key']}), VecNormalize obs+reward",
-            "zoo": {"n_envs": cfg["n_envs"], "ppo": cfg["ppo"], "policy_kwargs": cfg["policy_kwargs"]},
+            "algorithm": f"PPO (stable-baselines3) from scratch on the target, "
+                         + (f"zoo settings of '{source}' ({cfg['zoo_key']})" if args.variant == "zoo"
+                            else f"variant {args.variant} of train_ppo.VARIANTS['{source}']")
+                         + ", VecNormalize obs+reward",
+            "settings": {"variant": args.variant, "n_envs": cfg["n_envs"], "ppo": cfg["ppo"],
+                         "policy_kwargs": cfg["policy_kwargs"],
+                         "lr_schedule": cfg.get("lr_schedule", "constant"), "zoo_key": cfg["zoo_key"]},
+            # the key curves had before --variant, kept for zoo runs (the same settings)
+            **({"zoo": {"n_envs": cfg["n_envs"], "ppo": cfg["ppo"], "policy_kwargs": cfg["policy_kwargs"]}}
+               if args.variant == "zoo" else {}),
             "eval": {"episodes": args.eval_episodes, "seed": args.eval_seed, "deterministic": True,
                      "max_steps": args.eval_max_steps or None,
                      "initial_states": f"lumos deploy --seed {args.eval_seed} --worlds {args.eval_episodes}: "
@@ -323,7 +371,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": machine(),
     })
-    print(f"task {args.task} (source {source}, zoo {cfg['zoo_key']}), seed {args.seed}, "
+    print(f"task {args.task} (source {source}, variant {args.variant}, zoo {cfg['zoo_key']}), seed {args.seed}, "
           f"{args.total_timesteps} steps -> {out}", flush=True)
 
     cb = EvalCheckpointCallback(args, out, curve, venv, deadline)

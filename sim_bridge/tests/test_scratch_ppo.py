@@ -135,3 +135,39 @@ def test_unknown_task_is_one_line_error(capsys):
     with pytest.raises(SystemExit):
         scratch_ppo.parse_args(["--task", "no-such-task"])
     assert "unknown task 'no-such-task'" in capsys.readouterr().err
+
+
+def test_variant_takes_train_ppo_settings_and_resumes_only_the_same_variant(tmp_path: Path):
+    """--variant tianshou-256 on rotated-ant: train_ppo.task_config('ant', 'tianshou-256') as
+    train_ppo.py applies it (16 envs x 128 steps, 256x256 ReLU, log_std -1, linear lr)."""
+    out = tmp_path / "ra"
+    common = ["--task", "rotated-ant", "--variant", "tianshou-256", "--eval-every", "2048",
+              "--eval-episodes", "1", "--eval-max-steps", "10", "--out", str(out)]
+    first = scratch_ppo.main([*common, "--total-timesteps", "8192", "--max-minutes", "0.001"])
+    assert first["status"] == "capped" and first["steps"] < 8192
+    s = _curve(out)["settings"]
+    assert s["variant"] == "tianshou-256" and s["n_envs"] == 16 and s["lr_schedule"] == "linear"
+    assert s["ppo"]["n_steps"] == 128 and s["ppo"]["vf_coef"] == 0.25 and s["policy_kwargs"]["log_std_init"] == -1.0
+    assert "zoo" not in _curve(out) and "tianshou-256" in first["algorithm"]
+    with pytest.raises(SystemExit, match="is a run of variant 'tianshou-256', not 'zoo'"):
+        scratch_ppo.main([*common[:2], *common[4:], "--total-timesteps", "8192", "--resume"])
+    # the resumed run ends after one 16 x 128 rollout and its update, the last of the run:
+    # the linear schedule has annealed the optimiser's learning rate to 0 there
+    second = scratch_ppo.main([*common, "--total-timesteps", str(first["steps"] + 2048), "--resume"])
+    assert second["status"] == "done" and len(second["invocations"]) == 2
+    assert second["steps"] == first["steps"] + 2048
+    model = scratch_ppo.PPO.load(str(out / "checkpoint.zip"), device="cpu")
+    assert model.n_envs == 16 and model.n_steps == 128 and model.vf_coef == 0.25 and model.max_grad_norm == 0.5
+    assert model.policy.log_std.detach().numpy() == pytest.approx(np.full(8, -1.0), abs=0.1)
+    layers = [m for m in model.policy.mlp_extractor.policy_net]
+    assert [m.out_features for m in layers if hasattr(m, "out_features")] == [256, 256]
+    assert any(isinstance(m, scratch_ppo.torch.nn.ReLU) for m in layers)
+    assert model.lr_schedule(1.0) == pytest.approx(3e-4) and model.lr_schedule(0.25) == pytest.approx(7.5e-5)
+    assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_unknown_variant_is_one_line_error(capsys):
+    with pytest.raises(SystemExit):
+        scratch_ppo.parse_args(["--task", "rotated-swimmer", "--variant", "tianshou-256"])
+    assert "not defined for source task swimmer" in capsys.readouterr().err
+    assert scratch_ppo.parse_args(["--task", "rotated-ant", "--variant", "tianshou-256"]).variant == "tianshou-256"
