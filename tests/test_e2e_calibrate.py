@@ -436,3 +436,44 @@ def test_anytime_flags_out_of_range(flags, needle, tmp_path):
     res = lumos("calibrate", "--task", "rotated-swimmer", "--out", str(tmp_path / "m.json"), *flags)
     line = one_line_error(res)
     assert needle in line, line
+
+
+# --- --prune: only the coefficients the calibration determines ------------------------------
+
+def test_prune_removes_undetermined_coefficients_and_counts_every_sample(tmp_path):
+    # RotatedAnt from 100 rollouts: open-loop actions barely excite some contact-force
+    # directions, so least squares fills them with amplified noise (error ~10); the jackknife
+    # over 10 rollout groups drops what it cannot tell from 0. The ground truth only scores.
+    common = ["--task", "rotated-ant", "--rollouts", "100", "--source-rollouts", "200",
+              "--horizon", "106", "--seed", "1"]
+    plain = calibrate_json(*common, "--out", str(tmp_path / "plain.json"))
+    r = calibrate_json(*common, "--prune", "--out", str(tmp_path / "pruned.json"))
+    p = r["prune"]
+    assert p["groups"] == 10 and p["delta"] == 0.01
+    assert abs(p["quantile"] - 3.2498) < 1e-3  # t_9(0.995)
+    assert p["coefficients"] == p["rank"] * r["d_s"] == plain["rank"] * 105
+    assert 0 < p["kept"] < p["coefficients"] and p["directions_kept"] <= p["rank"]
+    # the one look holds the same rollouts as the plain run (seeds do not depend on chunks)
+    assert r["target_samples"] == plain["target_samples"] == 100 * 106
+    assert r["source_samples"] == plain["source_samples"]
+    assert abs(p["undo_error_max_unpruned"] - plain["undo_error_max"]) < 1e-6 * plain["undo_error_max"]
+    assert r["undo_error_max"] < 0.5 * plain["undo_error_max"], (r["undo_error_max"], plain["undo_error_max"])
+    assert r["residual"] >= p["residual_rms_unpruned"]
+    assert "anytime" not in r and "prune" not in plain
+    assert_balanced(r)
+    saved = json.loads((tmp_path / "pruned.json").read_text())
+    assert saved["metadata"]["prune"]["kept"] == p["kept"]
+
+
+@pytest.mark.parametrize("flags,needle", [
+    (["--prune", "0"], "--prune level must be in (0, 1), got 0"),
+    (["--prune", "--tolerance", "1"], "--prune cannot be combined with --tolerance"),
+    (["--prune", "--checkpoint", "/tmp/x.ck"], "--prune cannot be combined with --checkpoint"),
+    (["--prune", "--method", "mlp"], "--prune is for --method lin"),
+    (["--prune", "--rollouts", "5"], "--prune needs at least --groups (10) target"),
+    (["--groups", "5"], "--groups needs --tolerance or --prune"),
+])
+def test_prune_flags_out_of_range(flags, needle, tmp_path):
+    res = lumos("calibrate", "--task", "rotated-swimmer", "--out", str(tmp_path / "m.json"), *flags)
+    line = one_line_error(res)
+    assert needle in line, line

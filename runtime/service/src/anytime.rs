@@ -14,6 +14,9 @@
 //!   otherwise pick the looks where the bound happened to be small).
 //! - The ground truth (built-in tasks) is compared with every look's fit only to report
 //!   it; the decision reads the bound alone.
+//! - `--prune` uses the same groups without the stopping rule: the whole budget is sampled
+//!   in one look, and the fit keeps only the coefficients the jackknife over the groups
+//!   finds significant (`lumos_stats::prune`).
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -21,6 +24,7 @@ use std::time::Instant;
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
 use lumos_stats::bound::{jackknife_max_bound, MaxErrorBound};
 use lumos_stats::fit::{fit_lin, Equations, LinFit, LinFitOptions};
+use lumos_stats::prune::{prune_fit, PruneReport};
 use lumos_wire::Role;
 use serde::Serialize;
 
@@ -44,6 +48,8 @@ pub struct AnytimeConfig {
 impl AnytimeConfig {
     /// Checks ranges and combinations with the rest of `cfg`.
     pub fn validate(&self, cfg: &CalibrateConfig) -> Result<(), CalibrateError> {
+        // The same groups serve --ridge auto without --tolerance; name what asked for them.
+        let who = if cfg.anytime.is_some() { "--tolerance" } else { "--prune" };
         let bad = |m: String| Err(CalibrateError::Config(m));
         if !(self.tolerance.is_finite() && self.tolerance >= 0.0) {
             return bad(format!("--tolerance must be a finite number >= 0, got {}", self.tolerance));
@@ -59,15 +65,37 @@ impl AnytimeConfig {
         }
         if cfg.rollouts < self.groups as u64 || cfg.source_rollouts < self.groups as u64 {
             return bad(format!(
-                "--tolerance needs at least --groups ({}) target and source rollouts per sequence, got {} and {}",
+                "{who} needs at least --groups ({}) target and source rollouts per sequence, got {} and {}",
                 self.groups, cfg.rollouts, cfg.source_rollouts
             ));
         }
         if cfg.checkpoint.is_some() || cfg.resume.is_some() {
-            return bad("--tolerance cannot be combined with --checkpoint or --resume (an anytime run is not checkpointed)".into());
+            return bad(format!("{who} cannot be combined with --checkpoint or --resume (its rollout groups are not checkpointed)"));
         }
         if cfg.chunk_worlds.is_some() {
-            return bad("--chunk-worlds is set by --tolerance (target chunks are --check-every / --groups rollouts)".into());
+            return bad(format!("--chunk-worlds is set by {who} (chunks are dealt into --groups groups)"));
+        }
+        Ok(())
+    }
+}
+
+/// `--prune`: keep only the coefficients the rollout groups show to be significant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PruneConfig {
+    /// Groups `K` of the jackknife.
+    pub groups: usize,
+    /// Level `delta` of each coefficient's test.
+    pub delta: f64,
+}
+
+impl PruneConfig {
+    /// Checks ranges and combinations with the rest of `cfg`.
+    pub fn validate(&self, cfg: &CalibrateConfig) -> Result<(), CalibrateError> {
+        if !(self.delta > 0.0 && self.delta < 1.0) {
+            return Err(CalibrateError::Config(format!("--prune level must be in (0, 1), got {}", self.delta)));
+        }
+        if cfg.anytime.is_some() {
+            return Err(CalibrateError::Config("--prune cannot be combined with --tolerance yet (the bound is of the unpruned fit)".into()));
         }
         Ok(())
     }
@@ -123,6 +151,16 @@ pub struct AnytimeReport {
     pub looks: Vec<Look>,
 }
 
+/// What `--prune` kept (`prune` in the calibration report).
+#[derive(Debug, Clone, Serialize)]
+pub struct Prune {
+    /// Thresholds and counts.
+    #[serde(flatten)]
+    pub report: PruneReport,
+    /// `||U^ - U*||_max` of the fit before pruning (ground truth only; verification).
+    pub undo_error_max_unpruned: Option<f64>,
+}
+
 /// Per (group, sequence, role) accumulators; a chunk's group comes from its first rollout.
 struct GroupedSink {
     groups: usize,
@@ -175,8 +213,9 @@ struct Dims {
     d_s: usize,
 }
 
-fn fit_pooled(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, skip: Option<usize>) -> Result<LinFit, CalibrateError> {
-    let mut eq = Equations::new(dims.d_s, dims.d_t, opts.affine);
+/// The equations of every group but `skip`.
+fn equations(sink: &GroupedSink, dims: &Dims, affine: bool, skip: Option<usize>) -> Result<Equations, CalibrateError> {
+    let mut eq = Equations::new(dims.d_s, dims.d_t, affine);
     let which = skip.map(|g| format!(" without group {g}")).unwrap_or_default();
     for job in 0..dims.sequences {
         let s = sink.pooled(job, Role::Source, dims.horizon, dims.d_s, skip)?;
@@ -185,15 +224,29 @@ fn fit_pooled(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, skip: Optio
         let pt = t.feature_sums().map_err(|e| CalibrateError::Fit(format!("target job {job}{which}: {e}")))?;
         eq.push_job(&ps, &pt).map_err(|e| CalibrateError::Fit(e.to_string()))?;
     }
-    fit_lin(&eq, opts).map_err(|e| CalibrateError::Fit(e.to_string()))
+    Ok(eq)
 }
 
-/// The full fit and its bound at failure probability `delta`.
-fn fit_and_bound(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, delta: f64) -> Result<(LinFit, MaxErrorBound), CalibrateError> {
-    let full = fit_pooled(sink, dims, opts, None)?;
-    let loo = (0..sink.groups).map(|g| fit_pooled(sink, dims, opts, Some(g))).collect::<Result<Vec<_>, _>>()?;
+/// The fit on every group but `skip`, with its equations.
+fn fit_pooled(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, skip: Option<usize>) -> Result<(Equations, LinFit), CalibrateError> {
+    let eq = equations(sink, dims, opts.affine, skip)?;
+    let fit = fit_lin(&eq, opts).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+    Ok((eq, fit))
+}
+
+
+
+/// The full fit, its bound at failure probability `delta`, and with `prune` the pruned
+/// fit that replaces it.
+fn fit_and_bound(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, delta: f64, prune: Option<PruneConfig>) -> Result<(LinFit, MaxErrorBound, Option<(LinFit, PruneReport)>), CalibrateError> {
+    let (eq, full) = fit_pooled(sink, dims, opts, None)?;
+    let loo = (0..sink.groups).map(|g| fit_pooled(sink, dims, opts, Some(g)).map(|(_, f)| f)).collect::<Result<Vec<_>, _>>()?;
     let bound = jackknife_max_bound(&full, &loo, delta).map_err(|e| CalibrateError::Fit(format!("confidence bound: {e}")))?;
-    Ok((full, bound))
+    let pruned = match prune {
+        Some(p) => Some(prune_fit(&eq, &full, &loo, p.delta).map_err(|e| CalibrateError::Fit(format!("pruning: {e}")))?),
+        None => None,
+    };
+    Ok((full, bound, pruned))
 }
 
 /// Chunks of `role` covering rollouts `begin..end` of every sequence, `chunk` rollouts
@@ -213,9 +266,17 @@ fn chunks(sequences: usize, role: Role, begin: u64, end: u64, chunk: u64) -> Vec
 
 /// Runs an anytime LUMOS-LIN calibration (`cfg.anytime` must be set) and writes the map.
 pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progress) -> Result<CalibrationReport, CalibrateError> {
-    let any = cfg.anytime.ok_or_else(|| CalibrateError::Config("calibrate_anytime needs an anytime configuration".into()))?;
+    // `--prune` alone: the groups without the stopping rule, one look at the end.
+    let any = match (cfg.anytime, cfg.prune) {
+        (Some(a), _) => a,
+        (None, Some(p)) => AnytimeConfig { tolerance: 0.0, confidence: 0.95, groups: p.groups, check_every: Some(cfg.rollouts) },
+        (None, None) => return Err(CalibrateError::Config("calibrate_anytime needs --tolerance or --prune".into())),
+    };
     cfg.validate()?;
     any.validate(cfg)?;
+    if let Some(p) = cfg.prune {
+        p.validate(cfg)?;
+    }
     let mut session = Session::start_with_run_id(project, &cfg.session(), cfg.run_id.as_deref(), progress)?;
     let (d_t, d_s) = (session.d_t(), session.d_s());
     let run_id = session.run_id().to_string();
@@ -223,16 +284,23 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let horizon = cfg.horizon.unwrap_or(d_t + usize::from(cfg.affine));
     let (sequences, design) = fresh_sequences(&mut session, cfg, horizon, progress)?;
     let k = any.groups as u64;
-    let step_wanted = any.check_every.unwrap_or_else(|| cfg.rollouts.div_ceil(10));
-    // At least one chunk per group in the first look, however small the budget.
-    let chunk_target = (step_wanted / k).clamp(1, cfg.rollouts / k);
-    let check_every = chunk_target * k;
+    // Equal groups: the fewest whole rounds of K chunks that respect the chunk cap.
+    let equal_chunks = |rollouts: u64, dim: usize| {
+        let per_sim = (rollouts as usize).div_ceil(cfg.sims);
+        let cap = default_chunk_worlds(horizon, dim, per_sim, None, cfg.backend == "warp") as u64;
+        let rounds = rollouts.div_ceil(k * cap).max(1);
+        (rollouts / (k * rounds)).max(1)
+    };
+    let (chunk_target, check_every) = if cfg.anytime.is_some() {
+        let step_wanted = any.check_every.unwrap_or_else(|| cfg.rollouts.div_ceil(10));
+        // At least one chunk per group in the first look, however small the budget.
+        let chunk_target = (step_wanted / k).clamp(1, cfg.rollouts / k);
+        (chunk_target, chunk_target * k)
+    } else {
+        (equal_chunks(cfg.rollouts, d_t), cfg.rollouts)
+    };
     let looks_planned = cfg.rollouts.div_ceil(check_every) as usize;
-    let per_sim = (cfg.source_rollouts as usize).div_ceil(cfg.sims);
-    // Equal source groups: the fewest whole rounds of K chunks that respect the chunk cap.
-    let cap = default_chunk_worlds(horizon, d_s, per_sim, None, cfg.backend == "warp") as u64;
-    let rounds = cfg.source_rollouts.div_ceil(k * cap).max(1);
-    let chunk_source = (cfg.source_rollouts / (k * rounds)).max(1);
+    let chunk_source = equal_chunks(cfg.source_rollouts, d_s);
     let mut sink = GroupedSink { groups: any.groups, chunk_target, chunk_source, acc: HashMap::new() };
     let dims = Dims { sequences: cfg.sequences, horizon, d_t, d_s };
     let opts = LinFitOptions { affine: cfg.affine, ridge: cfg.ridge, regress: cfg.regress, ..LinFitOptions::default() };
@@ -244,7 +312,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let mut dead = Vec::new();
     let mut looks = Vec::new();
     let mut done = 0u64;
-    let mut last: Option<(LinFit, MaxErrorBound)> = None;
+    let mut last: Option<(LinFit, MaxErrorBound, Option<(LinFit, PruneReport)>)> = None;
     while done < cfg.rollouts {
         let next = (done + check_every).min(cfg.rollouts);
         let mut todo = chunks(cfg.sequences, Role::Target, done, next, chunk_target);
@@ -260,20 +328,25 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
 
         progress.phase("fitting");
         let t_fit = Instant::now();
-        let (fit, bound) = fit_and_bound(&sink, &dims, &opts, delta_per_look)?;
+        let (fit, bound, pruned) = fit_and_bound(&sink, &dims, &opts, delta_per_look, cfg.prune)?;
         fit_s += t_fit.elapsed().as_secs_f64();
         let err = ground_truth_error(&fit, &task)?;
         looks.push(Look { target_rollouts_per_sequence: done, target_samples: target.accumulated, bound: bound.bound, se_max: bound.se_max, true_error: err.map(|e| e.0) });
         let reached = bound.bound <= any.tolerance;
-        last = Some((fit, bound));
+        last = Some((fit, bound, pruned));
         if reached {
             break;
         }
     }
     target.check("target")?;
     source.check("source")?;
-    let (fit, bound) = last.ok_or_else(|| CalibrateError::Fit("no look was made".into()))?;
+    let (unpruned, bound, pruned) = last.ok_or_else(|| CalibrateError::Fit("no look was made".into()))?;
     drop(session);
+    let unpruned_error = ground_truth_error(&unpruned, &task)?;
+    let (fit, prune_report) = match pruned {
+        Some((f, r)) => (f, Some(r)),
+        None => (unpruned, None),
+    };
 
     let err = ground_truth_error(&fit, &task)?;
     let budget = cfg.rollouts * cfg.sequences as u64 * horizon as u64;
@@ -310,7 +383,8 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
         stale_nodes_cleaned: stale.dead_nodes_cleaned,
         design,
     });
-    report.anytime = Some(anytime);
+    report.anytime = cfg.anytime.is_some().then_some(anytime);
+    report.prune = prune_report.map(|r| Prune { report: r, undo_error_max_unpruned: unpruned_error.map(|e| e.0) });
     report.save_map(&fit, &cfg.out)?;
     Ok(report)
 }

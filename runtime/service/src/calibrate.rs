@@ -59,6 +59,9 @@ pub struct CalibrateConfig {
     pub affine: bool,
     /// Ridge penalty (0 = plain least squares, minimum-norm where rank-deficient).
     pub ridge: f64,
+    /// Keep only the coefficients the calibration determines (`--prune`; see
+    /// [`lumos_stats::prune`]).
+    pub prune: Option<crate::anytime::PruneConfig>,
     /// Which side of the feature-sum equations is regressed on which
     /// (`lumos_stats::fit::Regress`; the paper's source-on-target by default).
     pub regress: Regress,
@@ -247,6 +250,9 @@ pub struct CalibrationReport {
     pub affine: bool,
     /// Ridge penalty.
     pub ridge: f64,
+    /// What `--prune` kept.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prune: Option<crate::anytime::Prune>,
     /// `source-on-target` (the paper's) or `target-on-source`.
     pub regress: String,
     /// `target-on-source` only: rank of the fitted forward map (d_s when identified).
@@ -368,7 +374,8 @@ impl CalibrationReport {
             sequences: cfg.sequences,
             actions: actions_name(cfg.actions).into(),
             affine: cfg.affine,
-            ridge: cfg.ridge,
+            ridge: d.ridge,
+            prune: None,
             regress: cfg.regress.name().into(),
             forward_rank: d.forward_rank,
             lambda_min: d.lambda_min,
@@ -537,7 +544,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
             )));
         }
     }
-    if cfg.anytime.is_some() {
+    if cfg.anytime.is_some() || cfg.prune.is_some() {
         return crate::anytime::calibrate_anytime(project, cfg, progress);
     }
     // A resume is checked against the flags before any simulator starts, and against the

@@ -358,6 +358,7 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
             checkpoint_interval: Duration::from_secs(30),
             resume: None,
             anytime: None,
+            prune: None,
         };
         match calibrate_probed(project, &c, &NoProgress, Some(&probe)) {
             Ok(r) => {

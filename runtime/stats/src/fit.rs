@@ -292,6 +292,11 @@ impl Equations {
     pub fn design_matrix(&self) -> &[f64] {
         &self.x
     }
+
+    /// The row-major `rows x d_s` right-hand sides `Y` (the source feature sums).
+    pub fn right_hand_sides(&self) -> &[f64] {
+        &self.y
+    }
 }
 
 /// Conditioning and quality of a fit; stored in undo-map files.

@@ -11,6 +11,9 @@
 //!   (conditioning, rank, residuals) and the identified [`RowSpace`].
 //! * [`jackknife_max_bound`] ([`bound`]): a delete-one-group jackknife confidence bound on
 //!   `||W_hat - W*||_max`, from fits that each leave one group of rollouts out.
+//! * [`prune_fit`] ([`prune`]): a fit reduced to the coefficients (in the design's
+//!   singular basis) that the calibration determines, by a jackknife t-test over groups of
+//!   rollouts.
 //! * [`Criterion`] and [`score`] ([`criterion`]): how identifiable a design is
 //!   (`lambda_min` or `ln det` of the fit's `Sigma`), for designing action sequences.
 //! * [`UndoMap`] ([`map_file`]): the versioned JSON file a fitted map is saved to
@@ -24,6 +27,7 @@ pub mod bound;
 pub mod criterion;
 pub mod fit;
 pub mod map_file;
+pub mod prune;
 
 pub use accumulate::{AccumulateError, BatchOutcome, RejectReason, StepAccumulator};
 pub use bound::{jackknife_max_bound, student_t_quantile, BoundError, MaxErrorBound};
@@ -32,6 +36,7 @@ pub use fit::{
     fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit,
     LinFitOptions, Regress, RowSpace, UndoError,
 };
+pub use prune::{prune_fit, PruneError, PruneReport};
 pub use map_file::{AnyUndoMap, MapFileError, MlpExtrapolation, MlpLayer, MlpSkip, MlpTraining, MlpUndoMap, Normalisation, Undo, UndoMap};
 
 #[cfg(test)]

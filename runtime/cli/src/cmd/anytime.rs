@@ -14,7 +14,8 @@ pub struct AnytimeArgs {
     #[arg(long)]
     pub confidence: Option<f64>,
     /// Groups of rollouts for the jackknife variance (more: a tighter Student-t quantile,
-    /// smaller chunks) [with --tolerance; default 20].
+    /// smaller chunks) [with --tolerance or
+    /// --prune; default 20 with --tolerance, 10 with --prune].
     #[arg(long)]
     pub groups: Option<usize>,
     /// Target rollouts per sequence added between two looks [with --tolerance; default:
@@ -24,11 +25,15 @@ pub struct AnytimeArgs {
 }
 
 impl AnytimeArgs {
-    /// The anytime configuration, `None` without `--tolerance`; companions without it are an error.
-    pub fn config(&self, method: &str) -> anyhow::Result<Option<AnytimeConfig>> {
+    /// The anytime configuration, `None` without `--tolerance`; companions without it are
+    /// an error (`--groups` also serves `--prune`).
+    pub fn config(&self, method: &str, prune: bool) -> anyhow::Result<Option<AnytimeConfig>> {
         let Some(tolerance) = self.tolerance else {
-            if self.confidence.is_some() || self.groups.is_some() || self.check_every.is_some() {
-                anyhow::bail!("invalid configuration: --confidence, --groups and --check-every need --tolerance");
+            if self.confidence.is_some() || self.check_every.is_some() {
+                anyhow::bail!("invalid configuration: --confidence and --check-every need --tolerance");
+            }
+            if self.groups.is_some() && !prune {
+                anyhow::bail!("invalid configuration: --groups needs --tolerance or --prune");
             }
             return Ok(None);
         };

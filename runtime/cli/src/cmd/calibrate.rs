@@ -9,6 +9,7 @@ use lumos_service::actions::ActionPlan;
 use lumos_service::design::DesignConfig;
 use lumos_stats::criterion::Criterion;
 use lumos_stats::fit::Regress;
+use lumos_service::anytime::PruneConfig;
 use lumos_service::calibrate::{calibrate, CalibrateConfig, CalibrationReport, Progress, ProgressState};
 use lumos_service::project::Project;
 use serde::Deserialize;
@@ -82,6 +83,13 @@ pub struct Args {
     /// Ridge penalty (default 0).
     #[arg(long)]
     ridge: Option<f64>,
+    /// Keep only the coefficients of the fit that the calibration determines [lin]: the
+    /// rollouts are dealt into --groups groups (default 10), and a coefficient (in the
+    /// design's singular basis) is kept only if a jackknife t-test over the groups finds it
+    /// non-zero at level DELTA [default: 0.01]. Removes the amplified noise of barely
+    /// excited directions from the calibration data alone (docs/CALIBRATION.md).
+    #[arg(long, value_name = "DELTA", num_args = 0..=1, default_missing_value = "0.01")]
+    prune: Option<f64>,
     /// Regression direction: `source-on-target` (the paper's: source sums on target sums)
     /// or `target-on-source` (target sums on the nearly noise-free source sums, then the
     /// fitted forward map is inverted; unbiased for noisy target sums, and it needs only
@@ -153,6 +161,7 @@ struct FileConfig {
     design_rollouts: Option<u64>,
     affine: Option<bool>,
     ridge: Option<f64>,
+    prune: Option<f64>,
     regress: Option<String>,
     chunk_worlds: Option<usize>,
     out: Option<PathBuf>,
@@ -160,6 +169,10 @@ struct FileConfig {
     checkpoint_every: Option<usize>,
     checkpoint_secs: Option<f64>,
 }
+
+/// Groups of `--prune` without `--groups`: ten, so each jackknife fit keeps 90 % of the
+/// rollouts and the t-test has 9 degrees of freedom.
+const DEFAULT_PRUNE_GROUPS: usize = 10;
 
 struct Bar(ProgressBar);
 
@@ -216,6 +229,11 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         None => Regress::SourceOnTarget,
         Some(r) => Regress::parse(&r).ok_or_else(|| anyhow::anyhow!("config: field `regress` must be \"source-on-target\" or \"target-on-source\", got \"{r}\""))?,
     };
+    let prune = match args.prune.or(file.prune.take()) {
+        None => None,
+        Some(_) if args.method != "lin" => anyhow::bail!("invalid configuration: --prune is for --method lin"),
+        Some(delta) => Some(PruneConfig { groups: args.anytime.groups.unwrap_or(DEFAULT_PRUNE_GROUPS), delta }),
+    };
     let target_env = args.target_env.clone().or(file.target_env);
     let checkpoint_secs = args.checkpoint_secs.or(file.checkpoint_secs).unwrap_or(30.0);
     if !(checkpoint_secs > 0.0 && checkpoint_secs <= 86_400.0) {
@@ -241,6 +259,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         design,
         affine: if args.no_affine { false } else { file.affine.unwrap_or(true) },
         ridge: args.ridge.or(file.ridge).unwrap_or(0.0),
+        prune,
         regress,
         chunk_worlds: args.chunk_worlds.or(file.chunk_worlds),
         out: args.out.clone().or(file.out).unwrap_or_else(|| project.models().join("maps").join(format!("{label}.json"))),
@@ -250,7 +269,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         checkpoint_every: args.checkpoint_every.or(file.checkpoint_every),
         checkpoint_interval: Duration::from_secs_f64(checkpoint_secs),
         resume: args.resume.clone(),
-        anytime: args.anytime.config(&args.method)?,
+        anytime: args.anytime.config(&args.method, prune.is_some())?,
     })
 }
 
@@ -318,6 +337,11 @@ fn print_table(r: &CalibrationReport) {
     }
     if let Some(a) = &r.anytime {
         rows.extend(super::anytime::table_rows(a));
+    }
+    if let Some(p) = &r.prune {
+        let q = &p.report;
+        rows.push(("pruned", format!("kept {} of {} coefficients ({} of {} directions) at level {} ({} groups, |t| > {:.2})", q.kept, q.coefficients, q.directions_kept, q.rank, q.delta, q.groups, q.quantile)));
+        rows.push(("unpruned", format!("residual rms {:.4e}, |U^ - U*|_max {}", q.residual_rms_unpruned, fmt_opt(p.undo_error_max_unpruned))));
     }
     for (k, v) in rows {
         println!("{k:>18}  {v}");

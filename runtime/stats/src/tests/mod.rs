@@ -6,3 +6,4 @@ mod util;
 mod map_file_mlp;
 mod criterion;
 mod regress;
+mod prune;

@@ -1,0 +1,219 @@
+//! Keeping only what the calibration identifies: significance pruning of a LUMOS-LIN fit.
+//!
+//! Write the fit in the basis of the design's right singular vectors: `W = V_r C (+ W_perp)`,
+//! `C = V_r^T W` (`rank x d_s`), one coefficient per (direction, source component). The
+//! rollouts are dealt into `K` groups; the fits that leave one group out give each
+//! coefficient a delete-one-group jackknife standard error `se_ij` (as in [`crate::bound`]),
+//! and the coefficient is kept only if it is significantly non-zero:
+//!
+//! `|C_ij| > t_{K-1}(1 - delta / 2) * se_ij`,
+//!
+//! a two-sided test of `C_ij = 0` at level `delta` for each coefficient. The others are set
+//! to 0; `W_perp` (non-zero only for `Regress::TargetOnSource`) is kept as it is.
+//!
+//! Per coefficient, not family-wise: a Bonferroni level over the `rank * d_s` coefficients
+//! (threshold ~6 for Ant at `K = 10`) also drops many coefficients that are small but real,
+//! and that costs more than the few noise coefficients a per-coefficient level lets through
+//! (measured on RotatedAnt and RotatedWalker2d, docs/CALIBRATION.md: thresholds near 6
+//! deploy at 0.81 and 0.55 of the source return, near 3 at 1.01 and 0.98).
+//!
+//! Why: directions of the design that open-loop actions barely excite (in Ant, contact
+//! forces of bodies that rarely touch the ground) carry least-squares coefficients that are
+//! mostly amplified noise, with standard errors as large as the coefficients. A policy's
+//! closed-loop states do move along them, and the noise becomes a lifted error. A ridge
+//! also removes them but needs a penalty chosen somehow; the jackknife sees per coefficient
+//! whether the data determine it, from the calibration alone (no target episode, no ground
+//! truth). Per coefficient, not per direction: one direction may be well determined for
+//! some source components and noise for others.
+//!
+//! The price: a true coefficient that is non-zero but smaller than the threshold times its
+//! standard error is dropped (a bias, not a variance).
+
+use serde::{Deserialize, Serialize};
+
+use crate::bound::student_t_quantile;
+use crate::fit::{Equations, FitError, LinFit};
+
+/// Errors of [`prune_fit`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PruneError {
+    /// Fewer than two leave-one-group-out fits.
+    #[error("pruning needs at least 2 groups, got {groups}")]
+    TooFewGroups {
+        /// Groups given.
+        groups: usize,
+    },
+    /// `delta` is not in `(0, 1)`.
+    #[error("the pruning level must be in (0, 1), got {delta}")]
+    InvalidDelta {
+        /// The value given.
+        delta: f64,
+    },
+    /// A leave-one-out fit, or the equations, have other dimensions than the full fit.
+    #[error("{what} is {got}, the full fit is {expected}")]
+    ShapeMismatch {
+        /// Which input.
+        what: String,
+        /// Shape of the full fit.
+        expected: String,
+        /// Shape of the input.
+        got: String,
+    },
+    /// Recomputing the residuals failed.
+    #[error(transparent)]
+    Fit(#[from] FitError),
+}
+
+/// What pruning kept (`prune` in the calibration report).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PruneReport {
+    /// Level `delta` of each coefficient's test.
+    pub delta: f64,
+    /// Groups `K` of the jackknife.
+    pub groups: usize,
+    /// The threshold on `|C_ij| / se_ij`: `t_{K-1}(1 - delta / 2)`.
+    pub quantile: f64,
+    /// Coefficients tested, `m = rank * d_s`.
+    pub coefficients: usize,
+    /// Coefficients kept.
+    pub kept: usize,
+    /// Directions (of `rank`) with at least one coefficient kept.
+    pub directions_kept: usize,
+    /// Rank of the design (directions tested).
+    pub rank: usize,
+    /// RMS residual of the equations before pruning (after: the fit's diagnostics).
+    pub residual_rms_unpruned: f64,
+}
+
+fn shape(f: &LinFit) -> String {
+    format!("{}x{}{}", f.d_s, f.d_t, if f.b.is_some() { " affine" } else { "" })
+}
+
+/// `W` (`p x d_s`, row-major) of a fit: rows of `A^T`, then `b`.
+fn w_of(f: &LinFit) -> Vec<f64> {
+    let (d_s, d_t) = (f.d_s, f.d_t);
+    let p = d_t + usize::from(f.b.is_some());
+    let mut w = vec![0.0; p * d_s];
+    for i in 0..d_s {
+        for j in 0..d_t {
+            w[j * d_s + i] = f.a[i * d_t + j];
+        }
+        if let Some(b) = &f.b {
+            w[d_t * d_s + i] = b[i];
+        }
+    }
+    w
+}
+
+/// `C = V_r^T W` (`rank x d_s`, row-major) in `full`'s basis.
+fn coefficients(basis: &[f64], rank: usize, w: &[f64], p: usize, d_s: usize) -> Vec<f64> {
+    let mut c = vec![0.0; rank * d_s];
+    for k in 0..rank {
+        for i in 0..p {
+            let v = basis[i * rank + k];
+            for j in 0..d_s {
+                c[k * d_s + j] += v * w[i * d_s + j];
+            }
+        }
+    }
+    c
+}
+
+/// Prunes `full` (fitted on all groups of `eq`) with the fits `leave_out[k]` that leave
+/// group `k` out, each coefficient tested at level `delta`; see the [module docs](self). The pruned
+/// fit's residuals are recomputed on `eq`; its conditioning and row space are `full`'s.
+pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], delta: f64) -> Result<(LinFit, PruneReport), PruneError> {
+    let k = leave_out.len();
+    if k < 2 {
+        return Err(PruneError::TooFewGroups { groups: k });
+    }
+    if !(delta > 0.0 && delta < 1.0) {
+        return Err(PruneError::InvalidDelta { delta });
+    }
+    for (index, f) in leave_out.iter().enumerate() {
+        if f.d_s != full.d_s || f.d_t != full.d_t || f.b.is_some() != full.b.is_some() {
+            return Err(PruneError::ShapeMismatch { what: format!("leave-one-out fit {index}"), expected: shape(full), got: shape(f) });
+        }
+    }
+    if eq.d_s() != full.d_s || eq.d_t() != full.d_t || eq.affine() != full.b.is_some() {
+        return Err(PruneError::ShapeMismatch {
+            what: "the equations".into(),
+            expected: shape(full),
+            got: format!("{}x{}{}", eq.d_s(), eq.d_t(), if eq.affine() { " affine" } else { "" }),
+        });
+    }
+    let (d_s, d_t) = (full.d_s, full.d_t);
+    let p = d_t + usize::from(full.b.is_some());
+    let rank = full.row_space.rank();
+    let basis = full.row_space.basis();
+    let w = w_of(full);
+    let c = coefficients(basis, rank, &w, p, d_s);
+    let loo: Vec<Vec<f64>> = leave_out.iter().map(|f| coefficients(basis, rank, &w_of(f), p, d_s)).collect();
+    let m = rank * d_s;
+    let quantile = student_t_quantile(1.0 - delta / 2.0, (k - 1) as f64);
+    let kf = k as f64;
+    // drop[kk * d_s + j]: the part of C to remove.
+    let mut drop = vec![0.0; rank * d_s];
+    let mut kept = 0usize;
+    let mut directions = vec![false; rank];
+    for idx in 0..rank * d_s {
+        let mean = loo.iter().map(|l| l[idx]).sum::<f64>() / kf;
+        let se = ((kf - 1.0) / kf * loo.iter().map(|l| (l[idx] - mean).powi(2)).sum::<f64>()).sqrt();
+        if c[idx].abs() > quantile * se {
+            kept += 1;
+            directions[idx / d_s] = true;
+        } else {
+            drop[idx] = c[idx];
+        }
+    }
+    // W' = W - V_r drop: the complement of the row space is left as it is.
+    let mut wp = w;
+    for kk in 0..rank {
+        for i in 0..p {
+            let v = basis[i * rank + kk];
+            for j in 0..d_s {
+                wp[i * d_s + j] -= v * drop[kk * d_s + j];
+            }
+        }
+    }
+    let mut out = full.clone();
+    for i in 0..d_s {
+        for j in 0..d_t {
+            out.a[i * d_t + j] = wp[j * d_s + i];
+        }
+        if let Some(b) = out.b.as_mut() {
+            b[i] = wp[d_t * d_s + i];
+        }
+    }
+    let (residual_rms, residual_max) = residuals(eq, &wp)?;
+    let report = PruneReport {
+        delta,
+        groups: k,
+        quantile,
+        coefficients: m,
+        kept,
+        directions_kept: directions.iter().filter(|d| **d).count(),
+        rank,
+        residual_rms_unpruned: full.diagnostics.residual_rms,
+    };
+    out.diagnostics.residual_rms = residual_rms;
+    out.diagnostics.residual_max = residual_max;
+    Ok((out, report))
+}
+
+/// `(rms, max)` of the entries of `Y - X W`.
+fn residuals(eq: &Equations, w: &[f64]) -> Result<(f64, f64), FitError> {
+    let (d_s, p) = (eq.d_s(), eq.unknowns_per_row());
+    let (x, y) = (eq.design_matrix(), eq.right_hand_sides());
+    let (mut sq, mut max) = (0.0f64, 0.0f64);
+    for (xr, yr) in x.chunks_exact(p).zip(y.chunks_exact(d_s)) {
+        for (j, &yj) in yr.iter().enumerate() {
+            let r = yj - xr.iter().enumerate().map(|(kk, &xk)| xk * w[kk * d_s + j]).sum::<f64>();
+            sq += r * r;
+            max = max.max(r.abs());
+        }
+    }
+    let n = (eq.rows() * d_s).max(1) as f64;
+    Ok(((sq / n).sqrt(), max))
+}
