@@ -452,6 +452,7 @@ def test_prune_removes_undetermined_coefficients_and_counts_every_sample(tmp_pat
     assert p["groups"] == 10 and p["delta"] == 0.01
     assert abs(p["quantile"] - 3.2498) < 1e-3  # t_9(0.995)
     assert p["coefficients"] == p["rank"] * r["d_s"] == plain["rank"] * 105
+    assert 0 < p["noise_directions"] < p["rank"], p  # contact forces: below their noise
     assert 0 < p["kept"] < p["coefficients"] and p["directions_kept"] <= p["rank"]
     # the one look holds the same rollouts as the plain run (seeds do not depend on chunks)
     assert r["target_samples"] == plain["target_samples"] == 100 * 106
@@ -463,6 +464,21 @@ def test_prune_removes_undetermined_coefficients_and_counts_every_sample(tmp_pat
     assert_balanced(r)
     saved = json.loads((tmp_path / "pruned.json").read_text())
     assert saved["metadata"]["prune"]["kept"] == p["kept"]
+
+
+def test_prune_leaves_a_well_excited_design_alone(tmp_path):
+    # RotatedHalfCheetah from two sequences of 90 steps: every direction excited above its
+    # noise, so the map is the plain least-squares one.
+    common = ["--task", "rotated-halfcheetah", "--rollouts", "100", "--source-rollouts", "500",
+              "--horizon", "90", "--sequences", "2", "--seed", "2"]
+    plain = calibrate_json(*common, "--out", str(tmp_path / "plain.json"))
+    r = calibrate_json(*common, "--prune", "--out", str(tmp_path / "pruned.json"))
+    p = r["prune"]
+    assert p["noise_directions"] == 0 and p["kept"] == p["coefficients"], p
+    a = json.loads((tmp_path / "plain.json").read_text())
+    b = json.loads((tmp_path / "pruned.json").read_text())
+    assert np.allclose(a["a"], b["a"], rtol=0, atol=1e-12) and np.allclose(a["b"], b["b"], rtol=0, atol=1e-12)
+    assert r["target_samples"] == plain["target_samples"] == 2 * 100 * 90
 
 
 @pytest.mark.parametrize("flags,needle", [

@@ -240,10 +240,10 @@ fn fit_pooled(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, skip: Optio
 /// fit that replaces it.
 fn fit_and_bound(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, delta: f64, prune: Option<PruneConfig>) -> Result<(LinFit, MaxErrorBound, Option<(LinFit, PruneReport)>), CalibrateError> {
     let (eq, full) = fit_pooled(sink, dims, opts, None)?;
-    let loo = (0..sink.groups).map(|g| fit_pooled(sink, dims, opts, Some(g)).map(|(_, f)| f)).collect::<Result<Vec<_>, _>>()?;
+    let (loo_eq, loo): (Vec<Equations>, Vec<LinFit>) = (0..sink.groups).map(|g| fit_pooled(sink, dims, opts, Some(g))).collect::<Result<Vec<_>, _>>()?.into_iter().unzip();
     let bound = jackknife_max_bound(&full, &loo, delta).map_err(|e| CalibrateError::Fit(format!("confidence bound: {e}")))?;
     let pruned = match prune {
-        Some(p) => Some(prune_fit(&eq, &full, &loo, p.delta).map_err(|e| CalibrateError::Fit(format!("pruning: {e}")))?),
+        Some(p) => Some(prune_fit(&eq, &full, &loo, &loo_eq, p.delta).map_err(|e| CalibrateError::Fit(format!("pruning: {e}")))?),
         None => None,
     };
     Ok((full, bound, pruned))

@@ -2,14 +2,29 @@
 //!
 //! Write the fit in the basis of the design's right singular vectors: `W = V_r C (+ W_perp)`,
 //! `C = V_r^T W` (`rank x d_s`), one coefficient per (direction, source component). The
-//! rollouts are dealt into `K` groups; the fits that leave one group out give each
-//! coefficient a delete-one-group jackknife standard error `se_ij` (as in [`crate::bound`]),
-//! and the coefficient is kept only if it is significantly non-zero:
+//! rollouts are dealt into `K` groups, and the delete-one-group jackknife (as in
+//! [`crate::bound`]) gives two things:
 //!
-//! `|C_ij| > t_{K-1}(1 - delta / 2) * se_ij`,
+//! - per direction `i`, the noise energy of the design along it, `N_i`: the jackknife
+//!   variance of the column `X v_i`, summed over the equations. Its excitation is
+//!   `s_i^2 = ||X v_i||^2`. A direction with `s_i^2 < N_i` (signal-to-noise below 1) is one
+//!   the open-loop actions do not excite above the rollout noise: what least squares puts
+//!   there is mostly amplified noise.
+//! - per coefficient, a standard error `se_ij`.
 //!
-//! a two-sided test of `C_ij = 0` at level `delta` for each coefficient. The others are set
-//! to 0; `W_perp` (non-zero only for `Regress::TargetOnSource`) is kept as it is.
+//! If the design has a noise-dominated direction, every coefficient is kept only if it is
+//! significantly non-zero, `|C_ij| > t_{K-1}(1 - delta / 2) * se_ij` (a two-sided test at
+//! level `delta`); the others are set to 0. If every direction is excited above its noise,
+//! the fit is left exactly as it is. `W_perp` (non-zero only for `Regress::TargetOnSource`)
+//! is kept as it is.
+//!
+//! Why the gate on the whole design (measured, docs/CALIBRATION.md): on a well-excited
+//! design least squares is the better estimator, and the tests only drop small but real
+//! coefficients (RotatedHalfCheetah, two sequences, every direction 14x above its noise:
+//! 0.777 of the source return pruned against 1.03 unpruned). Where some directions are
+//! noise (RotatedAnt, FusionAnt: 61 of 82 below it), their noise leaks into the
+//! coefficients of the others through the closed loop as well, and testing only the
+//! noise-dominated directions recovers less (0.92 against 1.01 on one RotatedAnt draw).
 //!
 //! Per coefficient, not family-wise: a Bonferroni level over the `rank * d_s` coefficients
 //! (threshold ~6 for Ant at `K = 10`) also drops many coefficients that are small but real,
@@ -74,8 +89,11 @@ pub struct PruneReport {
     pub groups: usize,
     /// The threshold on `|C_ij| / se_ij`: `t_{K-1}(1 - delta / 2)`.
     pub quantile: f64,
-    /// Coefficients tested, `m = rank * d_s`.
+    /// Coefficients in all, `rank * d_s`.
     pub coefficients: usize,
+    /// Directions whose excitation is below their noise (`s_i^2 < N_i`); with none, nothing
+    /// is tested and the fit is kept whole.
+    pub noise_directions: usize,
     /// Coefficients kept.
     pub kept: usize,
     /// Directions (of `rank`) with at least one coefficient kept.
@@ -121,9 +139,10 @@ fn coefficients(basis: &[f64], rank: usize, w: &[f64], p: usize, d_s: usize) -> 
 }
 
 /// Prunes `full` (fitted on all groups of `eq`) with the fits `leave_out[k]` that leave
-/// group `k` out, each coefficient tested at level `delta`; see the [module docs](self). The pruned
-/// fit's residuals are recomputed on `eq`; its conditioning and row space are `full`'s.
-pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], delta: f64) -> Result<(LinFit, PruneReport), PruneError> {
+/// group `k` out and their equations `leave_out_eq[k]`, each coefficient tested at level
+/// `delta`; see the [module docs](self). The pruned fit's residuals are recomputed on `eq`;
+/// its conditioning and row space are `full`'s.
+pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], leave_out_eq: &[Equations], delta: f64) -> Result<(LinFit, PruneReport), PruneError> {
     let k = leave_out.len();
     if k < 2 {
         return Err(PruneError::TooFewGroups { groups: k });
@@ -136,12 +155,17 @@ pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], delta: f64
             return Err(PruneError::ShapeMismatch { what: format!("leave-one-out fit {index}"), expected: shape(full), got: shape(f) });
         }
     }
-    if eq.d_s() != full.d_s || eq.d_t() != full.d_t || eq.affine() != full.b.is_some() {
-        return Err(PruneError::ShapeMismatch {
-            what: "the equations".into(),
-            expected: shape(full),
-            got: format!("{}x{}{}", eq.d_s(), eq.d_t(), if eq.affine() { " affine" } else { "" }),
-        });
+    if leave_out_eq.len() != k {
+        return Err(PruneError::ShapeMismatch { what: "the leave-one-out equations".into(), expected: format!("{k} groups"), got: format!("{} groups", leave_out_eq.len()) });
+    }
+    for (what, e) in std::iter::once(("the equations".to_string(), eq)).chain(leave_out_eq.iter().enumerate().map(|(i, e)| (format!("leave-one-out equations {i}"), e))) {
+        if e.d_s() != full.d_s || e.d_t() != full.d_t || e.affine() != full.b.is_some() || e.rows() != full.diagnostics.equations {
+            return Err(PruneError::ShapeMismatch {
+                what,
+                expected: format!("{} ({} rows)", shape(full), full.diagnostics.equations),
+                got: format!("{}x{}{} ({} rows)", e.d_s(), e.d_t(), if e.affine() { " affine" } else { "" }, e.rows()),
+            });
+        }
     }
     let (d_s, d_t) = (full.d_s, full.d_t);
     let p = d_t + usize::from(full.b.is_some());
@@ -153,11 +177,18 @@ pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], delta: f64
     let m = rank * d_s;
     let quantile = student_t_quantile(1.0 - delta / 2.0, (k - 1) as f64);
     let kf = k as f64;
+    let noisy = noise_dominated(eq, leave_out_eq, basis, rank);
+    let test = noisy.iter().any(|n| *n);
+    let mut directions = vec![false; rank];
     // drop[kk * d_s + j]: the part of C to remove.
     let mut drop = vec![0.0; rank * d_s];
     let mut kept = 0usize;
-    let mut directions = vec![false; rank];
     for idx in 0..rank * d_s {
+        if !test {
+            kept += 1;
+            directions[idx / d_s] = true;
+            continue;
+        }
         let mean = loo.iter().map(|l| l[idx]).sum::<f64>() / kf;
         let se = ((kf - 1.0) / kf * loo.iter().map(|l| (l[idx] - mean).powi(2)).sum::<f64>()).sqrt();
         if c[idx].abs() > quantile * se {
@@ -166,6 +197,21 @@ pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], delta: f64
         } else {
             drop[idx] = c[idx];
         }
+    }
+    let report_of = |kept: usize| PruneReport {
+        delta,
+        groups: k,
+        quantile,
+        coefficients: m,
+        noise_directions: noisy.iter().filter(|n| **n).count(),
+        kept,
+        directions_kept: directions.iter().filter(|d| **d).count(),
+        rank,
+        residual_rms_unpruned: full.diagnostics.residual_rms,
+    };
+    if kept == m {
+        // Nothing dropped: the fit itself, not a recomputation of it.
+        return Ok((full.clone(), report_of(kept)));
     }
     // W' = W - V_r drop: the complement of the row space is left as it is.
     let mut wp = w;
@@ -187,19 +233,44 @@ pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], delta: f64
         }
     }
     let (residual_rms, residual_max) = residuals(eq, &wp)?;
-    let report = PruneReport {
-        delta,
-        groups: k,
-        quantile,
-        coefficients: m,
-        kept,
-        directions_kept: directions.iter().filter(|d| **d).count(),
-        rank,
-        residual_rms_unpruned: full.diagnostics.residual_rms,
-    };
+    let report = report_of(kept);
     out.diagnostics.residual_rms = residual_rms;
     out.diagnostics.residual_max = residual_max;
     Ok((out, report))
+}
+
+/// Per direction `v_i` of `basis`: is `||X v_i||^2` below the jackknife noise energy of the
+/// column `X v_i` (over the leave-one-out designs)?
+fn noise_dominated(eq: &Equations, leave_out_eq: &[Equations], basis: &[f64], rank: usize) -> Vec<bool> {
+    let p = eq.unknowns_per_row();
+    let n = eq.rows();
+    let project = |x: &[f64]| -> Vec<f64> {
+        // n x rank, row-major: X V_r
+        let mut out = vec![0.0; n * rank];
+        for (r, xr) in x.chunks_exact(p).enumerate() {
+            for (i, &xi) in xr.iter().enumerate() {
+                for kk in 0..rank {
+                    out[r * rank + kk] += xi * basis[i * rank + kk];
+                }
+            }
+        }
+        out
+    };
+    let full = project(eq.design_matrix());
+    let loo: Vec<Vec<f64>> = leave_out_eq.iter().map(|e| project(e.design_matrix())).collect();
+    let kf = loo.len() as f64;
+    (0..rank)
+        .map(|kk| {
+            let signal: f64 = (0..n).map(|r| full[r * rank + kk].powi(2)).sum();
+            let noise: f64 = (0..n)
+                .map(|r| {
+                    let mean = loo.iter().map(|l| l[r * rank + kk]).sum::<f64>() / kf;
+                    (kf - 1.0) / kf * loo.iter().map(|l| (l[r * rank + kk] - mean).powi(2)).sum::<f64>()
+                })
+                .sum();
+            signal < noise
+        })
+        .collect()
 }
 
 /// `(rms, max)` of the entries of `Y - X W`.

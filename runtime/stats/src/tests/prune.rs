@@ -59,12 +59,13 @@ impl Sim {
         eq
     }
 
-    /// The full fit, its equations, and the leave-one-group-out fits.
-    fn fits(&self, o: &LinFitOptions) -> (Equations, LinFit, Vec<LinFit>) {
+    /// The full fit, its equations, and the leave-one-group-out fits and equations.
+    fn fits(&self, o: &LinFitOptions) -> (Equations, LinFit, Vec<LinFit>, Vec<Equations>) {
         let eq = self.equations(None);
         let full = fit_lin(&eq, o).unwrap();
-        let loo = (0..self.group_sums.len()).map(|k| fit_lin(&self.equations(Some(k)), o).unwrap()).collect();
-        (eq, full, loo)
+        let loo_eq: Vec<Equations> = (0..self.group_sums.len()).map(|k| self.equations(Some(k))).collect();
+        let loo = loo_eq.iter().map(|e| fit_lin(e, o).unwrap()).collect();
+        (eq, full, loo, loo_eq)
     }
 }
 
@@ -82,8 +83,8 @@ fn a_barely_excited_noisy_component_is_pruned_and_the_rest_kept() {
     // step means are noise, so least squares gives its column a coefficient the data do not
     // determine (the truth is 1 on the diagonal, which no open-loop data here can tell).
     let sim = simulate(11, 10, 20, 40, &[1.0, 0.7, 1e-3], &[0.2, 0.2, 0.2]);
-    let (eq, full, loo) = sim.fits(&opts());
-    let (pruned, rep) = prune_fit(&eq, &full, &loo, 0.01).unwrap();
+    let (eq, full, loo, loo_eq) = sim.fits(&opts());
+    let (pruned, rep) = prune_fit(&eq, &full, &loo, &loo_eq, 0.01).unwrap();
     assert!(col_max(&full, 2) > 0.3, "unpruned column 2: {}", col_max(&full, 2));
     assert!(col_max(&pruned, 2) < 0.1 * col_max(&full, 2), "{} vs {}", col_max(&pruned, 2), col_max(&full, 2));
     // The well-excited block of A stays near the identity.
@@ -94,6 +95,7 @@ fn a_barely_excited_noisy_component_is_pruned_and_the_rest_kept() {
         }
     }
     assert!(rep.kept < rep.coefficients && rep.kept > 0, "{rep:?}");
+    assert!(rep.noise_directions >= 1 && rep.noise_directions < rep.rank, "{rep:?}");
     assert_eq!(rep.coefficients, full.row_space.rank() * 3);
     assert_eq!(rep.groups, 10);
     assert!((rep.quantile - 3.2498).abs() < 1e-3, "t_9(0.995) = {}", rep.quantile);
@@ -103,20 +105,24 @@ fn a_barely_excited_noisy_component_is_pruned_and_the_rest_kept() {
 }
 
 #[test]
-fn a_clean_design_loses_nothing() {
-    let sim = simulate(12, 10, 20, 40, &[1.0, 0.7, 0.9], &[0.01, 0.01, 0.01]);
-    let (eq, full, loo) = sim.fits(&opts());
-    let (pruned, rep) = prune_fit(&eq, &full, &loo, 0.01).unwrap();
-    assert!(max_abs_diff(&pruned.a, &full.a) < 0.02, "{:?} vs {:?}", pruned.a, full.a);
-    assert!(max_abs_diff(&pruned.a, &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]) < 0.05);
-    assert_eq!(rep.directions_kept, rep.rank);
+fn a_well_excited_design_is_left_exactly_as_it_is() {
+    // Noisy enough that some coefficients would fail a t-test, but every direction is
+    // excited far above its noise: nothing is tested, nothing changes.
+    let sim = simulate(12, 10, 20, 40, &[1.0, 0.7, 0.9], &[0.3, 0.3, 0.3]);
+    let (eq, full, loo, loo_eq) = sim.fits(&opts());
+    let (pruned, rep) = prune_fit(&eq, &full, &loo, &loo_eq, 0.01).unwrap();
+    assert_eq!(rep.noise_directions, 0, "{rep:?}");
+    assert_eq!(pruned.a, full.a);
+    assert_eq!(pruned.b, full.b);
+    assert_eq!((rep.kept, rep.directions_kept), (rep.coefficients, rep.rank));
+    assert_eq!(pruned.diagnostics.residual_rms, full.diagnostics.residual_rms);
 }
 
 #[test]
 fn a_larger_level_keeps_at_least_as_much() {
     let sim = simulate(5, 8, 10, 40, &[1.0, 0.4, 3e-3], &[0.3, 0.3, 0.3]);
-    let (eq, full, loo) = sim.fits(&opts());
-    let kept = |delta: f64| prune_fit(&eq, &full, &loo, delta).unwrap().1.kept;
+    let (eq, full, loo, loo_eq) = sim.fits(&opts());
+    let kept = |delta: f64| prune_fit(&eq, &full, &loo, &loo_eq, delta).unwrap().1.kept;
     assert!(kept(0.001) <= kept(0.01) && kept(0.01) <= kept(0.2), "{} {} {}", kept(0.001), kept(0.01), kept(0.2));
 }
 
@@ -125,8 +131,8 @@ fn only_the_identified_part_is_pruned_target_on_source() {
     // The forward-inverted map need not lie in X's row space; what lies outside stays.
     let sim = simulate(7, 6, 15, 30, &[1.0, 0.5, 2e-3], &[0.2, 0.2, 0.2]);
     let o = LinFitOptions { regress: Regress::TargetOnSource, ..opts() };
-    let (eq, full, loo) = sim.fits(&o);
-    let (pruned, _) = prune_fit(&eq, &full, &loo, 0.01).unwrap();
+    let (eq, full, loo, loo_eq) = sim.fits(&o);
+    let (pruned, _) = prune_fit(&eq, &full, &loo, &loo_eq, 0.01).unwrap();
     for i in 0..3 {
         let mut row: Vec<f64> = (0..3).map(|j| pruned.a[i * 3 + j] - full.a[i * 3 + j]).collect();
         row.push(pruned.b.as_ref().unwrap()[i] - full.b.as_ref().unwrap()[i]);
@@ -138,25 +144,27 @@ fn only_the_identified_part_is_pruned_target_on_source() {
 #[test]
 fn golden_counts_on_a_seeded_calibration() {
     let sim = simulate(2026, 10, 15, 36, &[1.0, 0.6, 2e-3], &[0.25, 0.25, 0.25]);
-    let (eq, full, loo) = sim.fits(&opts());
-    let (pruned, rep) = prune_fit(&eq, &full, &loo, 0.01).unwrap();
-    assert_eq!((rep.kept, rep.directions_kept, rep.rank), GOLDEN_KEPT, "{rep:?}");
+    let (eq, full, loo, loo_eq) = sim.fits(&opts());
+    let (pruned, rep) = prune_fit(&eq, &full, &loo, &loo_eq, 0.01).unwrap();
+    assert_eq!((rep.kept, rep.directions_kept, rep.noise_directions), GOLDEN_KEPT, "{rep:?}");
     assert!((pruned.a[0] - GOLDEN_A00).abs() < 1e-9, "A[0][0] = {:.12}", pruned.a[0]);
 }
-const GOLDEN_KEPT: (usize, usize, usize) = (9, 4, 4);
+const GOLDEN_KEPT: (usize, usize, usize) = (9, 4, 1);
 const GOLDEN_A00: f64 = 0.997708049462;
 
 #[test]
 fn errors_are_named() {
     let sim = simulate(1, 3, 5, 12, &[1.0, 0.5], &[0.1, 0.1]);
-    let (eq, full, loo) = sim.fits(&opts());
-    assert_eq!(prune_fit(&eq, &full, &loo[..1], 0.01).unwrap_err(), PruneError::TooFewGroups { groups: 1 });
+    let (eq, full, loo, loo_eq) = sim.fits(&opts());
+    assert_eq!(prune_fit(&eq, &full, &loo[..1], &loo_eq[..1], 0.01).unwrap_err(), PruneError::TooFewGroups { groups: 1 });
     for delta in [0.0, 1.0, f64::NAN] {
-        assert!(matches!(prune_fit(&eq, &full, &loo, delta), Err(PruneError::InvalidDelta { .. })));
+        assert!(matches!(prune_fit(&eq, &full, &loo, &loo_eq, delta), Err(PruneError::InvalidDelta { .. })));
     }
     let other = fit_lin(&simulate(1, 3, 5, 12, &[1.0, 0.5, 0.2], &[0.1; 3]).equations(None), &opts()).unwrap();
-    let e = prune_fit(&eq, &full, &[loo[0].clone(), other], 0.01).unwrap_err();
+    let e = prune_fit(&eq, &full, &[loo[0].clone(), other], &loo_eq[..2], 0.01).unwrap_err();
     assert_eq!(e.to_string(), "leave-one-out fit 1 is 3x3 affine, the full fit is 2x2 affine");
-    let e = prune_fit(&Equations::new(2, 2, false), &full, &loo, 0.01).unwrap_err();
-    assert_eq!(e.to_string(), "the equations is 2x2, the full fit is 2x2 affine");
+    let e = prune_fit(&Equations::new(2, 2, false), &full, &loo, &loo_eq, 0.01).unwrap_err();
+    assert_eq!(e.to_string(), "the equations is 2x2 (0 rows), the full fit is 2x2 affine (12 rows)");
+    let e = prune_fit(&eq, &full, &loo, &loo_eq[..2], 0.01).unwrap_err();
+    assert_eq!(e.to_string(), "the leave-one-out equations is 2 groups, the full fit is 3 groups");
 }
