@@ -85,10 +85,6 @@ fn rows_of(fit: &LinFit) -> Vec<Vec<f64>> {
         .collect()
 }
 
-fn shape(f: &LinFit) -> String {
-    format!("{}x{}{}", f.d_s, f.d_t, if f.b.is_some() { " affine" } else { "" })
-}
-
 /// The delete-one-group jackknife bound of [module docs](self): `full` is the fit on all
 /// groups, `leave_out[k]` the fit without group `k`.
 ///
@@ -104,8 +100,8 @@ pub fn jackknife_max_bound(full: &LinFit, leave_out: &[LinFit], delta: f64) -> R
         return Err(BoundError::InvalidDelta { delta });
     }
     for (index, f) in leave_out.iter().enumerate() {
-        if f.d_s != full.d_s || f.d_t != full.d_t || f.b.is_some() != full.b.is_some() {
-            return Err(BoundError::ShapeMismatch { index, expected: shape(full), got: shape(f) });
+        if !f.same_shape(full) {
+            return Err(BoundError::ShapeMismatch { index, expected: full.shape(), got: f.shape() });
         }
     }
     let w = rows_of(full);

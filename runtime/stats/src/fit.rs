@@ -483,6 +483,16 @@ pub struct LinFit {
 }
 
 impl LinFit {
+    /// `d_s x d_t`, and ` affine` with a bias: how errors name a fit's shape.
+    pub(crate) fn shape(&self) -> String {
+        format!("{}x{}{}", self.d_s, self.d_t, if self.b.is_some() { " affine" } else { "" })
+    }
+
+    /// Same dimensions and the same affine mode as `other` (a leave-one-out fit must be).
+    pub(crate) fn same_shape(&self, other: &LinFit) -> bool {
+        self.d_s == other.d_s && self.d_t == other.d_t && self.b.is_some() == other.b.is_some()
+    }
+
     /// `A phi_t (+ b)` for one target feature vector.
     pub fn lift(&self, phi_t: &[f64]) -> Result<Vec<f64>, FitError> {
         check_len("phi_t", phi_t, self.d_t)?;

@@ -104,10 +104,6 @@ pub struct PruneReport {
     pub residual_rms_unpruned: f64,
 }
 
-fn shape(f: &LinFit) -> String {
-    format!("{}x{}{}", f.d_s, f.d_t, if f.b.is_some() { " affine" } else { "" })
-}
-
 /// `W` (`p x d_s`, row-major) of a fit: rows of `A^T`, then `b`.
 fn w_of(f: &LinFit) -> Vec<f64> {
     let (d_s, d_t) = (f.d_s, f.d_t);
@@ -151,8 +147,8 @@ pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], leave_out_
         return Err(PruneError::InvalidDelta { delta });
     }
     for (index, f) in leave_out.iter().enumerate() {
-        if f.d_s != full.d_s || f.d_t != full.d_t || f.b.is_some() != full.b.is_some() {
-            return Err(PruneError::ShapeMismatch { what: format!("leave-one-out fit {index}"), expected: shape(full), got: shape(f) });
+        if !f.same_shape(full) {
+            return Err(PruneError::ShapeMismatch { what: format!("leave-one-out fit {index}"), expected: full.shape(), got: f.shape() });
         }
     }
     if leave_out_eq.len() != k {
@@ -162,7 +158,7 @@ pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], leave_out_
         if e.d_s() != full.d_s || e.d_t() != full.d_t || e.affine() != full.b.is_some() || e.rows() != full.diagnostics.equations {
             return Err(PruneError::ShapeMismatch {
                 what,
-                expected: format!("{} ({} rows)", shape(full), full.diagnostics.equations),
+                expected: format!("{} ({} rows)", full.shape(), full.diagnostics.equations),
                 got: format!("{}x{}{} ({} rows)", e.d_s(), e.d_t(), if e.affine() { " affine" } else { "" }, e.rows()),
             });
         }
