@@ -66,7 +66,7 @@ from stable_baselines3.common.vec_env import VecNormalize  # noqa: E402
 from lumos_bridge.gym_env import TaskEnv  # noqa: E402
 from lumos_bridge.machine import machine_info  # noqa: E402
 from lumos_bridge.tasks import TaskError, make_simulator, task_info, task_names  # noqa: E402
-from train_ppo import (CLIP_OBS, NORM_EPSILON, TASK_CONFIGS, VARIANTS, resolve_policy_kwargs,  # noqa: E402
+from train_ppo import (CLIP_OBS, NORM_EPSILON, TASK_CONFIGS, VARIANTS, ppo_kwargs, resolve_policy_kwargs,  # noqa: E402
                        task_config)
 
 DEPLOY_TAG = 7  # lumos deploy's seed-tuple tag: world w of seed s starts from (s, 7, w)
@@ -274,17 +274,6 @@ class EvalCheckpointCallback(BaseCallback):
 
 
 STOP: dict[str, int | None] = {"signal": None}
-
-
-def ppo_kwargs(cfg: dict[str, Any]) -> dict[str, Any]:
-    """PPO keyword arguments of a train_ppo.task_config, as train_ppo.main builds them:
-    "lr_schedule": "linear" anneals learning_rate to 0 over the run (SB3's progress_remaining,
-    which a resumed learn() with reset_num_timesteps=False keeps counting over the whole run)."""
-    kw = dict(cfg["ppo"])
-    if cfg.get("lr_schedule") == "linear":
-        lr0 = kw.get("learning_rate", 3e-4)
-        kw["learning_rate"] = lambda progress_remaining: lr0 * progress_remaining
-    return kw
 
 
 def _on_signal(signum, _frame) -> None:

@@ -318,6 +318,17 @@ class DeterministicActor(nn.Module):
         return self.action_net(self.policy_net(self.features(obs)))
 
 
+def ppo_kwargs(cfg: dict[str, Any]) -> dict[str, Any]:
+    """PPO keyword arguments of a task_config: "lr_schedule": "linear" anneals learning_rate
+    to 0 over the run (SB3's progress_remaining, which a resumed learn() with
+    reset_num_timesteps=False keeps counting over the whole run)."""
+    kw = dict(cfg["ppo"])
+    if cfg.get("lr_schedule") == "linear":
+        lr0 = kw.get("learning_rate", 3e-4)
+        kw["learning_rate"] = lambda progress_remaining: lr0 * progress_remaining
+    return kw
+
+
 def export_torchscript(model: PPO, obs_dim: int, path: Path) -> None:
     actor = DeterministicActor(model.policy).to("cpu").eval()
     example = torch.zeros(1, obs_dim, dtype=torch.float32)
@@ -382,12 +393,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     else:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=gamma,
                             clip_obs=CLIP_OBS, epsilon=NORM_EPSILON)
-        ppo_kwargs = dict(cfg["ppo"])
-        if cfg.get("lr_schedule") == "linear":
-            lr0 = ppo_kwargs.get("learning_rate", 3e-4)
-            ppo_kwargs["learning_rate"] = lambda progress_remaining: lr0 * progress_remaining
         model = PPO("MlpPolicy", venv, seed=args.seed, device=args.device, verbose=0,
-                    policy_kwargs=resolve_policy_kwargs(cfg["policy_kwargs"]), **ppo_kwargs)
+                    policy_kwargs=resolve_policy_kwargs(cfg["policy_kwargs"]), **ppo_kwargs(cfg))
 
     progress = ProgressCallback(min(args.log_every, max(args.total_timesteps // 4, 1)), args.total_timesteps)
     callbacks: list[BaseCallback] = [progress]

@@ -84,10 +84,12 @@ pub struct Args {
     #[arg(long)]
     ridge: Option<f64>,
     /// Keep only the coefficients of the fit that the calibration determines [lin]: the
-    /// rollouts are dealt into --groups groups (default 10), and a coefficient (in the
-    /// design's singular basis) is kept only if a jackknife t-test over the groups finds it
-    /// non-zero at level DELTA [default: 0.01]. Removes the amplified noise of barely
-    /// excited directions from the calibration data alone (docs/CALIBRATION.md).
+    /// rollouts are dealt into --groups groups (default 10); if the design has a direction
+    /// excited below its own rollout noise, a coefficient (in the design's singular basis) is
+    /// kept only if a jackknife t-test over the groups finds it non-zero at level DELTA
+    /// [default: 0.01]; a well-excited design is left as least squares fits it. Removes the
+    /// amplified noise of barely excited directions (Ant's contact forces) from the
+    /// calibration data alone (docs/CALIBRATION.md).
     #[arg(long, value_name = "DELTA", num_args = 0..=1, default_missing_value = "0.01")]
     prune: Option<f64>,
     /// Regression direction: `source-on-target` (the paper's: source sums on target sums)
