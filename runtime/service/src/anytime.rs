@@ -48,7 +48,7 @@ pub struct AnytimeConfig {
 impl AnytimeConfig {
     /// Checks ranges and combinations with the rest of `cfg`.
     pub fn validate(&self, cfg: &CalibrateConfig) -> Result<(), CalibrateError> {
-        // The same groups serve --ridge auto without --tolerance; name what asked for them.
+        // The same groups serve --prune without --tolerance; name what asked for them.
         let who = if cfg.anytime.is_some() { "--tolerance" } else { "--prune" };
         let bad = |m: String| Err(CalibrateError::Config(m));
         if !(self.tolerance.is_finite() && self.tolerance >= 0.0) {
@@ -234,8 +234,6 @@ fn fit_pooled(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, skip: Optio
     Ok((eq, fit))
 }
 
-
-
 /// The full fit, its bound at failure probability `delta`, and with `prune` the pruned
 /// fit that replaces it.
 fn fit_and_bound(sink: &GroupedSink, dims: &Dims, opts: &LinFitOptions, delta: f64, prune: Option<PruneConfig>) -> Result<(LinFit, MaxErrorBound, Option<(LinFit, PruneReport)>), CalibrateError> {
@@ -342,9 +340,12 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     source.check("source")?;
     let (unpruned, bound, pruned) = last.ok_or_else(|| CalibrateError::Fit("no look was made".into()))?;
     drop(session);
-    let unpruned_error = ground_truth_error(&unpruned, &task)?;
-    let (fit, prune_report) = match pruned {
-        Some((f, r)) => (f, Some(r)),
+    // The report keeps the unpruned error beside the pruned map's (verification only).
+    let (fit, prune) = match pruned {
+        Some((f, r)) => {
+            let unpruned_error = ground_truth_error(&unpruned, &task)?;
+            (f, Some(Prune { report: r, undo_error_max_unpruned: unpruned_error.map(|e| e.0) }))
+        }
         None => (unpruned, None),
     };
 
@@ -384,7 +385,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
         design,
     });
     report.anytime = cfg.anytime.is_some().then_some(anytime);
-    report.prune = prune_report.map(|r| Prune { report: r, undo_error_max_unpruned: unpruned_error.map(|e| e.0) });
+    report.prune = prune;
     report.save_map(&fit, &cfg.out)?;
     Ok(report)
 }

@@ -72,19 +72,6 @@ pub struct MaxErrorBound {
     pub delta: f64,
 }
 
-/// `W` of a fit as `d_s` rows of `(A row | b)` (the bias only in affine mode).
-fn rows_of(fit: &LinFit) -> Vec<Vec<f64>> {
-    (0..fit.d_s)
-        .map(|i| {
-            let mut r = fit.a[i * fit.d_t..(i + 1) * fit.d_t].to_vec();
-            if let Some(b) = &fit.b {
-                r.push(b[i]);
-            }
-            r
-        })
-        .collect()
-}
-
 /// The delete-one-group jackknife bound of [module docs](self): `full` is the fit on all
 /// groups, `leave_out[k]` the fit without group `k`.
 ///
@@ -104,13 +91,13 @@ pub fn jackknife_max_bound(full: &LinFit, leave_out: &[LinFit], delta: f64) -> R
             return Err(BoundError::ShapeMismatch { index, expected: full.shape(), got: f.shape() });
         }
     }
-    let w = rows_of(full);
+    let w = full.rows();
     let p = w.first().map_or(0, Vec::len);
     // diffs[k][i][j] = P (W_(-k) - W)_i, j
     let mut diffs = Vec::with_capacity(k);
     for f in leave_out {
         let mut d = Vec::with_capacity(full.d_s);
-        for (row, w_row) in rows_of(f).iter().zip(&w) {
+        for (row, w_row) in f.rows().iter().zip(&w) {
             let delta_row: Vec<f64> = row.iter().zip(w_row).map(|(a, b)| a - b).collect();
             d.push(full.row_space.project(&delta_row)?);
         }

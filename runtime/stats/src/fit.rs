@@ -493,6 +493,20 @@ impl LinFit {
         self.d_s == other.d_s && self.d_t == other.d_t && self.b.is_some() == other.b.is_some()
     }
 
+    /// `W` as `d_s` rows of `(A row | b)` (the bias only in affine mode): the coordinates
+    /// of the row space (`unknowns_per_row`), one row per source component.
+    pub(crate) fn rows(&self) -> Vec<Vec<f64>> {
+        (0..self.d_s)
+            .map(|i| {
+                let mut r = self.a[i * self.d_t..(i + 1) * self.d_t].to_vec();
+                if let Some(b) = &self.b {
+                    r.push(b[i]);
+                }
+                r
+            })
+            .collect()
+    }
+
     /// `A phi_t (+ b)` for one target feature vector.
     pub fn lift(&self, phi_t: &[f64]) -> Result<Vec<f64>, FitError> {
         check_len("phi_t", phi_t, self.d_t)?;

@@ -47,7 +47,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::bound::student_t_quantile;
-use crate::fit::{Equations, FitError, LinFit};
+use crate::fit::{Equations, LinFit};
 
 /// Errors of [`prune_fit`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -74,9 +74,6 @@ pub enum PruneError {
         /// Shape of the input.
         got: String,
     },
-    /// Recomputing the residuals failed.
-    #[error(transparent)]
-    Fit(#[from] FitError),
 }
 
 /// What pruning kept (`prune` in the calibration report).
@@ -104,34 +101,12 @@ pub struct PruneReport {
     pub residual_rms_unpruned: f64,
 }
 
-/// `W` (`p x d_s`, row-major) of a fit: rows of `A^T`, then `b`.
-fn w_of(f: &LinFit) -> Vec<f64> {
-    let (d_s, d_t) = (f.d_s, f.d_t);
-    let p = d_t + usize::from(f.b.is_some());
-    let mut w = vec![0.0; p * d_s];
-    for i in 0..d_s {
-        for j in 0..d_t {
-            w[j * d_s + i] = f.a[i * d_t + j];
-        }
-        if let Some(b) = &f.b {
-            w[d_t * d_s + i] = b[i];
-        }
-    }
-    w
-}
-
-/// `C = V_r^T W` (`rank x d_s`, row-major) in `full`'s basis.
-fn coefficients(basis: &[f64], rank: usize, w: &[f64], p: usize, d_s: usize) -> Vec<f64> {
-    let mut c = vec![0.0; rank * d_s];
-    for k in 0..rank {
-        for i in 0..p {
-            let v = basis[i * rank + k];
-            for j in 0..d_s {
-                c[k * d_s + j] += v * w[i * d_s + j];
-            }
-        }
-    }
-    c
+/// `C = V_r^T W` in `full`'s basis, as `rows[j]` of the fit gives it: `c[k][j]` for
+/// direction `k` and source component `j`.
+fn coefficients(basis: &[f64], rank: usize, rows: &[Vec<f64>]) -> Vec<Vec<f64>> {
+    (0..rank)
+        .map(|k| rows.iter().map(|r| r.iter().enumerate().map(|(i, w)| basis[i * rank + k] * w).sum()).collect())
+        .collect()
 }
 
 /// Prunes `full` (fitted on all groups of `eq`) with the fits `leave_out[k]` that leave
@@ -164,37 +139,36 @@ pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], leave_out_
         }
     }
     let (d_s, d_t) = (full.d_s, full.d_t);
-    let p = d_t + usize::from(full.b.is_some());
     let rank = full.row_space.rank();
     let basis = full.row_space.basis();
-    let w = w_of(full);
-    let c = coefficients(basis, rank, &w, p, d_s);
-    let loo: Vec<Vec<f64>> = leave_out.iter().map(|f| coefficients(basis, rank, &w_of(f), p, d_s)).collect();
+    let rows = full.rows();
+    let c = coefficients(basis, rank, &rows);
+    let loo: Vec<Vec<Vec<f64>>> = leave_out.iter().map(|f| coefficients(basis, rank, &f.rows())).collect();
     let m = rank * d_s;
     let quantile = student_t_quantile(1.0 - delta / 2.0, (k - 1) as f64);
     let kf = k as f64;
     let noisy = noise_dominated(eq, leave_out_eq, basis, rank);
     let test = noisy.iter().any(|n| *n);
     let mut directions = vec![false; rank];
-    // drop[kk * d_s + j]: the part of C to remove.
-    let mut drop = vec![0.0; rank * d_s];
+    // drop[k][j]: the part of C to remove.
+    let mut drop = vec![vec![0.0; d_s]; rank];
     let mut kept = 0usize;
-    for idx in 0..rank * d_s {
-        if !test {
-            kept += 1;
-            directions[idx / d_s] = true;
-            continue;
-        }
-        let mean = loo.iter().map(|l| l[idx]).sum::<f64>() / kf;
-        let se = ((kf - 1.0) / kf * loo.iter().map(|l| (l[idx] - mean).powi(2)).sum::<f64>()).sqrt();
-        if c[idx].abs() > quantile * se {
-            kept += 1;
-            directions[idx / d_s] = true;
-        } else {
-            drop[idx] = c[idx];
+    for dir in 0..rank {
+        for j in 0..d_s {
+            let significant = !test || {
+                let mean = loo.iter().map(|l| l[dir][j]).sum::<f64>() / kf;
+                let se = ((kf - 1.0) / kf * loo.iter().map(|l| (l[dir][j] - mean).powi(2)).sum::<f64>()).sqrt();
+                c[dir][j].abs() > quantile * se
+            };
+            if significant {
+                kept += 1;
+                directions[dir] = true;
+            } else {
+                drop[dir][j] = c[dir][j];
+            }
         }
     }
-    let report_of = |kept: usize| PruneReport {
+    let report = PruneReport {
         delta,
         groups: k,
         quantile,
@@ -207,29 +181,23 @@ pub fn prune_fit(eq: &Equations, full: &LinFit, leave_out: &[LinFit], leave_out_
     };
     if kept == m {
         // Nothing dropped: the fit itself, not a recomputation of it.
-        return Ok((full.clone(), report_of(kept)));
+        return Ok((full.clone(), report));
     }
     // W' = W - V_r drop: the complement of the row space is left as it is.
-    let mut wp = w;
-    for kk in 0..rank {
-        for i in 0..p {
-            let v = basis[i * rank + kk];
-            for j in 0..d_s {
-                wp[i * d_s + j] -= v * drop[kk * d_s + j];
-            }
+    let mut pruned = rows;
+    for (j, row) in pruned.iter_mut().enumerate() {
+        for (i, w) in row.iter_mut().enumerate() {
+            *w -= (0..rank).map(|dir| basis[i * rank + dir] * drop[dir][j]).sum::<f64>();
         }
     }
     let mut out = full.clone();
-    for i in 0..d_s {
-        for j in 0..d_t {
-            out.a[i * d_t + j] = wp[j * d_s + i];
-        }
+    for (j, row) in pruned.iter().enumerate() {
+        out.a[j * d_t..(j + 1) * d_t].copy_from_slice(&row[..d_t]);
         if let Some(b) = out.b.as_mut() {
-            b[i] = wp[d_t * d_s + i];
+            b[j] = row[d_t];
         }
     }
-    let (residual_rms, residual_max) = residuals(eq, &wp)?;
-    let report = report_of(kept);
+    let (residual_rms, residual_max) = residuals(eq, &pruned);
     out.diagnostics.residual_rms = residual_rms;
     out.diagnostics.residual_max = residual_max;
     Ok((out, report))
@@ -269,18 +237,18 @@ fn noise_dominated(eq: &Equations, leave_out_eq: &[Equations], basis: &[f64], ra
         .collect()
 }
 
-/// `(rms, max)` of the entries of `Y - X W`.
-fn residuals(eq: &Equations, w: &[f64]) -> Result<(f64, f64), FitError> {
+/// `(rms, max)` of the entries of `Y - X W`, `W` as [`LinFit::rows`] lays it out.
+fn residuals(eq: &Equations, rows: &[Vec<f64>]) -> (f64, f64) {
     let (d_s, p) = (eq.d_s(), eq.unknowns_per_row());
     let (x, y) = (eq.design_matrix(), eq.right_hand_sides());
     let (mut sq, mut max) = (0.0f64, 0.0f64);
     for (xr, yr) in x.chunks_exact(p).zip(y.chunks_exact(d_s)) {
-        for (j, &yj) in yr.iter().enumerate() {
-            let r = yj - xr.iter().enumerate().map(|(kk, &xk)| xk * w[kk * d_s + j]).sum::<f64>();
+        for (&yj, row) in yr.iter().zip(rows) {
+            let r = yj - xr.iter().zip(row).map(|(xk, wk)| xk * wk).sum::<f64>();
             sq += r * r;
             max = max.max(r.abs());
         }
     }
     let n = (eq.rows() * d_s).max(1) as f64;
-    Ok(((sq / n).sqrt(), max))
+    ((sq / n).sqrt(), max)
 }
