@@ -59,6 +59,9 @@ pub struct CalibrateConfig {
     pub affine: bool,
     /// Ridge penalty (0 = plain least squares, minimum-norm where rank-deficient).
     pub ridge: f64,
+    /// Choose the ridge on the source's twin instead (`--ridge twin`; see
+    /// [`crate::twin`]); `ridge` is then unused.
+    pub twin: Option<crate::twin::TwinConfig>,
     /// Keep only the coefficients the calibration determines (`--prune`; see
     /// [`lumos_stats::prune`]).
     pub prune: Option<crate::anytime::PruneConfig>,
@@ -146,6 +149,9 @@ pub enum CalibrateError {
     /// A checkpoint could not be written, read, or does not fit this run.
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
+    /// The source twin of `--ridge twin` failed (sampling, fitting or deploying it).
+    #[error("source twin: {0}")]
+    Twin(String),
 }
 
 impl CalibrateConfig {
@@ -192,6 +198,15 @@ impl CalibrateConfig {
         }
         if let Some(id) = &self.run_id {
             crate::sampler::check_run_id(id)?;
+        }
+        if let Some(t) = &self.twin {
+            t.validate().map_err(CalibrateError::Config)?;
+            if self.anytime.is_some() || self.prune.is_some() {
+                return bad("--ridge twin cannot be combined with --tolerance or --prune (each decides what the fit keeps)".into());
+            }
+            if self.regress != Regress::SourceOnTarget {
+                return bad("--ridge twin needs --regress source-on-target (the ridge of target-on-source acts on the source sums)".into());
+            }
         }
         if self.actions == ActionPlan::Design {
             self.design.validate(self.sequences)?;
@@ -319,6 +334,10 @@ pub struct CalibrationReport {
     /// not in `source_samples`); absent for other plans and on a resume.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub design: Option<crate::design::DesignReport>,
+    /// The source twin that chose the ridge (`--ridge twin` only; its source rollouts
+    /// and episodes are counted there, not in `source_samples`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub twin: Option<crate::twin::TwinReport>,
 }
 
 /// What a finished LUMOS-LIN run (fixed-budget or anytime) hands to
@@ -406,6 +425,7 @@ impl CalibrationReport {
             stale_nodes_cleaned,
             anytime: None,
             design,
+            twin: None,
         }
     }
 
@@ -544,6 +564,13 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
             )));
         }
     }
+    if cfg.twin.is_some() {
+        let source = match (&cfg.target_env, &cfg.source) {
+            (Some(_), Some(s)) => s.clone(),
+            _ => crate::task::TaskSpec::load(&project.tasks_dir(), &cfg.task)?.source,
+        };
+        crate::twin::check(project, cfg, &source)?;
+    }
     if cfg.anytime.is_some() || cfg.prune.is_some() {
         return crate::anytime::calibrate_anytime(project, cfg, progress);
     }
@@ -649,7 +676,10 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
         }
     };
     let (carried_target, carried_source) = (state.target.clone(), state.source.clone());
-    let ck_path = cfg.checkpoint.clone().or_else(|| cfg.resume.clone());
+    // A twin run keeps its target samples in a checkpoint until the map is written, so a
+    // twin that fails after the target was sampled loses nothing (`--resume` continues).
+    let auto_ck = (cfg.twin.is_some() && cfg.checkpoint.is_none() && cfg.resume.is_none()).then(|| crate::twin::auto_checkpoint_path(&cfg.out));
+    let ck_path = cfg.checkpoint.clone().or_else(|| cfg.resume.clone()).or_else(|| auto_ck.clone());
     let policy = ck_path.clone().map(|path| CheckpointPolicy { path, every_chunks: cfg.checkpoint_every, every: cfg.checkpoint_interval });
     let mut ck_sink = CheckpointingSink::new(&mut sink, state, policy).with_probe(probe);
     let sampled = session.sample_chunks(&plan.sequences, horizon, &todo, &mut ck_sink, progress);
@@ -668,11 +698,19 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
     let task = session.task().clone();
     drop(session);
 
-    // --- fit.
+    // --- the twin's ridge (free source samples and episodes), then the fit.
+    let eq = sink.equations(cfg.sequences, d_s, d_t, cfg.affine)?;
+    let (ridge, twin) = match &cfg.twin {
+        Some(t) => {
+            let kept = ck_path.as_ref().map(|p| format!("; the target samples are kept in {}: rerun with --resume {} to retry without sampling them again", p.display(), p.display())).unwrap_or_default();
+            let (r, rep) = crate::twin::select_ridge(project, cfg, t, &task, &plan.sequences, horizon, &sink, &eq, progress).map_err(|e| CalibrateError::Twin(format!("{}{kept}", e.to_string().trim_start_matches("source twin: "))))?;
+            (r, Some(rep))
+        }
+        None => (cfg.ridge, None),
+    };
     progress.phase("fitting");
     let t_fit = Instant::now();
-    let eq = sink.equations(cfg.sequences, d_s, d_t, cfg.affine)?;
-    let opts = LinFitOptions { affine: cfg.affine, ridge: cfg.ridge, regress: cfg.regress, ..LinFitOptions::default() };
+    let opts = LinFitOptions { affine: cfg.affine, ridge, regress: cfg.regress, ..LinFitOptions::default() };
     let fit = fit_lin(&eq, &opts).map_err(|e| CalibrateError::Fit(e.to_string()))?;
     let fit_s = t_fit.elapsed().as_secs_f64();
 
@@ -700,7 +738,16 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
     report.carried_over = carried.map(|(_, c)| c);
     report.checkpoint = ck_path.map(|p| p.display().to_string());
     report.checkpoints_written = checkpoints_written;
+    report.twin = twin;
+    if auto_ck.is_some() {
+        report.checkpoint = None;
+        report.checkpoints_written = 0;
+    }
     report.save_map(&fit, &cfg.out)?;
+    if let Some(p) = &auto_ck {
+        // The map holds everything now; the samples' checkpoint was only a safety net.
+        let _ = std::fs::remove_file(p);
+    }
     Ok(report)
 }
 

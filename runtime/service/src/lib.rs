@@ -18,6 +18,8 @@
 //!   sample accounted for, fit, verification, map file.
 //! - [`anytime::calibrate_anytime`]: LUMOS-LIN that stops sampling the target once a
 //!   jackknife confidence bound on the map's error is below a tolerance.
+//! - [`twin::select_ridge`]: the ridge of a LUMOS-LIN fit chosen on the source calibrated
+//!   against itself (`--ridge twin`), whose undo map is the identity by construction.
 //! - [`design::design_sequences`]: action sequences searched on the source task for a
 //!   well-conditioned LUMOS-LIN design (`--actions design`).
 //! - [`checkpoint::LinCheckpoint`]: the crash-safe checkpoint of a calibration's completed
@@ -41,5 +43,6 @@ pub mod sampler;
 pub mod stress;
 pub mod task;
 pub mod transport;
+pub mod twin;
 pub mod undo;
 pub mod policy_server;

@@ -348,6 +348,7 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
             design: crate::design::DesignConfig::default(),
             affine: true,
             ridge: 0.0,
+            twin: None,
             regress: lumos_stats::fit::Regress::SourceOnTarget,
             chunk_worlds: cfg.chunk_worlds,
             out: cfg.out_dir.join(format!("round{}.json", round % 2)),

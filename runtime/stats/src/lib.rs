@@ -14,6 +14,9 @@
 //! * [`prune_fit`] ([`prune`]): a fit reduced to the coefficients (in the design's
 //!   singular basis) that the calibration determines, by a jackknife t-test over groups of
 //!   rollouts.
+//! * [`ridge_scale`] and [`choose_twin_ridge`] ([`twin`]): a ridge chosen on the source
+//!   calibrated against itself (the twin, whose truth is the identity) carried over to
+//!   the target.
 //! * [`Criterion`] and [`score`] ([`criterion`]): how identifiable a design is
 //!   (`lambda_min` or `ln det` of the fit's `Sigma`), for designing action sequences.
 //! * [`UndoMap`] ([`map_file`]): the versioned JSON file a fitted map is saved to
@@ -28,6 +31,7 @@ pub mod criterion;
 pub mod fit;
 pub mod map_file;
 pub mod prune;
+pub mod twin;
 
 pub use accumulate::{AccumulateError, BatchOutcome, RejectReason, StepAccumulator};
 pub use bound::{jackknife_max_bound, student_t_quantile, BoundError, MaxErrorBound};
@@ -37,6 +41,7 @@ pub use fit::{
     LinFitOptions, Regress, RowSpace, UndoError,
 };
 pub use prune::{prune_fit, PruneError, PruneReport};
+pub use twin::{choose as choose_twin_ridge, ridge_scale, TwinError, DEFAULT_TWIN_RIDGES};
 pub use map_file::{AnyUndoMap, MapFileError, MlpExtrapolation, MlpLayer, MlpSkip, MlpTraining, MlpUndoMap, Normalisation, Undo, UndoMap};
 
 #[cfg(test)]

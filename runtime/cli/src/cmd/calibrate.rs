@@ -12,6 +12,7 @@ use lumos_stats::fit::Regress;
 use lumos_service::anytime::PruneConfig;
 use lumos_service::calibrate::{calibrate, CalibrateConfig, CalibrationReport, Progress, ProgressState};
 use lumos_service::project::Project;
+use lumos_service::twin::TwinConfig;
 use serde::Deserialize;
 
 /// Flags of `lumos calibrate`.
@@ -80,9 +81,19 @@ pub struct Args {
     /// Fit φ_S = A φ_T (no bias column) instead of the default affine φ_S = A φ_T + b.
     #[arg(long)]
     no_affine: bool,
-    /// Ridge penalty (default 0).
+    /// Ridge penalty R >= 0 (default 0), or `twin` [lin]: chosen without target episodes
+    /// on the source calibrated against itself with the same sequences and rollout count
+    /// (free samples; its undo map is the identity), by the return of π_S∘Û on the source
+    /// for every ridge of --twin-ridges (docs/CALIBRATION.md).
+    #[arg(long, value_name = "R|twin")]
+    ridge: Option<String>,
+    /// [twin] Source episodes deployed per candidate ridge [default: 30].
     #[arg(long)]
-    ridge: Option<f64>,
+    twin_episodes: Option<usize>,
+    /// [twin] Candidate ridges, in the source's units, increasing
+    /// [default: 0,1e-4,3e-4,...,3,10 (half decades)].
+    #[arg(long, value_delimiter = ',')]
+    twin_ridges: Option<Vec<f64>>,
     /// Keep only the coefficients of the fit that the calibration determines [lin]: the
     /// rollouts are dealt into --groups groups (default 10); if the design has a direction
     /// excited below its own rollout noise, a coefficient (in the design's singular basis) is
@@ -162,7 +173,9 @@ struct FileConfig {
     design_population: Option<usize>,
     design_rollouts: Option<u64>,
     affine: Option<bool>,
-    ridge: Option<f64>,
+    ridge: Option<serde_json::Value>,
+    twin_episodes: Option<usize>,
+    twin_ridges: Option<Vec<f64>>,
     prune: Option<f64>,
     regress: Option<String>,
     chunk_worlds: Option<usize>,
@@ -170,6 +183,41 @@ struct FileConfig {
     checkpoint: Option<PathBuf>,
     checkpoint_every: Option<usize>,
     checkpoint_secs: Option<f64>,
+}
+
+
+/// `--ridge`: a fixed penalty, or the source twin's choice.
+fn ridge_setting(args: &Args, file: &mut FileConfig) -> anyhow::Result<(f64, Option<TwinConfig>)> {
+    let twin_flags = args.twin_episodes.is_some() || args.twin_ridges.is_some() || file.twin_episodes.is_some() || file.twin_ridges.is_some();
+    let file_ridge = file.ridge.take();
+    let (ridge, twin) = match (&args.ridge, &file_ridge) {
+        (None, None) => (0.0, false),
+        (Some(s), _) if s == "twin" => (0.0, true),
+        (Some(s), _) => match s.parse::<f64>() {
+            Ok(r) => (r, false),
+            Err(_) => anyhow::bail!("invalid configuration: --ridge must be a number >= 0 or \"twin\", got \"{s}\""),
+        },
+        (None, Some(serde_json::Value::String(s))) if s == "twin" => (0.0, true),
+        (None, Some(v)) => match v.as_f64() {
+            Some(r) => (r, false),
+            None => anyhow::bail!("config: field `ridge` must be a number >= 0 or \"twin\", got {v}"),
+        },
+    };
+    if twin_flags && !twin {
+        anyhow::bail!("invalid configuration: --twin-episodes/--twin-ridges need --ridge twin");
+    }
+    if twin && args.method != "lin" {
+        anyhow::bail!("invalid configuration: --ridge twin is for --method lin");
+    }
+    let twin = twin.then(|| {
+        let d = TwinConfig::default();
+        TwinConfig {
+            ridges: args.twin_ridges.clone().or(file.twin_ridges.take()).unwrap_or(d.ridges),
+            episodes: args.twin_episodes.or(file.twin_episodes).unwrap_or(d.episodes),
+            worlds: d.worlds,
+        }
+    });
+    Ok((ridge, twin))
 }
 
 /// Groups of `--prune` without `--groups`: ten, so each jackknife fit keeps 90 % of the
@@ -207,6 +255,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         design_population: file.design_population.take(),
         design_rollouts: file.design_rollouts.take(),
     };
+    let (ridge, twin) = ridge_setting(args, &mut file)?;
     let task = args.task.clone().or(file.task).unwrap_or_else(|| "rotated-halfcheetah".to_string());
     let sims = args.sims.or(file.sims).unwrap_or(1);
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
@@ -260,7 +309,8 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         actions,
         design,
         affine: if args.no_affine { false } else { file.affine.unwrap_or(true) },
-        ridge: args.ridge.or(file.ridge).unwrap_or(0.0),
+        ridge,
+        twin,
         prune,
         regress,
         chunk_worlds: args.chunk_worlds.or(file.chunk_worlds),
@@ -339,6 +389,13 @@ fn print_table(r: &CalibrationReport) {
     }
     if let Some(a) = &r.anytime {
         rows.extend(super::anytime::table_rows(a));
+    }
+    if let Some(t) = &r.twin {
+        rows.push(("twin", format!("{}: {} rollouts ({} source samples, free), {} episodes per ridge, source return {:.1}, scale {:.4e}", t.task, t.rollouts, t.samples, t.episodes, t.source_return, t.scale)));
+        for (i, c) in t.candidates.iter().enumerate() {
+            let mark = if i == t.chosen { "  <- chosen" } else { "" };
+            rows.push(("", format!("ridge {:.0e} (target {:.3e}): ratio {:.3}, smoothed {:.3}{mark}", c.twin_ridge, c.ridge, c.ratio, c.smoothed_ratio)));
+        }
     }
     if let Some(p) = &r.prune {
         let q = &p.report;

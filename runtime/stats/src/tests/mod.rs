@@ -7,3 +7,4 @@ mod map_file_mlp;
 mod criterion;
 mod regress;
 mod prune;
+mod twin;

@@ -1,0 +1,301 @@
+//! `lumos calibrate --ridge twin`: the ridge chosen on the source's own twin.
+//!
+//! After the target is sampled, the source task is calibrated against itself with the
+//! same action sequences and as many rollouts as the target had (fresh initial states:
+//! the twin's rollout seed differs from the run's), paired with the run's own source
+//! sums. Its undo map's truth is the identity, so every candidate ridge can be judged
+//! where it matters: π_S∘Û_λ is deployed on the source task (free episodes) and the
+//! candidate with the best return, smoothed over its neighbours on the grid, wins. The
+//! ridge is carried to the target by the ratio of the two designs' feature energies
+//! ([`lumos_stats::twin`]), exact for rotations and the Fusion sensors. No target episode
+//! and no ground truth is used; the twin's samples and episodes are counted in the report.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use lumos_stats::fit::{fit_lin, Equations, LinFitOptions, Regress};
+use lumos_stats::map_file::UndoMap;
+use lumos_wire::Role;
+use serde::Serialize;
+
+use crate::calibrate::{ground_truth_error, CalibrateConfig, CalibrateError, LinSink};
+use crate::deploy::{deploy, DeployConfig, Engine, Rows, WaitMode};
+use crate::project::Project;
+use crate::sampler::{default_chunk_worlds, Accounting, Progress, Resolved, SamplingPlan, Session, SessionConfig};
+
+/// Mixed into the run seed for the twin's rollouts and episodes, so that its initial
+/// states are independent draws from the target run's (equal seeds would replay the
+/// target's own noise on the source).
+pub const TWIN_SEED_SALT: u64 = 0x7477_696e_5f6c_756d;
+
+/// Settings of the twin selection (`--ridge twin`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TwinConfig {
+    /// Candidate ridges in the twin's (source) units, in increasing order.
+    pub ridges: Vec<f64>,
+    /// Source episodes per candidate.
+    pub episodes: usize,
+    /// Worlds stepped together in the twin's deployments.
+    pub worlds: usize,
+}
+
+impl Default for TwinConfig {
+    fn default() -> Self {
+        Self { ridges: lumos_stats::twin::DEFAULT_TWIN_RIDGES.to_vec(), episodes: 30, worlds: 10 }
+    }
+}
+
+impl TwinConfig {
+    /// Checks the grid and the episode count.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.ridges.is_empty() {
+            return Err("--twin-ridges needs at least one ridge".into());
+        }
+        if let Some(r) = self.ridges.iter().find(|r| !(r.is_finite() && **r >= 0.0)) {
+            return Err(format!("--twin-ridges must be finite numbers >= 0, got {r}"));
+        }
+        if self.ridges.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(format!("--twin-ridges must be strictly increasing (the choice smooths over neighbours), got {:?}", self.ridges));
+        }
+        if !(1..=100_000).contains(&self.episodes) {
+            return Err(format!("--twin-episodes must be in 1..=100000, got {}", self.episodes));
+        }
+        if !(1..=1024).contains(&self.worlds) {
+            return Err(format!("twin worlds must be in 1..=1024, got {}", self.worlds));
+        }
+        Ok(())
+    }
+}
+
+/// One candidate of the twin.
+#[derive(Debug, Clone, Serialize)]
+pub struct TwinCandidate {
+    /// Ridge in the twin's units.
+    pub twin_ridge: f64,
+    /// The same ridge in the target's units (`scale * twin_ridge`).
+    pub ridge: f64,
+    /// Mean return of π_S∘Û on the source over the twin's episodes.
+    pub return_mean: f64,
+    /// Its standard deviation.
+    pub return_std: f64,
+    /// `return_mean` over the source row's.
+    pub ratio: f64,
+    /// `ratio` averaged with its neighbours on the grid (what is maximised).
+    pub smoothed_ratio: f64,
+    /// ‖Û_twin − I‖_max on the directions the twin identifies (the twin's truth is the
+    /// identity by construction; reported, not used).
+    pub twin_error_max: Option<f64>,
+}
+
+/// What the twin did and chose.
+#[derive(Debug, Clone, Serialize)]
+pub struct TwinReport {
+    /// The twin task (the source).
+    pub task: String,
+    /// Seed of the twin's rollouts and episodes.
+    pub seed: u64,
+    /// Source rollouts the twin ran (free; not in the run's totals).
+    pub rollouts: u64,
+    /// Source samples the twin accumulated.
+    pub samples: u64,
+    /// Twin accounting.
+    pub accounting: Accounting,
+    /// Source episodes per candidate.
+    pub episodes: usize,
+    /// Mean return of π_S on the source over the same episodes' initial states.
+    pub source_return: f64,
+    /// Target ridge per twin ridge: the ratio of the designs' feature energies.
+    pub scale: f64,
+    /// Every candidate, in grid order.
+    pub candidates: Vec<TwinCandidate>,
+    /// Index of the chosen candidate.
+    pub chosen: usize,
+    /// The chosen ridge in the twin's units.
+    pub twin_ridge: f64,
+    /// The ridge the target map is fitted with.
+    pub ridge: f64,
+    /// Seconds spent sampling the twin.
+    pub sampling_s: f64,
+    /// Seconds spent deploying the candidates.
+    pub deploy_s: f64,
+}
+
+fn twin_err(what: &str) -> impl Fn(String) -> CalibrateError + '_ {
+    move |m| CalibrateError::Twin(format!("{what}: {m}"))
+}
+
+/// A temporary directory for the candidates' map files, removed on drop.
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new() -> Result<Self, CalibrateError> {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+        let p = std::env::temp_dir().join(format!("lumos-twin-{}-{nanos}", std::process::id()));
+        std::fs::create_dir_all(&p).map_err(|e| CalibrateError::Twin(format!("cannot create {}: {e}", p.display())))?;
+        Ok(Self(p))
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Checks, before anything is sampled, that the twin can run: a lin fit of the paper's
+/// regression direction and a trained source policy.
+pub fn check(project: &Project, cfg: &CalibrateConfig, source: &str) -> Result<(), CalibrateError> {
+    if cfg.regress != Regress::SourceOnTarget {
+        return Err(CalibrateError::Config("--ridge twin needs --regress source-on-target (the ridge of target-on-source acts on the source sums)".into()));
+    }
+    let dir = project.models().join(source);
+    let policy = dir.join("policy.pt");
+    if !policy.is_file() {
+        return Err(CalibrateError::Config(format!("--ridge twin deploys the source policy on its twin, and there is none at {} (train it, or give --ridge R)", policy.display())));
+    }
+    // Loaded (and its native path checked against tch) before any target sample is
+    // spent, so a corrupt policy cannot fail the run after sampling.
+    lumos_policy::NativePolicy::load(&dir).map_err(|e| CalibrateError::Config(format!("--ridge twin deploys the source policy on its twin, and it does not load: {e}")))?;
+    Ok(())
+}
+
+/// Where a `--ridge twin` run without `--checkpoint` keeps its target samples until the
+/// map is written: beside the map, removed once it is.
+pub fn auto_checkpoint_path(out: &std::path::Path) -> PathBuf {
+    let mut name = out.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(".twin-checkpoint");
+    out.with_file_name(name)
+}
+
+/// Samples the twin of the run whose target equations are `target` and whose sink holds
+/// the run's source sums, deploys every candidate on the source, and returns the target's
+/// ridge with the report.
+#[allow(clippy::too_many_arguments)]
+pub fn select_ridge(
+    project: &Project,
+    cfg: &CalibrateConfig,
+    twin: &TwinConfig,
+    task: &Resolved,
+    sequences: &[Vec<f32>],
+    horizon: usize,
+    run_sink: &LinSink,
+    target: &Equations,
+    progress: &dyn Progress,
+) -> Result<(f64, TwinReport), CalibrateError> {
+    twin.validate().map_err(CalibrateError::Config)?;
+    let seed = cfg.seed ^ TWIN_SEED_SALT;
+    let scfg = SessionConfig {
+        task: task.source.clone(),
+        target_env: None,
+        source: None,
+        sims: cfg.sims,
+        threads_per_sim: cfg.threads_per_sim,
+        backend: cfg.backend.clone(),
+        seed,
+        stall_timeout: cfg.stall_timeout,
+        sim_args: Vec::new(),
+    };
+    let mut session = Session::start(project, &scfg, progress)?;
+    progress.phase("twin: sampling the source");
+    let d_s = task.d_s;
+    if session.d_t() != d_s || session.d_s() != d_s {
+        return Err(CalibrateError::Twin(format!("the twin {} has d_T {} / d_S {}, the run's source d_S {d_s}", task.source, session.d_t(), session.d_s())));
+    }
+    let per_sim = (cfg.rollouts as usize).div_ceil(cfg.sims);
+    let plan = SamplingPlan {
+        sequences: sequences.to_vec(),
+        horizon,
+        rollouts: cfg.rollouts,
+        source_rollouts: 0,
+        first_rollout: 0,
+        chunk_worlds: default_chunk_worlds(horizon, d_s, per_sim, cfg.chunk_worlds, cfg.backend == "warp"),
+    };
+    let mut sink = LinSink::new(sequences.len(), horizon, d_s, d_s);
+    let t0 = Instant::now();
+    let outcome = session.sample_chunks(&plan.sequences, horizon, &plan.chunks(), &mut sink, progress)?;
+    outcome.target.check("twin")?;
+    let sampling_s = t0.elapsed().as_secs_f64();
+    let twin_task = session.task().clone();
+    drop(session);
+
+    let mut eq = Equations::new(d_s, d_s, cfg.affine);
+    for job in 0..sequences.len() {
+        let sums = |s: &LinSink, role: Role, what: &str| {
+            s.accumulator(job, role).ok_or_else(|| CalibrateError::Twin(format!("no {what} accumulator for sequence {job}")))?.feature_sums().map_err(|e| CalibrateError::Twin(format!("{what} sequence {job}: {e}")))
+        };
+        let ps = sums(run_sink, Role::Source, "source")?;
+        let pt = sums(&sink, Role::Target, "twin")?;
+        eq.push_job(&ps, &pt).map_err(|e| CalibrateError::Twin(e.to_string()))?;
+    }
+    let scale = lumos_stats::twin::ridge_scale(target, &eq).map_err(|e| CalibrateError::Twin(e.to_string()))?;
+
+    let dir = TempDir::new()?;
+    let t1 = Instant::now();
+    let mut rows: Vec<(f64, f64, Option<f64>)> = Vec::new();
+    let mut source_return = f64::NAN;
+    for (i, &r) in twin.ridges.iter().enumerate() {
+        progress.phase(&format!("twin: ridge {r:e} ({}/{})", i + 1, twin.ridges.len()));
+        let opts = LinFitOptions { affine: cfg.affine, ridge: r, regress: Regress::SourceOnTarget, ..LinFitOptions::default() };
+        let fit = fit_lin(&eq, &opts).map_err(|e| CalibrateError::Twin(format!("fit at ridge {r}: {e}")))?;
+        let err = ground_truth_error(&fit, &twin_task)?.map(|e| e.0);
+        let path = dir.0.join(format!("ridge-{i}.json"));
+        UndoMap::from_fit(&twin_task.label, &twin_task.source, &fit, outcome.target.accumulated, serde_json::json!({"twin_ridge": r}))
+            .save(&path)
+            .map_err(|e| twin_err("candidate map")(e.to_string()))?;
+        let dcfg = DeployConfig {
+            task: twin_task.label.clone(),
+            target_env: None,
+            source: None,
+            undo: Some(path),
+            episodes: twin.episodes,
+            worlds: twin.worlds,
+            seed,
+            wait: WaitMode::Polite,
+            pin: false,
+            engine: Engine::Native,
+            rows: Rows { source: i == 0, lifted: true, raw: false },
+            threads: 1,
+            max_episode_steps: 0,
+            stall_timeout: Duration::from_secs(120).max(cfg.stall_timeout),
+            drift: None,
+        };
+        let rep = deploy(project, &dcfg).map_err(|e| twin_err("deploy")(e.to_string()))?;
+        let row = |n: &str| rep.rows.iter().find(|x| x.row == n).map(|x| (x.return_mean, x.return_std));
+        if i == 0 {
+            source_return = row("source").ok_or_else(|| CalibrateError::Twin("the twin's source row did not run".into()))?.0;
+        }
+        let (m, s) = row("lifted").ok_or_else(|| CalibrateError::Twin(format!("the twin's lifted row at ridge {r} did not run")))?;
+        rows.push((m, s, err));
+    }
+    let deploy_s = t1.elapsed().as_secs_f64();
+    // A ratio only where the source return has a sign to compare against; otherwise the
+    // raw returns rank the candidates the same way.
+    let denom = if source_return.is_finite() && source_return > 0.0 { source_return } else { 1.0 };
+    let scores: Vec<f64> = rows.iter().map(|(m, _, _)| m / denom).collect();
+    let (chosen, smoothed) = lumos_stats::twin::choose(&scores).map_err(|e| CalibrateError::Twin(e.to_string()))?;
+    let candidates = twin
+        .ridges
+        .iter()
+        .zip(&rows)
+        .zip(scores.iter().zip(&smoothed))
+        .map(|((&r, &(m, s, err)), (&ratio, &sm))| TwinCandidate { twin_ridge: r, ridge: scale * r, return_mean: m, return_std: s, ratio, smoothed_ratio: sm, twin_error_max: err })
+        .collect();
+    let twin_ridge = twin.ridges[chosen];
+    let report = TwinReport {
+        task: twin_task.label.clone(),
+        seed,
+        rollouts: outcome.target.rollouts,
+        samples: outcome.target.accumulated,
+        accounting: outcome.target.clone(),
+        episodes: twin.episodes,
+        source_return,
+        scale,
+        candidates,
+        chosen,
+        twin_ridge,
+        ridge: scale * twin_ridge,
+        sampling_s,
+        deploy_s,
+    };
+    Ok((scale * twin_ridge, report))
+}
