@@ -394,7 +394,8 @@ fn print_table(r: &CalibrationReport) {
         rows.push(("twin", format!("{}: {} rollouts ({} source samples, free), {} episodes per ridge, source return {:.1}, scale {:.4e}", t.task, t.rollouts, t.samples, t.episodes, t.source_return, t.scale)));
         for (i, c) in t.candidates.iter().enumerate() {
             let mark = if i == t.chosen { "  <- chosen" } else { "" };
-            rows.push(("", format!("ridge {:.0e} (target {:.3e}): ratio {:.3}, smoothed {:.3}{mark}", c.twin_ridge, c.ridge, c.ratio, c.smoothed_ratio)));
+            let short = |r: f64| if r == 0.0 { "0".to_string() } else { format!("{r:.1e}") };
+            rows.push(("", format!("ridge {} (target {}): ratio {:.3}, smoothed {:.3}{mark}", short(c.twin_ridge), short(c.ridge), c.ratio, c.smoothed_ratio)));
         }
     }
     if let Some(p) = &r.prune {
