@@ -173,7 +173,7 @@ def test_ridge_twin_in_a_config_file_is_the_flag(twin_run, tmp_path):
 
 # --- bad input: one clear line, exit code 2, no map -----------------------------------------
 
-NEED_TWIN = "--twin-episodes/--twin-ridges need --ridge twin"
+NEED_TWIN = "--twin-episodes/--twin-ridges/--twin-draws need --ridge twin"
 EXCLUSIVE = "--ridge twin cannot be combined with --tolerance or --prune"
 INCREASING = "--twin-ridges must be strictly increasing"
 
@@ -196,6 +196,8 @@ INCREASING = "--twin-ridges must be strictly increasing"
     (["--ridge", "twin", "--twin-ridges=-1"], "--twin-ridges must be finite numbers >= 0, got -1"),
     (["--ridge", "twin", "--twin-ridges", "0,nan"], "--twin-ridges must be finite numbers >= 0, got NaN"),
     (["--ridge", "twin", "--twin-episodes", "0"], "--twin-episodes must be in 1..=100000, got 0"),
+    (["--ridge", "twin", "--twin-draws", "0"], "--twin-draws must be in 1..=64, got 0"),
+    (["--twin-draws", "2"], NEED_TWIN),
 ])
 def test_twin_flags_out_of_range(flags, needle, tmp_path):
     out = tmp_path / "m.json"
@@ -294,3 +296,25 @@ def test_a_successful_twin_run_removes_its_automatic_checkpoint(tmp_path):
                          "--out", str(out)))
     assert out.exists() and r["checkpoint"] is None
     assert not (tmp_path / "m.json.twin-checkpoint").exists()
+
+
+def test_more_twin_draws_average_independent_twins(twin_run, tmp_path):
+    """--twin-draws 2: two independent twins (draw 0 is the one-draw run's own, bit for
+    bit), each sampled in full and deployed, the candidates scored by the mean ratio."""
+    one, _ = twin_run
+    out = tmp_path / "m.json"
+    r = calibrate_json(*COMMON, *TWIN, "--twin-draws", "2", "--out", str(out))
+    t, t1 = r["twin"], one["twin"]
+    assert t["draws"] == 2 and len(t["seeds"]) == 2 and len(t["scales"]) == 2
+    assert t["seeds"][0] == t1["seed"] == t["seed"] and t["seeds"][1] != t["seeds"][0]
+    assert t["scales"][0] == t1["scale"]
+    assert t["scale"] == pytest.approx(np.mean(t["scales"]), rel=1e-12)
+    assert_twin_balanced(t, 2 * ROLLOUTS * SEQUENCES, 2 * ROLLOUTS * HORIZON * SEQUENCES)
+    assert r["target_samples"] == one["target_samples"]
+    for x, x1 in zip(t["candidates"], t1["candidates"]):
+        assert len(x["ratios"]) == 2 and x["ratios"][0] == x1["ratio"]
+        assert x["ratio"] == pytest.approx(np.mean(x["ratios"]), rel=1e-12)
+    ratios = [x["ratio"] for x in t["candidates"]]
+    smoothed = [float(np.mean(ratios[max(i - 1, 0):i + 2])) for i in range(len(ratios))]
+    assert t["chosen"] == int(np.argmax(smoothed))
+    assert t["ridge"] == pytest.approx(t["scale"] * GRID[t["chosen"]], rel=1e-12, abs=0)

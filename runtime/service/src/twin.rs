@@ -37,11 +37,14 @@ pub struct TwinConfig {
     pub episodes: usize,
     /// Worlds stepped together in the twin's deployments.
     pub worlds: usize,
+    /// Independent twins whose scores are averaged (each samples as many source rollouts
+    /// as the target got and deploys every candidate).
+    pub draws: usize,
 }
 
 impl Default for TwinConfig {
     fn default() -> Self {
-        Self { ridges: lumos_stats::twin::DEFAULT_TWIN_RIDGES.to_vec(), episodes: 30, worlds: 10 }
+        Self { ridges: lumos_stats::twin::DEFAULT_TWIN_RIDGES.to_vec(), episodes: 30, worlds: 10, draws: 1 }
     }
 }
 
@@ -59,6 +62,9 @@ impl TwinConfig {
         }
         if !(1..=100_000).contains(&self.episodes) {
             return Err(format!("--twin-episodes must be in 1..=100000, got {}", self.episodes));
+        }
+        if !(1..=64).contains(&self.draws) {
+            return Err(format!("--twin-draws must be in 1..=64, got {}", self.draws));
         }
         if !(1..=1024).contains(&self.worlds) {
             return Err(format!("twin worlds must be in 1..=1024, got {}", self.worlds));
@@ -78,8 +84,10 @@ pub struct TwinCandidate {
     pub return_mean: f64,
     /// Its standard deviation.
     pub return_std: f64,
-    /// `return_mean` over the source row's.
+    /// `return_mean` over the source row's (the mean over the draws).
     pub ratio: f64,
+    /// The ratio of every draw.
+    pub ratios: Vec<f64>,
     /// `ratio` averaged with its neighbours on the grid (what is maximised).
     pub smoothed_ratio: f64,
     /// ‖Û_twin − I‖_max on the directions the twin identifies (the twin's truth is the
@@ -92,8 +100,12 @@ pub struct TwinCandidate {
 pub struct TwinReport {
     /// The twin task (the source).
     pub task: String,
-    /// Seed of the twin's rollouts and episodes.
+    /// Seed of the (first) twin's rollouts and episodes.
     pub seed: u64,
+    /// Independent twins averaged.
+    pub draws: usize,
+    /// Every draw's seed.
+    pub seeds: Vec<u64>,
     /// Source rollouts the twin ran (free; not in the run's totals).
     pub rollouts: u64,
     /// Source samples the twin accumulated.
@@ -104,8 +116,11 @@ pub struct TwinReport {
     pub episodes: usize,
     /// Mean return of π_S on the source over the same episodes' initial states.
     pub source_return: f64,
-    /// Target ridge per twin ridge: the ratio of the designs' feature energies.
+    /// Target ridge per twin ridge: the ratio of the designs' feature energies (mean over
+    /// the draws).
     pub scale: f64,
+    /// Every draw's scale.
+    pub scales: Vec<f64>,
     /// Every candidate, in grid order.
     pub candidates: Vec<TwinCandidate>,
     /// Index of the chosen candidate.
@@ -167,9 +182,28 @@ pub fn auto_checkpoint_path(out: &std::path::Path) -> PathBuf {
     out.with_file_name(name)
 }
 
+/// The twin's seed of draw `k`: draw 0 is the run seed XOR [`TWIN_SEED_SALT`], later draws
+/// are further independent streams.
+pub fn twin_seed(run_seed: u64, draw: usize) -> u64 {
+    run_seed ^ TWIN_SEED_SALT ^ (draw as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+}
+
+/// What one twin draw measured.
+struct Draw {
+    seed: u64,
+    accounting: Accounting,
+    scale: f64,
+    source_return: f64,
+    /// Per candidate: (mean return, std, twin error).
+    rows: Vec<(f64, f64, Option<f64>)>,
+    sampling_s: f64,
+    deploy_s: f64,
+    task: Resolved,
+}
+
 /// Samples the twin of the run whose target equations are `target` and whose sink holds
-/// the run's source sums, deploys every candidate on the source, and returns the target's
-/// ridge with the report.
+/// the run's source sums, deploys every candidate on the source (for each of
+/// `twin.draws` independent twins), and returns the target's ridge with the report.
 #[allow(clippy::too_many_arguments)]
 pub fn select_ridge(
     project: &Project,
@@ -183,7 +217,80 @@ pub fn select_ridge(
     progress: &dyn Progress,
 ) -> Result<(f64, TwinReport), CalibrateError> {
     twin.validate().map_err(CalibrateError::Config)?;
-    let seed = cfg.seed ^ TWIN_SEED_SALT;
+    let dir = TempDir::new()?;
+    let mut draws = Vec::with_capacity(twin.draws);
+    for k in 0..twin.draws {
+        draws.push(one_draw(project, cfg, twin, task, sequences, horizon, run_sink, target, twin_seed(cfg.seed, k), k, &dir, progress)?);
+    }
+    let n = draws.len() as f64;
+    // A ratio only where the source return has a sign to compare against; otherwise the
+    // raw returns rank the candidates the same way.
+    let ratio = |d: &Draw, m: f64| if d.source_return.is_finite() && d.source_return > 0.0 { m / d.source_return } else { m };
+    let per_draw: Vec<Vec<f64>> = draws.iter().map(|d| d.rows.iter().map(|r| ratio(d, r.0)).collect()).collect();
+    let scores: Vec<f64> = (0..twin.ridges.len()).map(|i| per_draw.iter().map(|r| r[i]).sum::<f64>() / n).collect();
+    let (chosen, smoothed) = lumos_stats::twin::choose(&scores).map_err(|e| CalibrateError::Twin(e.to_string()))?;
+    let scale = draws.iter().map(|d| d.scale).sum::<f64>() / n;
+    let candidates = (0..twin.ridges.len())
+        .map(|i| {
+            let r = twin.ridges[i];
+            let errs: Vec<f64> = draws.iter().filter_map(|d| d.rows[i].2).collect();
+            TwinCandidate {
+                twin_ridge: r,
+                ridge: scale * r,
+                return_mean: draws.iter().map(|d| d.rows[i].0).sum::<f64>() / n,
+                return_std: draws.iter().map(|d| d.rows[i].1).sum::<f64>() / n,
+                ratio: scores[i],
+                ratios: per_draw.iter().map(|x| x[i]).collect(),
+                smoothed_ratio: smoothed[i],
+                twin_error_max: (!errs.is_empty()).then(|| errs.iter().sum::<f64>() / errs.len() as f64),
+            }
+        })
+        .collect();
+    let mut accounting = Accounting::default();
+    for d in &draws {
+        accounting.add(&d.accounting);
+    }
+    let twin_ridge = twin.ridges[chosen];
+    let first = &draws[0];
+    let report = TwinReport {
+        task: first.task.label.clone(),
+        seed: first.seed,
+        draws: twin.draws,
+        seeds: draws.iter().map(|d| d.seed).collect(),
+        rollouts: accounting.rollouts,
+        samples: accounting.accumulated,
+        accounting,
+        episodes: twin.episodes,
+        source_return: draws.iter().map(|d| d.source_return).sum::<f64>() / n,
+        scale,
+        scales: draws.iter().map(|d| d.scale).collect(),
+        candidates,
+        chosen,
+        twin_ridge,
+        ridge: scale * twin_ridge,
+        sampling_s: draws.iter().map(|d| d.sampling_s).sum(),
+        deploy_s: draws.iter().map(|d| d.deploy_s).sum(),
+    };
+    Ok((scale * twin_ridge, report))
+}
+
+/// One twin: sampled with `seed`, every candidate fitted and deployed.
+#[allow(clippy::too_many_arguments)]
+fn one_draw(
+    project: &Project,
+    cfg: &CalibrateConfig,
+    twin: &TwinConfig,
+    task: &Resolved,
+    sequences: &[Vec<f32>],
+    horizon: usize,
+    run_sink: &LinSink,
+    target: &Equations,
+    seed: u64,
+    k: usize,
+    dir: &TempDir,
+    progress: &dyn Progress,
+) -> Result<Draw, CalibrateError> {
+    let of = if twin.draws > 1 { format!(" {}/{}", k + 1, twin.draws) } else { String::new() };
     let scfg = SessionConfig {
         task: task.source.clone(),
         target_env: None,
@@ -196,7 +303,7 @@ pub fn select_ridge(
         sim_args: Vec::new(),
     };
     let mut session = Session::start(project, &scfg, progress)?;
-    progress.phase("twin: sampling the source");
+    progress.phase(&format!("twin{of}: sampling the source"));
     let d_s = task.d_s;
     if session.d_t() != d_s || session.d_s() != d_s {
         return Err(CalibrateError::Twin(format!("the twin {} has d_T {} / d_S {}, the run's source d_S {d_s}", task.source, session.d_t(), session.d_s())));
@@ -229,16 +336,15 @@ pub fn select_ridge(
     }
     let scale = lumos_stats::twin::ridge_scale(target, &eq).map_err(|e| CalibrateError::Twin(e.to_string()))?;
 
-    let dir = TempDir::new()?;
     let t1 = Instant::now();
     let mut rows: Vec<(f64, f64, Option<f64>)> = Vec::new();
     let mut source_return = f64::NAN;
     for (i, &r) in twin.ridges.iter().enumerate() {
-        progress.phase(&format!("twin: ridge {r:e} ({}/{})", i + 1, twin.ridges.len()));
+        progress.phase(&format!("twin{of}: ridge {r:e} ({}/{})", i + 1, twin.ridges.len()));
         let opts = LinFitOptions { affine: cfg.affine, ridge: r, regress: Regress::SourceOnTarget, ..LinFitOptions::default() };
         let fit = fit_lin(&eq, &opts).map_err(|e| CalibrateError::Twin(format!("fit at ridge {r}: {e}")))?;
         let err = ground_truth_error(&fit, &twin_task)?.map(|e| e.0);
-        let path = dir.0.join(format!("ridge-{i}.json"));
+        let path = dir.0.join(format!("draw-{k}-ridge-{i}.json"));
         UndoMap::from_fit(&twin_task.label, &twin_task.source, &fit, outcome.target.accumulated, serde_json::json!({"twin_ridge": r}))
             .save(&path)
             .map_err(|e| twin_err("candidate map")(e.to_string()))?;
@@ -267,35 +373,5 @@ pub fn select_ridge(
         let (m, s) = row("lifted").ok_or_else(|| CalibrateError::Twin(format!("the twin's lifted row at ridge {r} did not run")))?;
         rows.push((m, s, err));
     }
-    let deploy_s = t1.elapsed().as_secs_f64();
-    // A ratio only where the source return has a sign to compare against; otherwise the
-    // raw returns rank the candidates the same way.
-    let denom = if source_return.is_finite() && source_return > 0.0 { source_return } else { 1.0 };
-    let scores: Vec<f64> = rows.iter().map(|(m, _, _)| m / denom).collect();
-    let (chosen, smoothed) = lumos_stats::twin::choose(&scores).map_err(|e| CalibrateError::Twin(e.to_string()))?;
-    let candidates = twin
-        .ridges
-        .iter()
-        .zip(&rows)
-        .zip(scores.iter().zip(&smoothed))
-        .map(|((&r, &(m, s, err)), (&ratio, &sm))| TwinCandidate { twin_ridge: r, ridge: scale * r, return_mean: m, return_std: s, ratio, smoothed_ratio: sm, twin_error_max: err })
-        .collect();
-    let twin_ridge = twin.ridges[chosen];
-    let report = TwinReport {
-        task: twin_task.label.clone(),
-        seed,
-        rollouts: outcome.target.rollouts,
-        samples: outcome.target.accumulated,
-        accounting: outcome.target.clone(),
-        episodes: twin.episodes,
-        source_return,
-        scale,
-        candidates,
-        chosen,
-        twin_ridge,
-        ridge: scale * twin_ridge,
-        sampling_s,
-        deploy_s,
-    };
-    Ok((scale * twin_ridge, report))
+    Ok(Draw { seed, accounting: outcome.target, scale, source_return, rows, sampling_s, deploy_s: t1.elapsed().as_secs_f64(), task: twin_task })
 }

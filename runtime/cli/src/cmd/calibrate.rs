@@ -90,6 +90,10 @@ pub struct Args {
     /// [twin] Source episodes deployed per candidate ridge [default: 30].
     #[arg(long)]
     twin_episodes: Option<usize>,
+    /// [twin] Independent twins whose scores are averaged [default: 1]; more make the
+    /// choice steadier where one twin's map is a noisy draw (few target rollouts).
+    #[arg(long)]
+    twin_draws: Option<usize>,
     /// [twin] Candidate ridges, in the source's units, increasing
     /// [default: 0,1e-4,3e-4,...,3,10 (half decades)].
     #[arg(long, value_delimiter = ',')]
@@ -175,6 +179,7 @@ struct FileConfig {
     affine: Option<bool>,
     ridge: Option<serde_json::Value>,
     twin_episodes: Option<usize>,
+    twin_draws: Option<usize>,
     twin_ridges: Option<Vec<f64>>,
     prune: Option<f64>,
     regress: Option<String>,
@@ -188,7 +193,7 @@ struct FileConfig {
 
 /// `--ridge`: a fixed penalty, or the source twin's choice.
 fn ridge_setting(args: &Args, file: &mut FileConfig) -> anyhow::Result<(f64, Option<TwinConfig>)> {
-    let twin_flags = args.twin_episodes.is_some() || args.twin_ridges.is_some() || file.twin_episodes.is_some() || file.twin_ridges.is_some();
+    let twin_flags = args.twin_episodes.is_some() || args.twin_ridges.is_some() || args.twin_draws.is_some() || file.twin_episodes.is_some() || file.twin_ridges.is_some() || file.twin_draws.is_some();
     let file_ridge = file.ridge.take();
     let (ridge, twin) = match (&args.ridge, &file_ridge) {
         (None, None) => (0.0, false),
@@ -204,7 +209,7 @@ fn ridge_setting(args: &Args, file: &mut FileConfig) -> anyhow::Result<(f64, Opt
         },
     };
     if twin_flags && !twin {
-        anyhow::bail!("invalid configuration: --twin-episodes/--twin-ridges need --ridge twin");
+        anyhow::bail!("invalid configuration: --twin-episodes/--twin-ridges/--twin-draws need --ridge twin");
     }
     if twin && args.method != "lin" {
         anyhow::bail!("invalid configuration: --ridge twin is for --method lin");
@@ -215,6 +220,7 @@ fn ridge_setting(args: &Args, file: &mut FileConfig) -> anyhow::Result<(f64, Opt
             ridges: args.twin_ridges.clone().or(file.twin_ridges.take()).unwrap_or(d.ridges),
             episodes: args.twin_episodes.or(file.twin_episodes).unwrap_or(d.episodes),
             worlds: d.worlds,
+            draws: args.twin_draws.or(file.twin_draws).unwrap_or(d.draws),
         }
     });
     Ok((ridge, twin))
@@ -391,7 +397,7 @@ fn print_table(r: &CalibrationReport) {
         rows.extend(super::anytime::table_rows(a));
     }
     if let Some(t) = &r.twin {
-        rows.push(("twin", format!("{}: {} rollouts ({} source samples, free), {} episodes per ridge, source return {:.1}, scale {:.4e}", t.task, t.rollouts, t.samples, t.episodes, t.source_return, t.scale)));
+        rows.push(("twin", format!("{}: {} draw(s), {} rollouts ({} source samples, free), {} episodes per ridge and draw, source return {:.1}, scale {:.4e}", t.task, t.draws, t.rollouts, t.samples, t.episodes, t.source_return, t.scale)));
         for (i, c) in t.candidates.iter().enumerate() {
             let mark = if i == t.chosen { "  <- chosen" } else { "" };
             let short = |r: f64| if r == 0.0 { "0".to_string() } else { format!("{r:.1e}") };
