@@ -516,10 +516,16 @@ impl LinSink {
 
     /// The stacked LUMOS-LIN equations of all sequences.
     pub fn equations(&self, sequences: usize, d_s: usize, d_t: usize, affine: bool) -> Result<Equations, CalibrateError> {
+        self.equations_against(self, sequences, d_s, d_t, affine)
+    }
+
+    /// The equations of this sink's source sums against `target`'s target sums (the
+    /// source twin pairs the run's source sums with its own).
+    pub fn equations_against(&self, target: &LinSink, sequences: usize, d_s: usize, d_t: usize, affine: bool) -> Result<Equations, CalibrateError> {
         let mut eq = Equations::new(d_s, d_t, affine);
         for job in 0..sequences {
             let ps = self.acc[&(job, Role::Source)].feature_sums().map_err(|e| CalibrateError::Fit(format!("source job {job}: {e}")))?;
-            let pt = self.acc[&(job, Role::Target)].feature_sums().map_err(|e| CalibrateError::Fit(format!("target job {job}: {e}")))?;
+            let pt = target.acc[&(job, Role::Target)].feature_sums().map_err(|e| CalibrateError::Fit(format!("target job {job}: {e}")))?;
             eq.push_job(&ps, &pt).map_err(|e| CalibrateError::Fit(e.to_string()))?;
         }
         Ok(eq)
@@ -552,10 +558,7 @@ pub fn calibrate(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progre
 pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn Progress, probe: Option<&LatencyProbe>) -> Result<CalibrationReport, CalibrateError> {
     cfg.validate()?;
     if cfg.actions == ActionPlan::Source {
-        let source = match (&cfg.target_env, &cfg.source) {
-            (Some(_), Some(s)) => s.clone(),
-            _ => crate::task::TaskSpec::load(&project.tasks_dir(), &cfg.task)?.source,
-        };
+        let source = source_task(project, cfg)?;
         let policy = project.models().join(&source).join("policy.pt");
         if !policy.exists() {
             return Err(CalibrateError::Actions(format!(
@@ -565,11 +568,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
         }
     }
     if cfg.twin.is_some() {
-        let source = match (&cfg.target_env, &cfg.source) {
-            (Some(_), Some(s)) => s.clone(),
-            _ => crate::task::TaskSpec::load(&project.tasks_dir(), &cfg.task)?.source,
-        };
-        crate::twin::check(project, cfg, &source)?;
+        crate::twin::check(project, &source_task(project, cfg)?)?;
     }
     if cfg.anytime.is_some() || cfg.prune.is_some() {
         return crate::anytime::calibrate_anytime(project, cfg, progress);
@@ -702,8 +701,15 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
     let eq = sink.equations(cfg.sequences, d_s, d_t, cfg.affine)?;
     let (ridge, twin) = match &cfg.twin {
         Some(t) => {
-            let kept = ck_path.as_ref().map(|p| format!("; the target samples are kept in {}: rerun with --resume {} to retry without sampling them again", p.display(), p.display())).unwrap_or_default();
-            let (r, rep) = crate::twin::select_ridge(project, cfg, t, &task, &plan.sequences, horizon, &sink, &eq, progress).map_err(|e| CalibrateError::Twin(format!("{}{kept}", e.to_string().trim_start_matches("source twin: "))))?;
+            let run = crate::twin::TwinRun { project, cfg, twin: t, task: &task, sequences: &plan.sequences, horizon, run_sink: &sink, target: &eq, progress };
+            let (r, rep) = crate::twin::select_ridge(&run).map_err(|e| {
+                let kept = ck_path.as_ref().map(|p| format!("; the target samples are kept in {}: rerun with --resume {} to retry without sampling them again", p.display(), p.display())).unwrap_or_default();
+                let what = match e {
+                    CalibrateError::Twin(m) => m,
+                    other => other.to_string(),
+                };
+                CalibrateError::Twin(format!("{what}{kept}"))
+            })?;
             (r, Some(rep))
         }
         None => (cfg.ridge, None),
@@ -736,19 +742,26 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
     });
     report.resumed_from = carried.as_ref().map(|(p, _)| p.display().to_string());
     report.carried_over = carried.map(|(_, c)| c);
-    report.checkpoint = ck_path.map(|p| p.display().to_string());
-    report.checkpoints_written = checkpoints_written;
-    report.twin = twin;
-    if auto_ck.is_some() {
-        report.checkpoint = None;
-        report.checkpoints_written = 0;
+    // An automatic twin checkpoint is removed below, so the report does not name it.
+    if auto_ck.is_none() {
+        report.checkpoint = ck_path.map(|p| p.display().to_string());
+        report.checkpoints_written = checkpoints_written;
     }
+    report.twin = twin;
     report.save_map(&fit, &cfg.out)?;
     if let Some(p) = &auto_ck {
         // The map holds everything now; the samples' checkpoint was only a safety net.
         let _ = std::fs::remove_file(p);
     }
     Ok(report)
+}
+
+/// The registered source task of `cfg`'s target, known before any simulator starts.
+fn source_task(project: &Project, cfg: &CalibrateConfig) -> Result<String, CalibrateError> {
+    Ok(match (&cfg.target_env, &cfg.source) {
+        (Some(_), Some(s)) => s.clone(),
+        _ => crate::task::TaskSpec::load(&project.tasks_dir(), &cfg.task)?.source,
+    })
 }
 
 /// The action sequences of a run that starts fresh (no checkpoint), by `cfg.actions`, and

@@ -15,7 +15,6 @@ use std::time::{Duration, Instant};
 
 use lumos_stats::fit::{fit_lin, Equations, LinFitOptions, Regress};
 use lumos_stats::map_file::UndoMap;
-use lumos_wire::Role;
 use serde::Serialize;
 
 use crate::calibrate::{ground_truth_error, CalibrateConfig, CalibrateError, LinSink};
@@ -157,12 +156,9 @@ impl Drop for TempDir {
     }
 }
 
-/// Checks, before anything is sampled, that the twin can run: a lin fit of the paper's
-/// regression direction and a trained source policy.
-pub fn check(project: &Project, cfg: &CalibrateConfig, source: &str) -> Result<(), CalibrateError> {
-    if cfg.regress != Regress::SourceOnTarget {
-        return Err(CalibrateError::Config("--ridge twin needs --regress source-on-target (the ridge of target-on-source acts on the source sums)".into()));
-    }
+/// Checks, before anything is sampled, that the twin can run: a trained source policy
+/// that loads (the flags are checked by [`CalibrateConfig::validate`]).
+pub fn check(project: &Project, source: &str) -> Result<(), CalibrateError> {
     let dir = project.models().join(source);
     let policy = dir.join("policy.pt");
     if !policy.is_file() {
@@ -201,26 +197,37 @@ struct Draw {
     task: Resolved,
 }
 
-/// Samples the twin of the run whose target equations are `target` and whose sink holds
-/// the run's source sums, deploys every candidate on the source (for each of
+/// A sampled target run whose ridge the twin chooses.
+pub struct TwinRun<'a> {
+    /// The project.
+    pub project: &'a Project,
+    /// The run's configuration.
+    pub cfg: &'a CalibrateConfig,
+    /// The twin's settings.
+    pub twin: &'a TwinConfig,
+    /// The run's task (the twin samples its source).
+    pub task: &'a Resolved,
+    /// The run's action sequences.
+    pub sequences: &'a [Vec<f32>],
+    /// Observations per rollout.
+    pub horizon: usize,
+    /// The run's sink, whose source sums the twin pairs with its own target sums.
+    pub run_sink: &'a LinSink,
+    /// The run's target equations (for the scale).
+    pub target: &'a Equations,
+    /// Progress display.
+    pub progress: &'a dyn Progress,
+}
+
+/// Samples the twin of `run`, deploys every candidate on the source (for each of
 /// `twin.draws` independent twins), and returns the target's ridge with the report.
-#[allow(clippy::too_many_arguments)]
-pub fn select_ridge(
-    project: &Project,
-    cfg: &CalibrateConfig,
-    twin: &TwinConfig,
-    task: &Resolved,
-    sequences: &[Vec<f32>],
-    horizon: usize,
-    run_sink: &LinSink,
-    target: &Equations,
-    progress: &dyn Progress,
-) -> Result<(f64, TwinReport), CalibrateError> {
+pub fn select_ridge(run: &TwinRun) -> Result<(f64, TwinReport), CalibrateError> {
+    let twin = run.twin;
     twin.validate().map_err(CalibrateError::Config)?;
     let dir = TempDir::new()?;
     let mut draws = Vec::with_capacity(twin.draws);
     for k in 0..twin.draws {
-        draws.push(one_draw(project, cfg, twin, task, sequences, horizon, run_sink, target, twin_seed(cfg.seed, k), k, &dir, progress)?);
+        draws.push(one_draw(run, k, &dir)?);
     }
     let n = draws.len() as f64;
     // A ratio only where the source return has a sign to compare against; otherwise the
@@ -274,22 +281,10 @@ pub fn select_ridge(
     Ok((scale * twin_ridge, report))
 }
 
-/// One twin: sampled with `seed`, every candidate fitted and deployed.
-#[allow(clippy::too_many_arguments)]
-fn one_draw(
-    project: &Project,
-    cfg: &CalibrateConfig,
-    twin: &TwinConfig,
-    task: &Resolved,
-    sequences: &[Vec<f32>],
-    horizon: usize,
-    run_sink: &LinSink,
-    target: &Equations,
-    seed: u64,
-    k: usize,
-    dir: &TempDir,
-    progress: &dyn Progress,
-) -> Result<Draw, CalibrateError> {
+/// Twin draw `k`: sampled with its own seed, every candidate fitted and deployed.
+fn one_draw(run: &TwinRun, k: usize, dir: &TempDir) -> Result<Draw, CalibrateError> {
+    let TwinRun { project, cfg, twin, task, sequences, horizon, run_sink, target, progress } = *run;
+    let seed = twin_seed(cfg.seed, k);
     let of = if twin.draws > 1 { format!(" {}/{}", k + 1, twin.draws) } else { String::new() };
     let scfg = SessionConfig {
         task: task.source.clone(),
@@ -325,15 +320,7 @@ fn one_draw(
     let twin_task = session.task().clone();
     drop(session);
 
-    let mut eq = Equations::new(d_s, d_s, cfg.affine);
-    for job in 0..sequences.len() {
-        let sums = |s: &LinSink, role: Role, what: &str| {
-            s.accumulator(job, role).ok_or_else(|| CalibrateError::Twin(format!("no {what} accumulator for sequence {job}")))?.feature_sums().map_err(|e| CalibrateError::Twin(format!("{what} sequence {job}: {e}")))
-        };
-        let ps = sums(run_sink, Role::Source, "source")?;
-        let pt = sums(&sink, Role::Target, "twin")?;
-        eq.push_job(&ps, &pt).map_err(|e| CalibrateError::Twin(e.to_string()))?;
-    }
+    let eq = run_sink.equations_against(&sink, sequences.len(), d_s, d_s, cfg.affine)?;
     let scale = lumos_stats::twin::ridge_scale(target, &eq).map_err(|e| CalibrateError::Twin(e.to_string()))?;
 
     let t1 = Instant::now();
