@@ -39,3 +39,28 @@ def test_bench_ingest_reports_all_three_paths_on_the_same_bytes():
 def test_bench_ingest_refuses_a_batch_over_the_wire_limit():
     res = lumos("bench", "ingest", "--worlds", "100000", timeout=60)
     assert res.returncode == 2 and "MAX_BATCH_ELEMS" in res.stderr and res.stderr.count("\n") == 1
+
+
+def test_bench_deploy_script_runs_every_loop_on_a_tiny_budget(tmp_path):
+    # sim_bridge/scripts/bench_deploy.py: the socket baseline and every lumos wait mode on
+    # the same seeds; a smoke test of the script, not a measurement.
+    import json
+    import subprocess
+    import sys
+
+    from _helpers import BIN, ROOT
+    out = tmp_path / "lat.json"
+    res = subprocess.run([sys.executable, str(ROOT / "sim_bridge/scripts/bench_deploy.py"), "--task", "rotated-swimmer",
+                          "--steps", "60", "--episode-steps", "30", "--repeats", "1", "--out", str(out)],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT, env=dict(__import__("os").environ, LUMOS_BIN=str(BIN)))
+    assert res.returncode == 0, res.stderr
+    r = json.loads(out.read_text())
+    assert set(r["summary"]) >= {"socket", "lumos_spin", "lumos_handoff", "lumos_polite",
+                                 "ratio_socket_over_lumos_handoff"}
+    for mode in ("spin", "handoff", "polite"):
+        run = r["runs"][f"lumos_{mode}"][0]
+        assert run["whole_loop"]["count"] == 60 and run["runtime_hop"]["count"] == 60
+    # the same seeds and policy: the loops' returns agree
+    returns = {k: v[0]["return_mean"] for k, v in r["runs"].items() if k.startswith("lumos_")}
+    assert returns["lumos_spin"] == returns["lumos_handoff"], returns
+    assert "cpus (" in r["machine"]

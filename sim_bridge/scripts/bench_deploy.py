@@ -45,9 +45,20 @@ class Args:
     """loop steps per run (episodes of --episode-steps)"""
     episode_steps: int = 1000
     repeats: int = 3
-    modes: str = "spin,polite"
+    modes: str = "spin,handoff,polite"
     """lumos wait modes to run"""
     out: str | None = None
+
+
+def cpu_model() -> str:
+    """The CPU's model name: the 2-core VMs this runs on differ from session to session."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown cpu"
 
 
 def parse_args() -> Args:
@@ -215,7 +226,7 @@ def main() -> None:
         summary[f"ratio_socket_over_lumos_{mode}"] = {
             k: {f: s[k][f] / l[k][f] for f in ("p50_us", "p99_us")} for k in ("whole_loop", "runtime_hop")}
     out = {"task": args.task, "undo": undo, "steps": args.steps, "repeats": args.repeats,
-           "machine": f"{platform.node()} {os.cpu_count()} cpus, load {os.getloadavg()}",
+           "machine": f"{platform.node()} {os.cpu_count()} cpus ({cpu_model()}), load {os.getloadavg()}",
            "command": " ".join(sys.argv), "summary": summary, "runs": results}
     text = json.dumps(out, indent=1)
     if args.out:

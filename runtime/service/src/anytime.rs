@@ -301,7 +301,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let chunk_source = equal_chunks(cfg.source_rollouts, d_s);
     let mut sink = GroupedSink { groups: any.groups, chunk_target, chunk_source, acc: HashMap::new() };
     let dims = Dims { sequences: cfg.sequences, horizon, d_t, d_s };
-    let opts = LinFitOptions { affine: cfg.affine, ridge: cfg.ridge, regress: cfg.regress, ..LinFitOptions::default() };
+    let opts = LinFitOptions { affine: cfg.affine, ridge: cfg.ridge, regress: cfg.regress, free_bias: cfg.free_bias, ..LinFitOptions::default() };
     let delta_per_look = (1.0 - any.confidence) / looks_planned as f64;
     let task = session.task().clone();
 

@@ -68,6 +68,9 @@ pub struct CalibrateConfig {
     /// Which side of the feature-sum equations is regressed on which
     /// (`lumos_stats::fit::Regress`; the paper's source-on-target by default).
     pub regress: Regress,
+    /// Leave the bias out of the ridge penalty (`--free-bias`;
+    /// `lumos_stats::fit::LinFitOptions::free_bias`).
+    pub free_bias: bool,
     /// Rollouts per job chunk; `None` = chosen from the observation size.
     pub chunk_worlds: Option<usize>,
     /// Where the map is written.
@@ -265,6 +268,8 @@ pub struct CalibrationReport {
     pub affine: bool,
     /// Ridge penalty.
     pub ridge: f64,
+    /// The bias was left out of the ridge penalty (`--free-bias`).
+    pub free_bias: bool,
     /// What `--prune` kept.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub prune: Option<crate::anytime::Prune>,
@@ -394,6 +399,7 @@ impl CalibrationReport {
             actions: actions_name(cfg.actions).into(),
             affine: cfg.affine,
             ridge: d.ridge,
+            free_bias: cfg.free_bias,
             prune: None,
             regress: cfg.regress.name().into(),
             forward_rank: d.forward_rank,
@@ -716,7 +722,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
     };
     progress.phase("fitting");
     let t_fit = Instant::now();
-    let opts = LinFitOptions { affine: cfg.affine, ridge, regress: cfg.regress, ..LinFitOptions::default() };
+    let opts = LinFitOptions { affine: cfg.affine, ridge, regress: cfg.regress, free_bias: cfg.free_bias, ..LinFitOptions::default() };
     let fit = fit_lin(&eq, &opts).map_err(|e| CalibrateError::Fit(e.to_string()))?;
     let fit_s = t_fit.elapsed().as_secs_f64();
 

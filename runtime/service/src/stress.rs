@@ -350,6 +350,7 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
             ridge: 0.0,
             twin: None,
             regress: lumos_stats::fit::Regress::SourceOnTarget,
+            free_bias: false,
             chunk_worlds: cfg.chunk_worlds,
             out: cfg.out_dir.join(format!("round{}.json", round % 2)),
             stall_timeout: Duration::from_secs(120),

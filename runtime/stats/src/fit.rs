@@ -37,6 +37,14 @@ pub struct LinFitOptions {
     /// Which side of the equations is regressed on which (the paper's is the default).
     #[serde(default)]
     pub regress: Regress,
+    /// Leave the bias `b` out of the ridge penalty (affine source-on-target fits with
+    /// `ridge > 0` only): the `h` column is projected out of the design, `A` is the ridge
+    /// solution of what is left and `b` its exact least-squares complement. A penalised
+    /// bias is shrunk towards 0 even where the target's offset is known to be large (the
+    /// rotated tasks' angle offsets), and it is not equivariant under an affine change of
+    /// the target's coordinates, which the source twin relies on.
+    #[serde(default)]
+    pub free_bias: bool,
 }
 
 impl Default for LinFitOptions {
@@ -46,6 +54,7 @@ impl Default for LinFitOptions {
             ridge: 0.0,
             rcond: 1e-10,
             regress: Regress::SourceOnTarget,
+            free_bias: false,
         }
     }
 }
@@ -540,6 +549,7 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
     // `w` is the p x d_s solution of `Y ~= X W` in both directions; `reg` is the SVD of
     // the regression actually solved, for the diagnostics.
     let (w, reg, forward_rank) = match opts.regress {
+        Regress::SourceOnTarget if opts.free_bias && eq.affine && opts.ridge > 0.0 => (solve_free_bias(&x, &y, d_t, opts)?, None, None),
         Regress::SourceOnTarget => (xs.solve(&y, opts.ridge), None, None),
         Regress::TargetOnSource => {
             let q = d_s + usize::from(eq.affine);
@@ -614,6 +624,34 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
             basis,
         },
     })
+}
+
+/// `min ||Y - F A - h b^T||^2 + ridge ||A||^2` over `(A, b)`, with `X = [F | h]`: the `h`
+/// column projected out of `F` and `Y` (`P = I - h h^T / h^T h`), `A` the ridge solution
+/// of `P Y ~= P F A`, then `b = h^T (Y - F A) / h^T h`. Returned in the `p x d_s` layout of
+/// [`Svd::solve`] (rows of `A^T`, then `b`).
+fn solve_free_bias(x: &Mat<f64>, y: &Mat<f64>, d_t: usize, opts: &LinFitOptions) -> Result<Mat<f64>, FitError> {
+    let (n, d_s) = (x.nrows(), y.ncols());
+    let hh: f64 = (0..n).map(|i| x[(i, d_t)] * x[(i, d_t)]).sum();
+    if hh == 0.0 {
+        // No bias column to speak of: nothing to leave unpenalised.
+        return Ok(Svd::of(x, opts.rcond)?.solve(y, opts.ridge));
+    }
+    let h: Vec<f64> = (0..n).map(|i| x[(i, d_t)]).collect();
+    let proj = |m: &Mat<f64>, cols: usize| {
+        let coef: Vec<f64> = (0..cols).map(|j| (0..n).map(|i| h[i] * m[(i, j)]).sum::<f64>() / hh).collect();
+        Mat::<f64>::from_fn(n, cols, |i, j| m[(i, j)] - h[i] * coef[j])
+    };
+    let f = x.subcols(0, d_t).to_owned();
+    let a_t = Svd::of(&proj(&f, d_t), opts.rcond)?.solve(&proj(y, d_s), opts.ridge); // d_t x d_s
+    let rest = y - f.as_ref() * a_t.as_ref();
+    Ok(Mat::<f64>::from_fn(d_t + 1, d_s, |i, j| {
+        if i < d_t {
+            a_t[(i, j)]
+        } else {
+            (0..n).map(|k| h[k] * rest[(k, j)]).sum::<f64>() / hh
+        }
+    }))
 }
 
 /// A thin SVD with the singular values above `rcond * s_max` counted as the rank.

@@ -87,6 +87,12 @@ pub struct Args {
     /// for every ridge of --twin-ridges (docs/CALIBRATION.md).
     #[arg(long, value_name = "R|twin")]
     ridge: Option<String>,
+    /// Leave the bias b out of the ridge penalty [lin, affine, source-on-target]: the
+    /// ridge then shrinks only A, and b is fitted exactly for it. A penalised bias is pulled
+    /// towards 0 where the target has a large offset (the rotated tasks' angle offsets);
+    /// with --ridge twin it makes the twin exact for affine isometries (docs/CALIBRATION.md).
+    #[arg(long)]
+    free_bias: bool,
     /// [twin] Source episodes deployed per candidate ridge [default: 30].
     #[arg(long)]
     twin_episodes: Option<usize>,
@@ -178,6 +184,7 @@ struct FileConfig {
     design_rollouts: Option<u64>,
     affine: Option<bool>,
     ridge: Option<serde_json::Value>,
+    free_bias: Option<bool>,
     twin_episodes: Option<usize>,
     twin_draws: Option<usize>,
     twin_ridges: Option<Vec<f64>>,
@@ -286,6 +293,18 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         None => Regress::SourceOnTarget,
         Some(r) => Regress::parse(&r).ok_or_else(|| anyhow::anyhow!("config: field `regress` must be \"source-on-target\" or \"target-on-source\", got \"{r}\""))?,
     };
+    let free_bias = args.free_bias || file.free_bias.unwrap_or(false);
+    if free_bias {
+        if args.method != "lin" {
+            anyhow::bail!("invalid configuration: --free-bias is for --method lin");
+        }
+        if args.no_affine || file.affine == Some(false) {
+            anyhow::bail!("invalid configuration: --free-bias needs the affine fit (it has no bias with --no-affine)");
+        }
+        if regress != Regress::SourceOnTarget {
+            anyhow::bail!("invalid configuration: --free-bias needs --regress source-on-target");
+        }
+    }
     let prune = match args.prune.or(file.prune.take()) {
         None => None,
         Some(_) if args.method != "lin" => anyhow::bail!("invalid configuration: --prune is for --method lin"),
@@ -319,6 +338,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         twin,
         prune,
         regress,
+        free_bias,
         chunk_worlds: args.chunk_worlds.or(file.chunk_worlds),
         out: args.out.clone().or(file.out).unwrap_or_else(|| project.models().join("maps").join(format!("{label}.json"))),
         stall_timeout: Duration::from_secs(120),
@@ -369,7 +389,7 @@ fn fmt_opt(v: Option<f64>) -> String {
 fn print_table(r: &CalibrationReport) {
     let rows: Vec<(&str, String)> = vec![
         ("task", format!("{} (source {})", r.task, r.source)),
-        ("method", format!("{} ({} actions, affine {}, ridge {}, regress {})", r.method, r.actions, r.affine, r.ridge, r.regress)),
+        ("method", format!("{} ({} actions, affine {}, ridge {}{}, regress {})", r.method, r.actions, r.affine, r.ridge, if r.free_bias { " (bias free)" } else { "" }, r.regress)),
         ("dimensions", format!("d_T {} -> d_S {}, horizon {}, sequences {}", r.d_t, r.d_s, r.horizon, r.sequences)),
         ("target samples", format!("{} ({} rollouts)", r.target_samples, r.target_rollouts)),
         ("source samples", format!("{}", r.source_samples)),

@@ -302,6 +302,43 @@ fn ridge_matches_regularised_normal_equations() {
     assert!(norm(&ridged) < norm(&plain));
 }
 
+/// `free_bias`: the normal equations with the bias's diagonal entry left at 0,
+/// `(XᵀX + λ diag(1, …, 1, 0)) W = XᵀY`; a penalised bias differs.
+#[test]
+fn free_bias_matches_normal_equations_with_an_unpenalised_bias() {
+    let (d_s, d_t, h_len, ridge) = (3, 4, 12, 2.5);
+    let mut rng = Rng::new(16);
+    let psi_t = random_feature_sums(&mut rng, h_len, d_t);
+    // Source sums with a large per-step offset, as the rotated tasks' angles give.
+    let psi_s: Vec<f64> = (0..h_len * d_s).map(|k| rng.sym() + 3.0 * (k / d_s + 1) as f64).collect();
+    let mut eq = Equations::new(d_s, d_t, true);
+    eq.push_job(&psi_s, &psi_t).unwrap();
+    let p = d_t + 1;
+    let x: Vec<f64> = (0..h_len).flat_map(|t| psi_t[t * d_t..(t + 1) * d_t].iter().copied().chain([(t + 1) as f64])).collect();
+    let xt = transpose(&x, h_len, p);
+    let normal = |bias_penalty: f64| {
+        let mut gram = matmul(&xt, &x, p, h_len, p);
+        for i in 0..d_t {
+            gram[i * p + i] += ridge;
+        }
+        gram[d_t * p + d_t] += bias_penalty;
+        solve(&gram, &matmul(&xt, &psi_s, p, h_len, d_s), p, d_s)
+    };
+    let as_w = |fit: &LinFit| -> Vec<f64> {
+        (0..p).flat_map(|j| (0..d_s).map(move |i| (i, j))).map(|(i, j)| if j < d_t { fit.a[i * d_t + j] } else { fit.b.as_ref().unwrap()[i] }).collect()
+    };
+    let free = fit_lin(&eq, &LinFitOptions { ridge, free_bias: true, ..opts(true) }).unwrap();
+    let diff = max_abs_diff(&as_w(&free), &normal(0.0));
+    assert!(diff < 1e-8, "free bias vs normal equations: {diff}");
+    let penalised = fit_lin(&eq, &LinFitOptions { ridge, ..opts(true) }).unwrap();
+    assert!(max_abs_diff(&as_w(&penalised), &normal(ridge)) < 1e-8);
+    assert!(max_abs_diff(&as_w(&penalised), &as_w(&free)) > 1e-3);
+    // Without a ridge or a bias the flag changes nothing.
+    let plain = fit_lin(&eq, &opts(true)).unwrap();
+    let plain_free = fit_lin(&eq, &LinFitOptions { free_bias: true, ..opts(true) }).unwrap();
+    assert_eq!(plain.a, plain_free.a);
+}
+
 #[test]
 fn underdetermined_system_gives_the_minimum_norm_exact_fit() {
     let (d_s, d_t, h_len) = (2, 5, 3);

@@ -164,3 +164,32 @@ fn choose_smooths_over_neighbours() {
     assert!(matches!(choose(&[]), Err(TwinError::Scores(_))));
     assert!(matches!(choose(&[1.0, f64::NAN]), Err(TwinError::Scores(_))));
 }
+
+/// With the angle offsets of the rotated tasks, a penalised bias breaks the twin's
+/// equivalence (the target's bias `-A o` is shrunk, the twin's is ~0); leaving the bias
+/// out of the penalty restores it exactly: `Â_T R = Â_twin`, `b̂_T + Â_T o = b̂_twin`.
+#[test]
+fn free_bias_keeps_the_twin_exact_under_offsets() {
+    let (h, d) = (40, 6);
+    let (x, y) = twin_design(8, h, d);
+    let r = rotation(9, d);
+    let offset = [0.0, 0.785, 0.0, -0.3, 0.0, 2.0];
+    let twin = equations(&y, &x, d, d, true);
+    let target = equations(&y, &transformed(&x, h, d, &r, d, &offset), d, d, true);
+    let c = ridge_scale(&target, &twin).unwrap();
+    let gap = |free_bias: bool, ridge: f64| {
+        let opts = |r: f64| LinFitOptions { affine: true, ridge: r, free_bias, ..LinFitOptions::default() };
+        let fw = fit_lin(&twin, &opts(ridge)).unwrap();
+        let ft = fit_lin(&target, &opts(c * ridge)).unwrap();
+        let a_gap = max_abs_diff(&matmul(&ft.a, &r, d, d, d), &fw.a);
+        let through_b: Vec<f64> = (0..d).map(|i| ft.b.as_ref().unwrap()[i] + (0..d).map(|j| ft.a[i * d + j] * offset[j]).sum::<f64>()).collect();
+        a_gap.max(max_abs_diff(&through_b, fw.b.as_ref().unwrap()))
+    };
+    for ridge in [1e-3, 0.1, 10.0] {
+        let g = gap(true, ridge);
+        assert!(g < 1e-8, "free bias, ridge {ridge}: {g}");
+    }
+    // The mechanism the flag exists for: a penalised bias is visibly off.
+    let g = gap(false, 10.0);
+    assert!(g > 1e-3, "penalised bias, ridge 10: {g}");
+}
