@@ -55,12 +55,12 @@ def test_bench_deploy_script_runs_every_loop_on_a_tiny_budget(tmp_path):
                          capture_output=True, text=True, timeout=300, cwd=ROOT, env=dict(__import__("os").environ, LUMOS_BIN=str(BIN)))
     assert res.returncode == 0, res.stderr
     r = json.loads(out.read_text())
-    assert set(r["summary"]) >= {"socket", "lumos_spin", "lumos_handoff", "lumos_polite",
-                                 "ratio_socket_over_lumos_handoff"}
-    for mode in ("spin", "handoff", "polite"):
+    assert set(r["summary"]) >= {"socket", "lumos_spin", "lumos_polite", "ratio_socket_over_lumos_spin",
+                                 "ratio_socket_over_lumos_polite"}
+    for mode in ("spin", "polite"):
         run = r["runs"][f"lumos_{mode}"][0]
         assert run["whole_loop"]["count"] == 60 and run["runtime_hop"]["count"] == 60
     # the same seeds and policy: the loops' returns agree
     returns = {k: v[0]["return_mean"] for k, v in r["runs"].items() if k.startswith("lumos_")}
-    assert returns["lumos_spin"] == returns["lumos_handoff"], returns
+    assert returns["lumos_spin"] == returns["lumos_polite"], returns
     assert "cpus (" in r["machine"]

@@ -67,21 +67,6 @@ def test_polite_mode_and_tch_engine_give_the_same_returns_as_spin_native():
         assert abs(ra["return_mean"] - rb["return_mean"]) <= 1e-3 * max(1.0, abs(ra["return_mean"])), (ra, rb)
 
 
-def test_handoff_mode_gives_the_same_returns_as_spin():
-    # The same native policy on the same seeds: only the waiting differs, so the actions and
-    # hence the returns are identical, and every step is timed.
-    common = ["--task", "rotated-swimmer", "--undo", str(PAPER_MAPS / "rotated-swimmer.json"),
-              "--episodes", "2", "--max-episode-steps", "150", "--rows", "source,lifted"]
-    a = deploy_json(*common)
-    b = deploy_json(*common, "--wait", "handoff")
-    assert a["wait"] == "spin" and b["wait"] == "handoff"
-    for ra, rb in zip(a["rows"], b["rows"]):
-        assert ra["returns"] == rb["returns"], (ra, rb)
-        assert rb["whole_loop"]["count"] == rb["runtime_hop"]["count"] == rb["steps"] == 300
-    res = lumos("deploy", "--task", "rotated-swimmer", "--wait", "nap")
-    assert res.returncode == 2 and "handoff" in res.stderr  # clap lists the choices
-
-
 def test_policy_eval_prints_mean_and_std():
     res = lumos("policy", "eval", "--source", "swimmer", "--episodes", "2", "--json")
     assert res.returncode == 0, res.stderr
@@ -123,14 +108,12 @@ def test_out_of_range_flags_are_refused():
     assert "--worlds" in line
 
 
-@pytest.mark.parametrize("wait", ["spin", "handoff"])
-def test_policy_process_death_stops_the_loop_with_a_clear_message(wait):
+def test_policy_process_death_stops_the_loop_with_a_clear_message():
     # kill -9 the policy process mid-episode: the runtime notices, stops the simulator and
-    # exits within a bounded time with one line naming the policy process (with handoff the
-    # policy sleeps between steps, so it dies asleep or awake).
+    # exits within a bounded time with one line naming the policy process.
     proc = subprocess.Popen([str(BIN), "deploy", "--task", "rotated-swimmer", "--undo",
                              str(PAPER_MAPS / "rotated-swimmer.json"), "--episodes", "50",
-                             "--rows", "lifted", "--wait", wait],
+                             "--rows", "lifted"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     victim = None
     deadline = time.monotonic() + 60

@@ -45,7 +45,7 @@ class Args:
     """loop steps per run (episodes of --episode-steps)"""
     episode_steps: int = 1000
     repeats: int = 3
-    modes: str = "spin,handoff,polite"
+    modes: str = "spin,polite"
     """lumos wait modes to run"""
     out: str | None = None
 

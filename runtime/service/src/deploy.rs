@@ -45,13 +45,6 @@ pub enum WaitMode {
     Spin,
     /// Sleep on an iceoryx2 event until the previous hop notifies: no idle CPU use.
     Polite,
-    /// The simulator and the runtime busy-wait (pinned as in `Spin`); the policy process,
-    /// which shares the runtime's CPU, sleeps on an event between steps and the runtime
-    /// wakes it and yields. With `Spin` the two alternate on that CPU while they wait, so an
-    /// observation often arrives while the policy holds it and waits for a context switch;
-    /// here the runtime has the CPU to itself between steps, its caches stay warm, and the
-    /// one switch left is the handoff itself.
-    Handoff,
 }
 
 impl WaitMode {
@@ -60,30 +53,6 @@ impl WaitMode {
         match self {
             WaitMode::Spin => "spin",
             WaitMode::Polite => "polite",
-            WaitMode::Handoff => "handoff",
-        }
-    }
-
-    /// Parses [`WaitMode::as_str`]'s spelling.
-    pub fn parse(s: &str) -> Option<Self> {
-        match s {
-            "spin" => Some(WaitMode::Spin),
-            "polite" => Some(WaitMode::Polite),
-            "handoff" => Some(WaitMode::Handoff),
-            _ => None,
-        }
-    }
-
-    /// Whether the simulator and the runtime busy-wait (and are pinned when allowed).
-    pub fn spins(self) -> bool {
-        matches!(self, WaitMode::Spin | WaitMode::Handoff)
-    }
-
-    /// The simulator's `--deploy-wait` (it busy-waits unless everything sleeps).
-    fn simulator(self) -> &'static str {
-        match self {
-            WaitMode::Polite => "polite",
-            WaitMode::Spin | WaitMode::Handoff => "spin",
         }
     }
 }
@@ -377,11 +346,6 @@ impl Ports {
         let actions_service = step_service(node, &names.actions(0))?;
         let mut events = Vec::new();
         let (mut lifted_notifier, mut obs_listener) = (None, None);
-        if wait == WaitMode::Handoff {
-            let ev_lifted = event_service(node, &names.lifted())?;
-            lifted_notifier = Some(ev_lifted.notifier_builder().create().map_err(ipc("create lifted notifier"))?);
-            events.push(ev_lifted);
-        }
         if wait == WaitMode::Polite {
             let ev_lifted = event_service(node, &names.lifted())?;
             let ev_actions = event_service(node, &names.actions(0))?;
@@ -468,8 +432,8 @@ fn mean_std(x: &[f64]) -> (f64, f64) {
 pub fn deploy(project: &Project, cfg: &DeployConfig) -> Result<DeployReport, DeployError> {
     cfg.validate()?;
     let cpus = cpu_count();
-    let pin = cfg.pin && cfg.wait.spins() && cpus >= 2;
-    let mut sim_args = vec!["--deploy-wait".to_string(), cfg.wait.simulator().to_string()];
+    let pin = cfg.pin && cfg.wait == WaitMode::Spin && cpus >= 2;
+    let mut sim_args = vec!["--deploy-wait".to_string(), cfg.wait.as_str().to_string()];
     if pin {
         sim_args.extend(["--pin-cpu".to_string(), "0".to_string()]);
     }
@@ -719,10 +683,6 @@ fn run_row(session: &mut Session, ports: &Ports, policy: &mut PolicyProc, job: u
                     nt.notify().map_err(ipc("notify policy"))?;
                 }
                 let _ = hop.record(t_in.elapsed().as_nanos() as u64);
-                if cfg.wait == WaitMode::Handoff {
-                    // The woken policy is pinned to this CPU: give it the CPU now.
-                    std::thread::yield_now();
-                }
                 last_step = hd.step_begin as u64;
                 if let (Some(a), DriftHook::Monitor(m)) = (alarm, &mut *drift) {
                     let c = m.report().config;

@@ -140,13 +140,6 @@ pub fn serve(cfg: &ServeConfig) -> Result<u64, ServeError> {
         .map_err(ipc("create actions publisher"))?;
     let (mut listener, mut notifier) = (None, None);
     let mut _events = Vec::new();
-    if cfg.wait == WaitMode::Handoff {
-        let name = ServiceNames::event_of(&names.lifted());
-        let sn: ServiceName = name.as_str().try_into().map_err(ipc(format!("service name {name}")))?;
-        let ev_lifted = node.service_builder(&sn).event().open().map_err(ipc(format!("open {name}")))?;
-        listener = Some(ev_lifted.listener_builder().create().map_err(ipc("create lifted listener"))?);
-        _events.push(ev_lifted);
-    }
     if cfg.wait == WaitMode::Polite {
         let open_ev = |data: &str| -> Result<_, ServeError> {
             let name = ServiceNames::event_of(data);

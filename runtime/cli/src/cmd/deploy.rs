@@ -25,11 +25,8 @@ pub struct Args {
     /// Seed of the episodes' initial states (the same for every row).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// `spin`: every process busy-waits, pinned CPUs; `handoff`: as spin, but the policy
-    /// process sleeps between steps and the runtime, which shares its CPU, wakes it (the
-    /// runtime keeps that CPU to itself while it waits); `polite`: every process sleeps on
-    /// iceoryx2 events (no idle CPU use). docs/DEPLOY.md compares them.
-    #[arg(long, default_value = "spin", value_parser = ["spin", "handoff", "polite"])]
+    /// `spin`: busy-wait, pinned CPUs (lowest latency); `polite`: sleep on iceoryx2 events.
+    #[arg(long, default_value = "spin", value_parser = ["spin", "polite"])]
     pub wait: String,
     /// Do not pin the processes to CPUs in spin mode.
     #[arg(long)]
@@ -79,7 +76,7 @@ impl Args {
             episodes: self.episodes,
             worlds: self.worlds,
             seed: self.seed,
-            wait: WaitMode::parse(&self.wait).unwrap_or(WaitMode::Spin),
+            wait: if self.wait == "polite" { WaitMode::Polite } else { WaitMode::Spin },
             pin: !self.no_pin,
             engine: if self.engine == "tch" { Engine::Tch } else { Engine::Native },
             rows: Rows { source: self.rows.iter().any(|r| r == "source"), lifted: self.rows.iter().any(|r| r == "lifted"), raw: self.rows.iter().any(|r| r == "raw") },

@@ -55,8 +55,8 @@ pub struct ServeArgs {
     /// Policy engine: `native` or `tch`.
     #[arg(long, default_value = "native", value_parser = ["native", "tch"])]
     pub engine: String,
-    /// `spin`, `handoff` (sleep on the lifted event; the runtime wakes it) or `polite`.
-    #[arg(long, default_value = "spin", value_parser = ["spin", "handoff", "polite"])]
+    /// `spin` or `polite`.
+    #[arg(long, default_value = "spin", value_parser = ["spin", "polite"])]
     pub wait: String,
     /// Pin to this CPU.
     #[arg(long)]
@@ -83,7 +83,7 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
                     anyhow::bail!("cannot pin the policy process to CPU {c}");
                 }
             }
-            let cfg = ServeConfig { run_id: a.run_id, model: a.model.clone(), engine: engine(&a.engine), wait: WaitMode::parse(&a.wait).unwrap_or(WaitMode::Spin), parent_pid: a.parent_pid };
+            let cfg = ServeConfig { run_id: a.run_id, model: a.model.clone(), engine: engine(&a.engine), wait: if a.wait == "polite" { WaitMode::Polite } else { WaitMode::Spin }, parent_pid: a.parent_pid };
             serve(&cfg).with_context(|| format!("failed to serve policy {}", a.model.display()))?;
             Ok(())
         }
