@@ -35,6 +35,13 @@ enum Command {
 }
 
 fn main() {
+    // A closed stdout (`lumos deploy --json | head`) ends the process quietly, as it does any
+    // Unix tool, instead of a panic in println! (Rust ignores SIGPIPE by default). lumos
+    // never writes into a child's pipe, so only its own stdout/stderr can raise it.
+    // SAFETY: called before any other thread exists; SIG_DFL is a valid disposition.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Calibrate(a) => cmd::calibrate::run(a),
