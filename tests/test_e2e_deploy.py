@@ -178,6 +178,8 @@ def test_an_mlp_map_deploys_through_the_same_trait(tmp_path):
     lifted = rows(r)["lifted"]
     assert lifted["undo"].startswith("mlp 8->64->8"), lifted["undo"]
     assert r["ratio_lifted_over_source"] >= 0.9, r
+    # the map's sample count is reported for either kind (it was null for MLP maps)
+    assert r["map_target_samples"] == json.loads(res.stdout)["target_samples"] == 48 * 8 * 12
 
 
 # --- drift monitor (--on-drift) -------------------------------------------------------------

@@ -481,7 +481,8 @@ pub fn deploy(project: &Project, cfg: &DeployConfig) -> Result<DeployReport, Dep
     let mut map_samples = None;
     if cfg.rows.lifted {
         let undo = load_undo(&undo_path, check_name.as_deref(), d_t, d_s)?;
-        map_samples = lumos_stats::map_file::UndoMap::load(&undo_path).ok().map(|m| m.target_samples);
+        // Either kind of map (an MLP map's count was reported as null before).
+        map_samples = lumos_stats::map_file::AnyUndoMap::load(&undo_path).ok().map(|m| lumos_stats::map_file::Undo::target_samples(&m));
         specs.push(RowSpec { name: "lifted", label: format!("pi_S o U^ on {}", task.label), role: Role::Target, undo });
     }
     if cfg.rows.raw {
