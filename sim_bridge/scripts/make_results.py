@@ -39,6 +39,10 @@ NOTES = {
     "bench/ingest.json": "Measured at load average 13 (the 2-core VM shared with two PPO trainings and other "
                          "helpers' builds): the two-thread transport row is mostly scheduling; rerun on a quiet "
                          "machine before quoting it.",
+    "deploy/latency-quiet-vm-s9-fusion-ant.json": "The 105 x 1050 map is only a shape (its quality does not matter "
+                         "for latency): `lumos calibrate --task fusion-ant --rollouts 8 --source-rollouts 8 --horizon 64 "
+                         "--sims 1 --out runs/s9/fa.json` (report: `deploy/latency-quiet-vm-s9-fusion-ant.calibrate-report.json`). "
+                         "The p99s on this VM swing up to 4x between identical runs (docs/BENCHMARKS.md, session 9).",
 }
 KNOWN_MACHINES = {
     "bench/calibrate_halfcheetah.json": "the project's 2-core x86-64 VM (AMD EPYC), quiet (docs/BENCHMARKS.md)",
@@ -126,7 +130,7 @@ def calibration_throughput(doc: Doc) -> None:
     scaling = load(doc.results, "bench/scaling.json")
     doc.add("### Scaling with simulator processes and worlds per process")
     if scaling is None:
-        doc.missing("bench/scaling.json", "python sim_bridge/scripts/bench_calibrate.py --scaling --out docs/results/bench/scaling.json")
+        doc.missing("bench/scaling.json", "python sim_bridge/scripts/bench_calibrate.py --task halfcheetah --threads 2 --sims-list 1,2,4 --worlds-list 64,256,1024 --out docs/results/bench/scaling.json")
     else:
         rows = [[str(r["sims"]), str(r["worlds"]), str(r["threads_per_sim"]), fmt(r["steps_per_s"]),
                  f"{r['ratio_to_raw']:.2f}"] for r in scaling["rows"]]
@@ -160,6 +164,9 @@ def ingest(doc: Doc) -> None:
 LATENCY_RUNS = (
     ("deploy/latency-gpubox-2cores.json", "2 quiet cores (the GPU machine's otherwise idle CPU, pinned to cores 0-1)"),
     ("deploy/latency-light.json", "the shared 2-core VM, lightly loaded"),
+    ("deploy/latency-quiet-vm-s9-rotated-halfcheetah.json", "session 9's 2-core VM (Intel Xeon), quiet, dT = 17"),
+    ("deploy/latency-quiet-vm-s9-rotated-ant.json", "session 9's 2-core VM (Intel Xeon), quiet, dT = 105"),
+    ("deploy/latency-quiet-vm-s9-fusion-ant.json", "session 9's 2-core VM (Intel Xeon), quiet, dT = 1050 (105 x 1050 map)"),
 )
 
 
@@ -185,6 +192,8 @@ def deploy_latency(doc: Doc) -> None:
                 doc.add(f"- {k.replace('_', ' ')}: whole loop p50 {s[k]['whole_loop']['p50_us']:.1f}x, "
                         f"p99 {s[k]['whole_loop']['p99_us']:.2f}x; hop p50 {s[k]['runtime_hop']['p50_us']:.1f}x.")
         doc.provenance(rel, d)
+        if rel in NOTES:
+            doc.add(NOTES[rel])
         plotted = plotted or s
     if plotted is None:
         return
