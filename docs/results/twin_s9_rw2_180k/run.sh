@@ -6,7 +6,7 @@ cd /work/main
 B=runs/s9/lumos_cur2
 O=runs/s9/rw2_180k
 mkdir -p $O
-for c in 1 2; do
+for c in ${SEEDS:-1 2}; do
   tag=rw2_2x1000_s$c
   [ -f $O/$tag.calibrate.json ] || $B calibrate --task rotated-walker2d --rollouts 1000 --horizon 90 --sequences 2 --source-rollouts 10000 --seed $c --ridge twin --sims 2 --json --out $O/$tag.map.json > $O/$tag.calibrate.json 2> $O/$tag.calibrate.err
   for s in 0 1 2; do
