@@ -35,6 +35,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "sim_bridge"))
 
+from lumos_bridge.machine import cpu_model  # noqa: E402
+
 
 @dataclass
 class Args:
@@ -48,17 +50,6 @@ class Args:
     modes: str = "spin,polite"
     """lumos wait modes to run"""
     out: str | None = None
-
-
-def cpu_model() -> str:
-    """The CPU's model name: the 2-core VMs this runs on differ from session to session."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown cpu"
 
 
 def parse_args() -> Args:
@@ -226,7 +217,7 @@ def main() -> None:
         summary[f"ratio_socket_over_lumos_{mode}"] = {
             k: {f: s[k][f] / l[k][f] for f in ("p50_us", "p99_us")} for k in ("whole_loop", "runtime_hop")}
     out = {"task": args.task, "undo": undo, "steps": args.steps, "repeats": args.repeats,
-           "machine": f"{platform.node()} {os.cpu_count()} cpus ({cpu_model()}), load {os.getloadavg()}",
+           "machine": f"{platform.node()} {os.cpu_count()} cpus ({cpu_model() or 'unknown cpu'}), load {os.getloadavg()}",
            "command": " ".join(sys.argv), "summary": summary, "runs": results}
     text = json.dumps(out, indent=1)
     if args.out:

@@ -211,6 +211,14 @@ impl CalibrateConfig {
                 return bad("--ridge twin needs --regress source-on-target (the ridge of target-on-source acts on the source sums)".into());
             }
         }
+        if self.free_bias {
+            if !self.affine {
+                return bad("--free-bias needs the affine fit (it has no bias with --no-affine)".into());
+            }
+            if self.regress != Regress::SourceOnTarget {
+                return bad("--free-bias needs --regress source-on-target".into());
+            }
+        }
         if self.actions == ActionPlan::Design {
             self.design.validate(self.sequences)?;
         }

@@ -549,7 +549,7 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
     // `w` is the p x d_s solution of `Y ~= X W` in both directions; `reg` is the SVD of
     // the regression actually solved, for the diagnostics.
     let (w, reg, forward_rank) = match opts.regress {
-        Regress::SourceOnTarget if opts.free_bias && eq.affine && opts.ridge > 0.0 => (solve_free_bias(&x, &y, d_t, opts)?, None, None),
+        Regress::SourceOnTarget if opts.free_bias && eq.affine && opts.ridge > 0.0 => (solve_free_bias(&x, &xs, &y, d_t, opts)?, None, None),
         Regress::SourceOnTarget => (xs.solve(&y, opts.ridge), None, None),
         Regress::TargetOnSource => {
             let q = d_s + usize::from(eq.affine);
@@ -629,15 +629,15 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
 /// `min ||Y - F A - h b^T||^2 + ridge ||A||^2` over `(A, b)`, with `X = [F | h]`: the `h`
 /// column projected out of `F` and `Y` (`P = I - h h^T / h^T h`), `A` the ridge solution
 /// of `P Y ~= P F A`, then `b = h^T (Y - F A) / h^T h`. Returned in the `p x d_s` layout of
-/// [`Svd::solve`] (rows of `A^T`, then `b`).
-fn solve_free_bias(x: &Mat<f64>, y: &Mat<f64>, d_t: usize, opts: &LinFitOptions) -> Result<Mat<f64>, FitError> {
+/// [`Svd::solve`] (rows of `A^T`, then `b`); `xs` is the SVD of all of `X`.
+fn solve_free_bias(x: &Mat<f64>, xs: &Svd, y: &Mat<f64>, d_t: usize, opts: &LinFitOptions) -> Result<Mat<f64>, FitError> {
     let (n, d_s) = (x.nrows(), y.ncols());
-    let hh: f64 = (0..n).map(|i| x[(i, d_t)] * x[(i, d_t)]).sum();
+    let h: Vec<f64> = (0..n).map(|i| x[(i, d_t)]).collect();
+    let hh: f64 = h.iter().map(|v| v * v).sum();
     if hh == 0.0 {
         // No bias column to speak of: nothing to leave unpenalised.
-        return Ok(Svd::of(x, opts.rcond)?.solve(y, opts.ridge));
+        return Ok(xs.solve(y, opts.ridge));
     }
-    let h: Vec<f64> = (0..n).map(|i| x[(i, d_t)]).collect();
     let proj = |m: &Mat<f64>, cols: usize| {
         let coef: Vec<f64> = (0..cols).map(|j| (0..n).map(|i| h[i] * m[(i, j)]).sum::<f64>() / hh).collect();
         Mat::<f64>::from_fn(n, cols, |i, j| m[(i, j)] - h[i] * coef[j])

@@ -294,16 +294,10 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         Some(r) => Regress::parse(&r).ok_or_else(|| anyhow::anyhow!("config: field `regress` must be \"source-on-target\" or \"target-on-source\", got \"{r}\""))?,
     };
     let free_bias = args.free_bias || file.free_bias.unwrap_or(false);
-    if free_bias {
-        if args.method != "lin" {
-            anyhow::bail!("invalid configuration: --free-bias is for --method lin");
-        }
-        if args.no_affine || file.affine == Some(false) {
-            anyhow::bail!("invalid configuration: --free-bias needs the affine fit (it has no bias with --no-affine)");
-        }
-        if regress != Regress::SourceOnTarget {
-            anyhow::bail!("invalid configuration: --free-bias needs --regress source-on-target");
-        }
+    // The fit's own combinations are checked by CalibrateConfig::validate; the MLP path
+    // never builds that config.
+    if free_bias && args.method != "lin" {
+        anyhow::bail!("invalid configuration: --free-bias is for --method lin");
     }
     let prune = match args.prune.or(file.prune.take()) {
         None => None,
