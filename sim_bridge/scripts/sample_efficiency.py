@@ -116,6 +116,16 @@ def run(ns: argparse.Namespace) -> None:
     rollouts = ns.rollouts or preset["rollouts"]
     if any(r < 1 for r in rollouts):
         die(f"--rollouts must be positive, got {rollouts}")
+    if ns.ridge is not None:
+        if preset["method"] != "lin":
+            die(f"--ridge is a LUMOS-LIN setting; task '{ns.task}' uses LUMOS (MLP)")
+        if ns.ridge != "twin":
+            try:
+                ok = float(ns.ridge) >= 0
+            except ValueError:
+                ok = False
+            if not ok:
+                die(f"--ridge must be a number >= 0 or 'twin', got '{ns.ridge}'")
     lumos = lumos_bin()
     out = Path(ns.out) / ns.task
     maps = Path(ns.maps or tempfile.mkdtemp(prefix="lumos-se-maps-"))
@@ -137,6 +147,8 @@ def run(ns: argparse.Namespace) -> None:
                 cal += ["--actions", ns.actions]
             if ns.threads:
                 cal += ["--threads", str(ns.threads)]
+            if ns.ridge is not None:
+                cal += ["--ridge", ns.ridge]
             if preset["method"] == "mlp":
                 cal += ["--epochs", str(ns.mlp_epochs), "--device", ns.mlp_device]
             t0 = time.time()
@@ -151,7 +163,7 @@ def run(ns: argparse.Namespace) -> None:
             rows = {row["row"]: row for row in d["rows"]}
             rec = {
                 "kind": "lumos_budget", "task": ns.task, "method": preset["method"], "seed": seed,
-                "actions": ns.actions,
+                "actions": ns.actions, "ridge": report.get("ridge"), "ridge_flag": ns.ridge or "0",
                 "target_samples": report["target_samples"], "rollouts": r, "horizon": h, "sequences": m,
                 "source_rollouts": preset["source_rollouts"],
                 "calibrate": {k: report.get(k) for k in ("target_samples", "undo_error_max", "undo_error_max_raw",
@@ -310,6 +322,8 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--actions", default="random", choices=["random", "extreme", "mixed", "source", "design"],
                    help="lumos calibrate --actions (give each plan its own --out)")
     r.add_argument("--threads", type=int, default=0, help="MuJoCo threads per simulator (0: lumos default)")
+    r.add_argument("--ridge", help="lumos calibrate --ridge (R >= 0 or twin) for LUMOS-LIN tasks; default: "
+                                   "calibrate's own (0). Give each ridge its own --out")
     r.add_argument("--episodes", type=int, default=10)
     r.add_argument("--deploy-seed", type=int, default=0)
     r.add_argument("--maps", help="directory for the maps (default: a temporary one)")

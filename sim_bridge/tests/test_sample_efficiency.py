@@ -81,3 +81,20 @@ def test_one_real_budget_writes_a_record_and_skips_it_next_time(tmp_path: Path, 
     assert "--rollouts 2" in r["commands"]["calibrate"] and "$MAPS" in r["commands"]["deploy"]
     se.main(argv)
     assert "exists, skipped" in capsys.readouterr().out
+
+
+def test_bad_ridge_is_refused_before_any_sample(tmp_path: Path):
+    with pytest.raises(SystemExit, match="--ridge must be a number >= 0 or 'twin', got '-1'"):
+        se.main(["run", "--task", "rotated-swimmer", "--out", str(tmp_path), "--ridge", "-1"])
+    with pytest.raises(SystemExit, match="--ridge is a LUMOS-LIN setting"):
+        se.main(["run", "--task", "polar-halfcheetah", "--mlp", "--out", str(tmp_path), "--ridge", "twin"])
+    assert not (tmp_path / "rotated-swimmer").exists()
+
+
+@pytest.mark.skipif(not LUMOS.is_file(), reason="lumos binary not built")
+def test_ridge_reaches_calibrate_and_is_recorded(tmp_path: Path):
+    se.main(["run", "--task", "rotated-swimmer", "--out", str(tmp_path), "--seeds", "0",
+             "--rollouts", "2", "--episodes", "2", "--ridge", "0.25", "--maps", str(tmp_path / "maps")])
+    r = json.loads((tmp_path / "rotated-swimmer" / "40-s0.json").read_text())
+    assert r["ridge_flag"] == "0.25" and r["ridge"] == pytest.approx(0.25)
+    assert "--ridge 0.25" in r["commands"]["calibrate"]
