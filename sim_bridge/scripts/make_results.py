@@ -265,11 +265,18 @@ def fit_time(doc: Doc) -> None:
             "PolarHalfCheetah on this VM's CPU).")
 
 
+# LUMOS sweeps of the sample-efficiency experiment: (results dir, label added to the method).
+# Each is `sample_efficiency.py run --out docs/results/<dir>` then `summarize` into its own
+# <dir>/summary.json against the same scratch curves.
+SE_PLANS = [("sample_efficiency", ""), ("sample_efficiency_twin", ", ridge twin")]
+
+
 def sample_efficiency(doc: Doc) -> None:
     doc.add("## 5. Sample efficiency: target samples to 95 % of the source return")
-    rel = "sample_efficiency/summary.json"
-    d = load(doc.results, rel)
-    if d is None:
+    plans = [(sub, label, load(doc.results, f"{sub}/summary.json")) for sub, label in SE_PLANS]
+    plans = [(sub, label, d) for sub, label, d in plans if d is not None]
+    if not plans:
+        rel = "sample_efficiency/summary.json"
         doc.missing(rel, "python sim_bridge/scripts/sample_efficiency.py summarize --lumos "
                          "docs/results/sample_efficiency --scratch docs/results/sample_efficiency/scratch "
                          "--out docs/results/sample_efficiency/summary.json")
@@ -279,45 +286,68 @@ def sample_efficiency(doc: Doc) -> None:
             "settings of the source task, deterministic evaluation on the first 5 of those initial states. "
             "Samples to 95 %: the smallest budget (LUMOS) or first evaluation step (PPO) whose mean over "
             "seeds reaches 0.95 × the source return; '>' marks a method that never reached it in what it ran, "
-            "so a ratio with '>' is a lower bound.")
+            "so a ratio with '>' is a lower bound. 'lin' is plain least squares; 'lin, ridge twin' is "
+            "`--ridge twin` (the ridge chosen on the source calibrated against itself, docs/CALIBRATION.md).")
     rows = []
-    for task, r in d["tasks"].items():
-        L, S = r["lumos"], r["scratch"]
-        lum = (("" if L.get("reached") else ">") + f"{L['samples_to_95']:,}") if "reached" in L else "n/a"
-        scr = (("" if S.get("reached") else ">") + f"{S['steps_to_95']:,}") if "reached" in S else "not run"
-        ratio = "n/a" if r["ratio"] is None else (">" if r["ratio_is_lower_bound"] else "") + f"{r['ratio']:.0f}x"
-        rows.append([task, L.get("method") or "", fmt(r["source_return"], 4), fmt(r["threshold"], 4), lum,
-                     f"{len(L['seeds'])}", scr,
-                     f"{S['runs']} ({', '.join(f'{x:,}' for x in S['steps_by_seed'])} steps)" if S["runs"] else "0",
-                     fmt(S.get("best_mean_return"), 4), ratio])
+    for _, label, d in plans:
+        for task, r in d["tasks"].items():
+            L, S = r["lumos"], r["scratch"]
+            lum = (("" if L.get("reached") else ">") + f"{L['samples_to_95']:,}") if "reached" in L else "n/a"
+            scr = (("" if S.get("reached") else ">") + f"{S['steps_to_95']:,}") if "reached" in S else "not run"
+            ratio = "n/a" if r["ratio"] is None else (">" if r["ratio_is_lower_bound"] else "") + f"{r['ratio']:.0f}x"
+            rows.append([task, (L.get("method") or "") + label, fmt(r["source_return"], 4), fmt(r["threshold"], 4),
+                         lum, f"{len(L['seeds'])}", scr,
+                         f"{S['runs']} ({', '.join(f'{x:,}' for x in S['steps_by_seed'])} steps)" if S["runs"] else "0",
+                         fmt(S.get("best_mean_return"), 4), ratio])
     doc.add(table(["task", "LUMOS method", "source return", "95 % bar", "LUMOS samples", "LUMOS seeds",
                    "scratch PPO samples", "scratch runs (steps run)", "PPO best seed-mean", "ratio"], rows))
-    doc.add(f"File `docs/results/{rel}`. Command: `python sim_bridge/scripts/{d['command']}`. Scratch curves: "
+    for sub, _, d in plans:
+        doc.add(f"File `docs/results/{sub}/summary.json`. Command: `python sim_bridge/scripts/{d['command']}`.")
+    doc.add("Scratch curves: "
             "`bash sim_bridge/scripts/scratch_all.sh OUTDIR MINUTES` (repeat to continue), then each "
             "`OUTDIR/<task>-s<seed>/curve.json` copied to `docs/results/sample_efficiency/scratch/<task>-s<seed>/`; "
             "their machine and commands are in each curve's `invocations`.")
-    for task, r in d["tasks"].items():
+    tasks: list[str] = []
+    for _, _, d in plans:
+        tasks += [t for t in d["tasks"] if t not in tasks]
+    for task in tasks:
         doc.add(f"### {task}")
-        lc = r["lumos"]["curve"]
-        recs = se.load_lumos(doc.results / "sample_efficiency" / task)
-        if recs:
-            cmd = recs[0]["commands"]["calibrate"]
-            doc.add(f"Per budget (LUMOS; one record per seed in `docs/results/sample_efficiency/{task}/`; "
-                    f"e.g. `{cmd}` then `{recs[0]['commands']['deploy']}`; machine: "
-                    f"{recs[0]['machine']['cpu']}, {recs[0]['machine']['cores']} cores, "
-                    f"load {recs[0]['machine']['load_avg_1m']:.1f}). Sweep: `python sim_bridge/scripts/"
-                    f"sample_efficiency.py run --task {task} --out docs/results/sample_efficiency`.")
-        doc.add(table(["target samples", "seeds", "lifted return (seed mean)", "min", "max", "lifted / source"],
-                      [[f"{p['samples']:,}", str(len(p["seeds"])), fmt(p["lifted_mean"], 4), fmt(p["lifted_min"], 4),
-                        fmt(p["lifted_max"], 4), f"{p['ratio_mean']:.3f}"] for p in lc]))
-        if recs and lc and r["source_return"]:
-            top = lc[-1]["samples"]
-            eps = [x for q in recs if q["target_samples"] == top for x in q["lifted_returns"]]
-            low = sum(x < 0.5 * r["source_return"] for x in eps)
-            errs = [q["calibrate"]["undo_error_max"] for q in recs if q["target_samples"] == top]
-            errs = [e for e in errs if e is not None]
-            doc.add(f"At the largest budget ({top:,} samples) {low} of {len(eps)} lifted episodes score below half "
-                    f"the source return" + (f"; ‖Û−U*‖_max there: {', '.join(fmt(e) for e in errs)}." if errs else "."))
+        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        first = None
+        for k, (sub, label, d) in enumerate(plans):
+            r = d["tasks"].get(task)
+            if r is None:
+                continue
+            first = first or r
+            lc = r["lumos"]["curve"]
+            recs = se.load_lumos(doc.results / sub / task)
+            if recs:
+                cmd = recs[0]["commands"]["calibrate"]
+                flag = f" --ridge {recs[0]['ridge_flag']}" if recs[0].get("ridge_flag", "0") != "0" else ""
+                doc.add(f"Per budget (LUMOS {recs[0]['method']}{label}; one record per seed in "
+                        f"`docs/results/{sub}/{task}/`; e.g. `{cmd}` then `{recs[0]['commands']['deploy']}`; machine: "
+                        f"{recs[0]['machine']['cpu']}, {recs[0]['machine']['cores']} cores, "
+                        f"load {recs[0]['machine']['load_avg_1m']:.1f}). Sweep: `python sim_bridge/scripts/"
+                        f"sample_efficiency.py run --task {task}{flag} --out docs/results/{sub}`.")
+            doc.add(table(["target samples", "seeds", "lifted return (seed mean)", "min", "max", "lifted / source"],
+                          [[f"{p['samples']:,}", str(len(p["seeds"])), fmt(p["lifted_mean"], 4), fmt(p["lifted_min"], 4),
+                            fmt(p["lifted_max"], 4), f"{p['ratio_mean']:.3f}"] for p in lc]))
+            if recs and lc and r["source_return"]:
+                top = lc[-1]["samples"]
+                eps = [x for q in recs if q["target_samples"] == top for x in q["lifted_returns"]]
+                low = sum(x < 0.5 * r["source_return"] for x in eps)
+                errs = [q["calibrate"]["undo_error_max"] for q in recs if q["target_samples"] == top]
+                errs = [e for e in errs if e is not None]
+                doc.add(f"At the largest budget ({top:,} samples) {low} of {len(eps)} lifted episodes score below half "
+                        f"the source return" + (f"; ‖Û−U*‖_max there: {', '.join(fmt(e) for e in errs)}." if errs else "."))
+            if lc:
+                xs = [p["samples"] for p in lc]
+                ax.errorbar(xs, [p["lifted_mean"] for p in lc],
+                            yerr=[[p["lifted_mean"] - p["lifted_min"] for p in lc],
+                                  [p["lifted_max"] - p["lifted_mean"] for p in lc]],
+                            fmt="o-", color=f"C{0 if k == 0 else k + 1}", capsize=3,
+                            label=f"π_S∘Û, LUMOS ({r['lumos']['method']}{label})")
+        r = first
         raw = load(doc.results, f"deploy/paper-budget-{task}.json")
         raw_row = next((x for x in (raw or {}).get("rows", []) if x["row"] == "raw"), None)
         src_row = next((x for x in (raw or {}).get("rows", []) if x["row"] == "source"), None)
@@ -326,7 +356,6 @@ def sample_efficiency(doc: Doc) -> None:
                     f"({raw_row['return_mean'] / src_row['return_mean']:.2f} of the source; "
                     f"`docs/results/deploy/paper-budget-{task}.json`): the floor a map must beat on this task.")
         sc = r["scratch"]["curve"]
-        fig, ax = plt.subplots(figsize=(6.4, 3.6))
         sc_log = [p for p in sc if p["steps"] > 0]  # the step-0 evaluation has no place on a log axis
         if sc_log:
             xs = [p["steps"] for p in sc_log]
@@ -334,11 +363,6 @@ def sample_efficiency(doc: Doc) -> None:
             ax.plot(xs, [p["return_mean"] for p in sc_log], "-", color="C1",
                     label=f"PPO from scratch ({n} seed{'s' if n != 1 else ''})")
             ax.fill_between(xs, [p["return_min"] for p in sc_log], [p["return_max"] for p in sc_log], color="C1", alpha=0.2)
-        if lc:
-            xs = [p["samples"] for p in lc]
-            ax.errorbar(xs, [p["lifted_mean"] for p in lc],
-                        yerr=[[p["lifted_mean"] - p["lifted_min"] for p in lc], [p["lifted_max"] - p["lifted_mean"] for p in lc]],
-                        fmt="o-", color="C0", capsize=3, label=f"π_S∘Û, LUMOS ({r['lumos']['method']})")
         if r["source_return"] is not None:
             ax.axhline(r["source_return"], color="0.4", lw=1, label="π_S on source")
             ax.axhline(r["threshold"], color="0.4", lw=1, ls="--", label="95 %")

@@ -43,3 +43,25 @@ def test_results_from_a_synthetic_results_dir(tmp_path: Path):
     assert (res / "plots" / "sample_efficiency_rotated-swimmer.png").stat().st_size > 1000
     # sections without files say so and give the command
     assert text.count("*Not measured yet*") >= 4 and "lumos bench ingest" in text
+
+
+def test_a_twin_sweep_gets_its_own_row_and_shares_the_plot(tmp_path: Path):
+    res = tmp_path / "results"
+    for sub, lifted, ridge in (("sample_efficiency", 300.0, "0"), ("sample_efficiency_twin", 355.0, "twin")):
+        d = res / sub / "rotated-swimmer"
+        d.mkdir(parents=True)
+        (d / "200-s0.json").write_text(json.dumps({
+            "task": "rotated-swimmer", "method": "lin", "seed": 0, "target_samples": 200, "ridge_flag": ridge,
+            "source_returns": [360.0], "lifted_return": lifted, "lifted_returns": [lifted],
+            "ratio": lifted / 360.0, "calibrate": {"undo_error_max": 0.1},
+            "commands": {"calibrate": f"lumos calibrate --ridge {ridge}", "deploy": "lumos deploy --y"},
+            "machine": {"cpu": "TestCPU", "cores": 2, "load_avg_1m": 1.0}}))
+        se.main(["summarize", "--lumos", str(res / sub), "--out", str(res / sub / "summary.json")])
+    out = tmp_path / "RESULTS.md"
+    make_results.main(["--results", str(res), "--out", str(out)])
+    text = out.read_text()
+    # plain least squares misses the bar (300 < 342), the twin reaches it at 200
+    assert "| rotated-swimmer | lin | 360 | 342 | >200 |" in text
+    assert "| rotated-swimmer | lin, ridge twin | 360 | 342 | 200 |" in text
+    assert "sample_efficiency.py run --task rotated-swimmer --ridge twin --out docs/results/sample_efficiency_twin" in text
+    assert text.count("### rotated-swimmer") == 1
