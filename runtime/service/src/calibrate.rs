@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
-use lumos_stats::fit::{fit_lin, undo_error_max, Equations, LinFit, LinFitOptions, Regress};
+use lumos_stats::fit::{fit_lin, undo_error_max, Equations, LinFit, LinFitOptions, Regress, Weights};
 use lumos_stats::map_file::UndoMap;
 use lumos_wire::Role;
 use serde::Serialize;
@@ -71,6 +71,8 @@ pub struct CalibrateConfig {
     /// Leave the bias out of the ridge penalty (`--free-bias`;
     /// `lumos_stats::fit::LinFitOptions::free_bias`).
     pub free_bias: bool,
+    /// How the equations are weighted (`--weights`; `lumos_stats::fit::Weights`).
+    pub weights: Weights,
     /// Rollouts per job chunk; `None` = chosen from the observation size.
     pub chunk_worlds: Option<usize>,
     /// Where the map is written.
@@ -219,6 +221,17 @@ impl CalibrateConfig {
                 return bad("--free-bias needs --regress source-on-target".into());
             }
         }
+        if self.weights == Weights::Noise {
+            if self.regress != Regress::SourceOnTarget {
+                return bad("--weights noise needs --regress source-on-target".into());
+            }
+            if self.free_bias {
+                return bad("--weights noise cannot be combined with --free-bias".into());
+            }
+            if self.anytime.is_some() || self.prune.is_some() {
+                return bad("--weights noise cannot be combined with --tolerance or --prune (their jackknife fits are unweighted)".into());
+            }
+        }
         if self.actions == ActionPlan::Design {
             self.design.validate(self.sequences)?;
         }
@@ -278,6 +291,8 @@ pub struct CalibrationReport {
     pub ridge: f64,
     /// The bias was left out of the ridge penalty (`--free-bias`).
     pub free_bias: bool,
+    /// `uniform` (the paper's) or `noise` (`--weights`).
+    pub weights: String,
     /// What `--prune` kept.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub prune: Option<crate::anytime::Prune>,
@@ -408,6 +423,7 @@ impl CalibrationReport {
             affine: cfg.affine,
             ridge: d.ridge,
             free_bias: cfg.free_bias,
+            weights: cfg.weights.name().into(),
             prune: None,
             regress: cfg.regress.name().into(),
             forward_rank: d.forward_rank,
@@ -540,7 +556,10 @@ impl LinSink {
         for job in 0..sequences {
             let ps = self.acc[&(job, Role::Source)].feature_sums().map_err(|e| CalibrateError::Fit(format!("source job {job}: {e}")))?;
             let pt = target.acc[&(job, Role::Target)].feature_sums().map_err(|e| CalibrateError::Fit(format!("target job {job}: {e}")))?;
-            eq.push_job(&ps, &pt).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+            // The per-step variances ride along for --weights noise (a uniform fit ignores them).
+            let vs = self.acc[&(job, Role::Source)].mean_variance().map_err(|e| CalibrateError::Fit(format!("source job {job}: {e}")))?;
+            let vt = target.acc[&(job, Role::Target)].mean_variance().map_err(|e| CalibrateError::Fit(format!("target job {job}: {e}")))?;
+            eq.push_job_with_noise(&ps, &pt, &vs, &vt).map_err(|e| CalibrateError::Fit(e.to_string()))?;
         }
         Ok(eq)
     }
@@ -730,7 +749,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
     };
     progress.phase("fitting");
     let t_fit = Instant::now();
-    let opts = LinFitOptions { affine: cfg.affine, ridge, regress: cfg.regress, free_bias: cfg.free_bias, ..LinFitOptions::default() };
+    let opts = LinFitOptions { affine: cfg.affine, ridge, regress: cfg.regress, free_bias: cfg.free_bias, weights: cfg.weights, ..LinFitOptions::default() };
     let fit = fit_lin(&eq, &opts).map_err(|e| CalibrateError::Fit(e.to_string()))?;
     let fit_s = t_fit.elapsed().as_secs_f64();
 

@@ -351,6 +351,7 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
             twin: None,
             regress: lumos_stats::fit::Regress::SourceOnTarget,
             free_bias: false,
+            weights: lumos_stats::fit::Weights::Uniform,
             chunk_worlds: cfg.chunk_worlds,
             out: cfg.out_dir.join(format!("round{}.json", round % 2)),
             stall_timeout: Duration::from_secs(120),

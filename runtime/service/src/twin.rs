@@ -328,7 +328,7 @@ fn one_draw(run: &TwinRun, k: usize, dir: &TempDir) -> Result<Draw, CalibrateErr
     let mut source_return = f64::NAN;
     for (i, &r) in twin.ridges.iter().enumerate() {
         progress.phase(&format!("twin{of}: ridge {r:e} ({}/{})", i + 1, twin.ridges.len()));
-        let opts = LinFitOptions { affine: cfg.affine, ridge: r, regress: Regress::SourceOnTarget, free_bias: cfg.free_bias, ..LinFitOptions::default() };
+        let opts = LinFitOptions { affine: cfg.affine, ridge: r, regress: Regress::SourceOnTarget, free_bias: cfg.free_bias, weights: cfg.weights, ..LinFitOptions::default() };
         let fit = fit_lin(&eq, &opts).map_err(|e| CalibrateError::Twin(format!("fit at ridge {r}: {e}")))?;
         let err = ground_truth_error(&fit, &twin_task)?.map(|e| e.0);
         let path = dir.0.join(format!("draw-{k}-ridge-{i}.json"));

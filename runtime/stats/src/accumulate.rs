@@ -415,6 +415,19 @@ impl StepAccumulator {
         })
     }
 
+    /// Per step and component, the variance of the step's mean, `s_t^2 / n_t`: a
+    /// row-major `horizon x dim` matrix, row `t` for step `t` (not cumulative; what
+    /// [`crate::fit::Equations::push_job_with_noise`] takes). Infinite where a step has a
+    /// single observation.
+    pub fn mean_variance(&self) -> Result<Vec<f64>, AccumulateError> {
+        let mut out = Vec::with_capacity(self.horizon * self.dim);
+        for t in 0..self.horizon {
+            let n = self.check_step(t)? as f64;
+            out.extend(self.variance(t)?.into_iter().map(|x| x / n));
+        }
+        Ok(out)
+    }
+
     fn prefix_sums(
         &self,
         term: impl Fn(usize) -> Result<Vec<f64>, AccumulateError>,

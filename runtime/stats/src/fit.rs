@@ -20,6 +20,17 @@
 //! the regressor (errors in variables), so this direction puts the target noise where it
 //! does no systematic harm. It also needs only `d_s + 1` equations instead of `d_t + 1`,
 //! which for the Fusion tasks (`d_t = 10 d_s`) is a tenth of the horizon.
+//!
+//! [`Weights::Noise`] (feasible weighted least squares) solves the per-step form of the
+//! same equations, `mean^S_t ~= A mean^T_t (+ b)` (the differences of consecutive
+//! cumulative rows), each weighted by the inverse of its own noise variance
+//! `Var(mean^S_t,i) + sum_j A_ij^2 Var(mean^T_t,j)`, estimated from the rollouts' per-step
+//! sample variances ([`Equations::push_job_with_noise`]) and the previous iterate's `A`.
+//! Why: the rollouts start from a narrow initial-state distribution and spread as the
+//! open-loop actions act, so the first steps' means are nearly exact and the late ones
+//! noisy; uniform weights on cumulative sums let the late, noisy (and mutually correlated)
+//! rows dominate. Measured on RotatedWalker2d at 90k target samples: ‖Û−U*‖_max falls from
+//! 0.3–0.97 to 0.02–0.09 (docs/CALIBRATION.md).
 
 use faer::Mat;
 use serde::{Deserialize, Serialize};
@@ -45,6 +56,10 @@ pub struct LinFitOptions {
     /// the target's coordinates, which the source twin relies on.
     #[serde(default)]
     pub free_bias: bool,
+    /// How the equations are weighted ([`Weights::Noise`] needs equations built with
+    /// [`Equations::push_job_with_noise`]).
+    #[serde(default)]
+    pub weights: Weights,
 }
 
 impl Default for LinFitOptions {
@@ -55,9 +70,57 @@ impl Default for LinFitOptions {
             rcond: 1e-10,
             regress: Regress::SourceOnTarget,
             free_bias: false,
+            weights: Weights::Uniform,
         }
     }
 }
+
+/// The weighting of the equations in [`fit_lin`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Weights {
+    /// The paper's: every cumulative equation `psi^S_h ~= A psi^T_h (+ h b)` counts the same.
+    #[default]
+    Uniform,
+    /// Feasible weighted least squares on the per-step equations, each weighted by its
+    /// estimated noise variance (see the [module docs](self)); source-on-target only.
+    Noise,
+}
+
+impl Weights {
+    /// The flag spelling: `uniform` or `noise`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Weights::Uniform => "uniform",
+            Weights::Noise => "noise",
+        }
+    }
+
+    /// Parses [`Weights::name`]'s spelling.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "uniform" => Some(Weights::Uniform),
+            "noise" => Some(Weights::Noise),
+            _ => None,
+        }
+    }
+
+    /// `Uniform` (the default, left out of serialised diagnostics).
+    pub fn is_uniform(&self) -> bool {
+        *self == Weights::Uniform
+    }
+}
+
+/// Reweighting passes of [`Weights::Noise`] after the unweighted start; the second pass
+/// changed ‖Û−U*‖ by < 1e-3 on RotatedWalker2d, so two suffice.
+const NOISE_ITERATIONS: usize = 2;
+/// Above this many unknowns per source component, [`Weights::Noise`] shares one weight per
+/// equation across the source components (one SVD) instead of a weighted solve per
+/// component (`d_s` SVDs): FusionAnt's 1051 unknowns x 105 components would take minutes.
+pub const NOISE_PER_COMPONENT_MAX_UNKNOWNS: usize = 256;
+/// A noise variance is floored at this fraction of its component's mean over the
+/// equations, so an equation with (numerically) zero variance gets a large, finite weight.
+const NOISE_FLOOR_REL: f64 = 1e-6;
 
 /// The direction of the least-squares regression in [`fit_lin`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -164,6 +227,30 @@ pub enum FitError {
         /// Columns of the design matrix.
         cols: usize,
     },
+    /// [`Weights::Noise`] on equations without per-step noise variances.
+    #[error("noise weights need per-step variances for every job ({noisy} of {jobs} jobs have them)")]
+    MissingNoise {
+        /// Jobs pushed with variances.
+        noisy: usize,
+        /// Jobs in all.
+        jobs: usize,
+    },
+    /// [`Weights::Noise`] combined with an option it does not support.
+    #[error("noise weights do not support {what}")]
+    WeightsUnsupported {
+        /// The option.
+        what: &'static str,
+    },
+    /// A noise variance is NaN or negative.
+    #[error("`{what}` value {index} is {value}, expected a variance >= 0 (or +inf)")]
+    InvalidVariance {
+        /// Which argument.
+        what: &'static str,
+        /// Index of the first bad value.
+        index: usize,
+        /// The value.
+        value: f64,
+    },
     /// An argument has the wrong number of values.
     #[error("`{what}` has {got} values, expected {expected}")]
     Length {
@@ -206,6 +293,14 @@ pub struct Equations {
     x: Vec<f64>,
     /// Row-major `rows x d_s` right-hand sides.
     y: Vec<f64>,
+    /// Rows of each job, in order.
+    job_rows: Vec<usize>,
+    /// Jobs pushed with per-step noise variances.
+    noisy_jobs: usize,
+    /// Row-major `rows x d_s`: variance of the source step mean of each row's step.
+    var_s: Vec<f64>,
+    /// Row-major `rows x d_t`: the same for the target.
+    var_t: Vec<f64>,
 }
 
 impl Equations {
@@ -219,6 +314,10 @@ impl Equations {
             jobs: 0,
             x: Vec::new(),
             y: Vec::new(),
+            job_rows: Vec::new(),
+            noisy_jobs: 0,
+            var_s: Vec::new(),
+            var_t: Vec::new(),
         }
     }
 
@@ -263,7 +362,36 @@ impl Equations {
             }
         }
         self.jobs += 1;
+        self.job_rows.push(source_rows);
         Ok(())
+    }
+
+    /// [`push_job`](Self::push_job), plus what [`Weights::Noise`] needs: the variance of
+    /// each step's mean, `s_t^2 / n_t` per component, row-major `H x d_s` (`source_var`)
+    /// and `H x d_t` (`target_var`), row `t` for step `t` (not cumulative; see
+    /// [`crate::StepAccumulator::mean_variance`]). `+inf` is allowed (a step seen once: its
+    /// equation then gets weight 0). On error nothing is appended.
+    pub fn push_job_with_noise(&mut self, source_psi: &[f64], target_psi: &[f64], source_var: &[f64], target_var: &[f64]) -> Result<(), FitError> {
+        check_len("source_var", source_var, source_psi.len())?;
+        check_len("target_var", target_var, target_psi.len())?;
+        for (what, v) in [("source_var", source_var), ("target_var", target_var)] {
+            if let Some((index, &value)) = v.iter().enumerate().find(|(_, x)| x.is_nan() || **x < 0.0) {
+                return Err(FitError::InvalidVariance { what, index, value });
+            }
+        }
+        let aligned = self.noisy_jobs == self.jobs;
+        self.push_job(source_psi, target_psi)?;
+        if aligned {
+            self.var_s.extend_from_slice(source_var);
+            self.var_t.extend_from_slice(target_var);
+            self.noisy_jobs += 1;
+        }
+        Ok(())
+    }
+
+    /// Whether every job came with noise variances ([`Weights::Noise`] can be used).
+    pub fn has_noise(&self) -> bool {
+        self.jobs > 0 && self.noisy_jobs == self.jobs
     }
 
     /// Source feature dimension.
@@ -354,6 +482,11 @@ pub struct FitDiagnostics {
     /// `X`, and `p = d_s (+1)`; the residuals are still those of the undo equations.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub forward_rank: Option<usize>,
+    /// The weighting of the equations (absent in files of uniform fits). With
+    /// [`Weights::Noise`] the fields above still describe the unweighted cumulative
+    /// design `X`, so they compare across weightings.
+    #[serde(default, skip_serializing_if = "Weights::is_uniform")]
+    pub weights: Weights,
 }
 
 /// JSON has no infinity, and serde_json would write `null` and then fail to read it back;
@@ -541,6 +674,17 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
     if n == 0 {
         return Err(FitError::NoEquations);
     }
+    if opts.weights == Weights::Noise {
+        if opts.regress != Regress::SourceOnTarget {
+            return Err(FitError::WeightsUnsupported { what: "--regress target-on-source" });
+        }
+        if opts.free_bias {
+            return Err(FitError::WeightsUnsupported { what: "--free-bias" });
+        }
+        if !eq.has_noise() {
+            return Err(FitError::MissingNoise { noisy: eq.noisy_jobs, jobs: eq.jobs });
+        }
+    }
     let (d_s, d_t, p) = (eq.d_s, eq.d_t, eq.unknowns_per_row());
 
     let x = Mat::<f64>::from_fn(n, p, |i, j| eq.x[i * p + j]);
@@ -549,6 +693,7 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
     // `w` is the p x d_s solution of `Y ~= X W` in both directions; `reg` is the SVD of
     // the regression actually solved, for the diagnostics.
     let (w, reg, forward_rank) = match opts.regress {
+        Regress::SourceOnTarget if opts.weights == Weights::Noise => (solve_noise_weighted(eq, opts)?, None, None),
         Regress::SourceOnTarget if opts.free_bias && eq.affine && opts.ridge > 0.0 => (solve_free_bias(&x, &xs, &y, d_t, opts)?, None, None),
         Regress::SourceOnTarget => (xs.solve(&y, opts.ridge), None, None),
         Regress::TargetOnSource => {
@@ -617,6 +762,7 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
             rcond: opts.rcond,
             singular_values: s.clone(),
             forward_rank,
+            weights: opts.weights,
         },
         row_space: RowSpace {
             dim: p,
@@ -652,6 +798,95 @@ fn solve_free_bias(x: &Mat<f64>, xs: &Svd, y: &Mat<f64>, d_t: usize, opts: &LinF
             (0..n).map(|k| h[k] * rest[(k, j)]).sum::<f64>() / hh
         }
     }))
+}
+
+/// [`Weights::Noise`]: the per-step equations (consecutive cumulative rows of each job
+/// differenced; the bias column becomes 1), solved unweighted, then [`NOISE_ITERATIONS`]
+/// times reweighted by the inverse noise variance of each equation under the current `A`.
+/// The weights of a component are normalised to mean 1 over the equations, so `ridge`
+/// acts on the same scale as on the unweighted per-step equations. Returned in the
+/// `p x d_s` layout of [`Svd::solve`].
+fn solve_noise_weighted(eq: &Equations, opts: &LinFitOptions) -> Result<Mat<f64>, FitError> {
+    let (n, d_s, d_t, p) = (eq.rows(), eq.d_s, eq.d_t, eq.unknowns_per_row());
+    let (mut xd, mut yd) = (Mat::<f64>::zeros(n, p), Mat::<f64>::zeros(n, d_s));
+    let mut r0 = 0;
+    for &rows in &eq.job_rows {
+        for h in 0..rows {
+            let r = r0 + h;
+            for j in 0..p {
+                xd[(r, j)] = eq.x[r * p + j] - if h == 0 { 0.0 } else { eq.x[(r - 1) * p + j] };
+            }
+            for i in 0..d_s {
+                yd[(r, i)] = eq.y[r * d_s + i] - if h == 0 { 0.0 } else { eq.y[(r - 1) * d_s + i] };
+            }
+        }
+        r0 += rows;
+    }
+    let mut w = Svd::of(&xd, opts.rcond)?.solve(&yd, opts.ridge);
+    let per_component = p <= NOISE_PER_COMPONENT_MAX_UNKNOWNS;
+    for _ in 0..NOISE_ITERATIONS {
+        // v[r, i] = Var(mean^S) + sum_j A_ij^2 Var(mean^T): the variance of equation r's
+        // residual for component i, target noise carried through the current A.
+        let mut v = vec![0.0f64; n * d_s];
+        for r in 0..n {
+            let vt = &eq.var_t[r * d_t..(r + 1) * d_t];
+            for i in 0..d_s {
+                let mut acc = eq.var_s[r * d_s + i];
+                for (j, &vtj) in vt.iter().enumerate() {
+                    if vtj != 0.0 {
+                        let a = w[(j, i)];
+                        acc += a * a * vtj;
+                    }
+                }
+                v[r * d_s + i] = acc;
+            }
+        }
+        if per_component {
+            let mut next = Mat::<f64>::zeros(p, d_s);
+            for i in 0..d_s {
+                let col: Vec<f64> = (0..n).map(|r| v[r * d_s + i]).collect();
+                let sw = sqrt_weights(&col);
+                let xw = Mat::<f64>::from_fn(n, p, |r, j| sw[r] * xd[(r, j)]);
+                let yw = Mat::<f64>::from_fn(n, 1, |r, _| sw[r] * yd[(r, i)]);
+                let sol = Svd::of(&xw, opts.rcond)?.solve(&yw, opts.ridge);
+                for j in 0..p {
+                    next[(j, i)] = sol[(j, 0)];
+                }
+            }
+            w = next;
+        } else {
+            // One weight per equation: the mean over components of each one's variance
+            // relative to its own mean, so no component's units dominate.
+            let mut shared = vec![0.0f64; n];
+            for i in 0..d_s {
+                let finite: Vec<f64> = (0..n).map(|r| v[r * d_s + i]).filter(|x| x.is_finite()).collect();
+                let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
+                for (r, sh) in shared.iter_mut().enumerate() {
+                    *sh += if mean > 0.0 { v[r * d_s + i] / mean } else { 1.0 } / d_s as f64;
+                }
+            }
+            let sw = sqrt_weights(&shared);
+            let xw = Mat::<f64>::from_fn(n, p, |r, j| sw[r] * xd[(r, j)]);
+            let yw = Mat::<f64>::from_fn(n, d_s, |r, i| sw[r] * yd[(r, i)]);
+            w = Svd::of(&xw, opts.rcond)?.solve(&yw, opts.ridge);
+        }
+    }
+    Ok(w)
+}
+
+/// Square roots of the weights `1 / v` (normalised to mean 1 over the equations with a
+/// finite variance; an infinite variance gets weight 0), `v` floored at
+/// [`NOISE_FLOOR_REL`] times its mean. All-zero variances give uniform weights.
+fn sqrt_weights(v: &[f64]) -> Vec<f64> {
+    let finite: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
+    if !(mean > 0.0) {
+        return v.iter().map(|x| if x.is_finite() { 1.0 } else { 0.0 }).collect();
+    }
+    let floor = NOISE_FLOOR_REL * mean;
+    let w: Vec<f64> = v.iter().map(|&x| if x.is_finite() { 1.0 / x.max(floor) } else { 0.0 }).collect();
+    let wmean = w.iter().sum::<f64>() / finite.len() as f64;
+    w.iter().map(|x| (x / wmean).sqrt()).collect()
 }
 
 /// A thin SVD with the singular values above `rcond * s_max` counted as the rank.

@@ -38,7 +38,7 @@ pub use bound::{jackknife_max_bound, student_t_quantile, BoundError, MaxErrorBou
 pub use criterion::{score, Criterion, Score};
 pub use fit::{
     fit_lin, lift, lift_into, undo_error_max, Equations, FitDiagnostics, FitError, LinFit,
-    LinFitOptions, Regress, RowSpace, UndoError,
+    LinFitOptions, Regress, RowSpace, UndoError, Weights, NOISE_PER_COMPONENT_MAX_UNKNOWNS,
 };
 pub use prune::{prune_fit, PruneError, PruneReport};
 pub use twin::{choose as choose_twin_ridge, ridge_scale, TwinError, DEFAULT_TWIN_RIDGES};

@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use lumos_service::actions::ActionPlan;
 use lumos_service::design::DesignConfig;
 use lumos_stats::criterion::Criterion;
-use lumos_stats::fit::Regress;
+use lumos_stats::fit::{Regress, Weights};
 use lumos_service::anytime::PruneConfig;
 use lumos_service::calibrate::{calibrate, CalibrateConfig, CalibrationReport, Progress, ProgressState};
 use lumos_service::project::Project;
@@ -119,6 +119,13 @@ pub struct Args {
     /// d_S + 1 equations) [default: source-on-target].
     #[arg(long, value_parser = ["source-on-target", "target-on-source"])]
     regress: Option<String>,
+    /// Equation weights [lin]: `uniform` (the paper's cumulative feature sums, every one
+    /// alike) or `noise` (per-step equations, each weighted by its own noise variance
+    /// estimated from the rollouts: the nearly exact first steps count for more than the
+    /// spread-out late ones; feasible weighted least squares, docs/CALIBRATION.md)
+    /// [default: uniform].
+    #[arg(long, value_name = "uniform|noise")]
+    weights: Option<String>,
     /// Rollouts per job chunk.
     #[arg(long)]
     chunk_worlds: Option<usize>,
@@ -190,6 +197,7 @@ struct FileConfig {
     twin_ridges: Option<Vec<f64>>,
     prune: Option<f64>,
     regress: Option<String>,
+    weights: Option<String>,
     chunk_worlds: Option<usize>,
     out: Option<PathBuf>,
     checkpoint: Option<PathBuf>,
@@ -294,6 +302,12 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         Some(r) => Regress::parse(&r).ok_or_else(|| anyhow::anyhow!("config: field `regress` must be \"source-on-target\" or \"target-on-source\", got \"{r}\""))?,
     };
     let free_bias = args.free_bias || file.free_bias.unwrap_or(false);
+    let weights = match (&args.weights, &file.weights) {
+        (None, None) => Weights::Uniform,
+        _ if args.method != "lin" => anyhow::bail!("invalid configuration: --weights is for --method lin"),
+        (Some(w), _) => Weights::parse(w).ok_or_else(|| anyhow::anyhow!("invalid configuration: --weights must be \"uniform\" or \"noise\", got \"{w}\""))?,
+        (None, Some(w)) => Weights::parse(w).ok_or_else(|| anyhow::anyhow!("config: field `weights` must be \"uniform\" or \"noise\", got \"{w}\""))?,
+    };
     // The fit's own combinations are checked by CalibrateConfig::validate; the MLP path
     // never builds that config.
     if free_bias && args.method != "lin" {
@@ -333,6 +347,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         prune,
         regress,
         free_bias,
+        weights,
         chunk_worlds: args.chunk_worlds.or(file.chunk_worlds),
         out: args.out.clone().or(file.out).unwrap_or_else(|| project.models().join("maps").join(format!("{label}.json"))),
         stall_timeout: Duration::from_secs(120),
@@ -384,6 +399,7 @@ fn print_table(r: &CalibrationReport) {
     let rows: Vec<(&str, String)> = vec![
         ("task", format!("{} (source {})", r.task, r.source)),
         ("method", format!("{} ({} actions, affine {}, ridge {}{}, regress {})", r.method, r.actions, r.affine, r.ridge, if r.free_bias { " (bias free)" } else { "" }, r.regress)),
+        ("weights", r.weights.clone()),
         ("dimensions", format!("d_T {} -> d_S {}, horizon {}, sequences {}", r.d_t, r.d_s, r.horizon, r.sequences)),
         ("target samples", format!("{} ({} rollouts)", r.target_samples, r.target_rollouts)),
         ("source samples", format!("{}", r.source_samples)),

@@ -8,3 +8,4 @@ mod criterion;
 mod regress;
 mod prune;
 mod twin;
+mod weights;
