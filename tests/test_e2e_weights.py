@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from _helpers import assert_balanced, calibrate_json, lumos, one_line_error
@@ -88,3 +89,22 @@ def test_an_unknown_weighting_is_refused(tmp_path):
     line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", "--config", str(cfg),
                                 "--out", str(tmp_path / "m.json")))
     assert "field `weights` must be \"uniform\" or \"noise\", got \"heavy\"" in line, line
+
+
+def test_a_rank_deficient_fusion_design_keeps_its_coefficients_bounded(tmp_path):
+    """FusionHalfCheetah's 10 sensors per coordinate make the design rank-deficient (18 of
+    171); the sensors are dependent only up to the f32 rounding of the observations. A
+    weighted solve over all 171 unknowns lifted that rounding above rcond (measured at this
+    budget: ||A|| 1.2e8, the map useless); the fit keeps to the row space the unweighted
+    design identifies (uniform: ||A|| 12)."""
+    from lumos_bridge import map_file
+    norms, errs = {}, {}
+    for w in ("uniform", "noise"):
+        out = tmp_path / f"{w}.json"
+        r = calibrate_json("--task", "fusion-halfcheetah", "--rollouts", "50", "--horizon", "171", "--sequences", "2",
+                           "--source-rollouts", "200", "--sims", "1", "--seed", "0", "--weights", w, "--out", str(out))
+        assert r["rank"] == 18 and r["unknowns"] == 171
+        norms[w] = float(np.linalg.norm(map_file.load(out)["a"]))
+        errs[w] = r["undo_error_max"]
+    assert norms["noise"] < 5 * norms["uniform"], norms
+    assert errs["noise"] < errs["uniform"], errs

@@ -114,7 +114,7 @@ impl Weights {
 /// Reweighting passes of [`Weights::Noise`] after the unweighted start; the second pass
 /// changed ‖Û−U*‖ by < 1e-3 on RotatedWalker2d, so two suffice.
 const NOISE_ITERATIONS: usize = 2;
-/// Above this many unknowns per source component, [`Weights::Noise`] shares one weight per
+/// Above this many identified directions (the rank of the design), [`Weights::Noise`] shares one weight per
 /// equation across the source components (one SVD) instead of a weighted solve per
 /// component (`d_s` SVDs): FusionAnt's 1051 unknowns x 105 components would take minutes.
 pub const NOISE_PER_COMPONENT_MAX_UNKNOWNS: usize = 256;
@@ -693,7 +693,7 @@ pub fn fit_lin(eq: &Equations, opts: &LinFitOptions) -> Result<LinFit, FitError>
     // `w` is the p x d_s solution of `Y ~= X W` in both directions; `reg` is the SVD of
     // the regression actually solved, for the diagnostics.
     let (w, reg, forward_rank) = match opts.regress {
-        Regress::SourceOnTarget if opts.weights == Weights::Noise => (solve_noise_weighted(eq, opts)?, None, None),
+        Regress::SourceOnTarget if opts.weights == Weights::Noise => (solve_noise_weighted(eq, &xs, opts)?, None, None),
         Regress::SourceOnTarget if opts.free_bias && eq.affine && opts.ridge > 0.0 => (solve_free_bias(&x, &xs, &y, d_t, opts)?, None, None),
         Regress::SourceOnTarget => (xs.solve(&y, opts.ridge), None, None),
         Regress::TargetOnSource => {
@@ -806,7 +806,15 @@ fn solve_free_bias(x: &Mat<f64>, xs: &Svd, y: &Mat<f64>, d_t: usize, opts: &LinF
 /// The weights of a component are normalised to mean 1 over the equations, so `ridge`
 /// acts on the same scale as on the unweighted per-step equations. Returned in the
 /// `p x d_s` layout of [`Svd::solve`].
-fn solve_noise_weighted(eq: &Equations, opts: &LinFitOptions) -> Result<Mat<f64>, FitError> {
+///
+/// The solution is kept in the row space the unweighted design identifies (`xs`, the
+/// SVD of the cumulative `X`; differencing the rows of a job does not change it). Why:
+/// where the design is rank-deficient (the Fusion tasks' sensors are exact linear
+/// combinations of each other up to the f32 rounding of the observations) weights of
+/// very different sizes lift those rounding directions above `rcond`, and a fit that
+/// uses them amplifies rounding noise into the lifted observations (measured on
+/// FusionHalfCheetah: 0.03 of the source return before this restriction).
+fn solve_noise_weighted(eq: &Equations, xs: &Svd, opts: &LinFitOptions) -> Result<Mat<f64>, FitError> {
     let (n, d_s, d_t, p) = (eq.rows(), eq.d_s, eq.d_t, eq.unknowns_per_row());
     let (mut xd, mut yd) = (Mat::<f64>::zeros(n, p), Mat::<f64>::zeros(n, d_s));
     let mut r0 = 0;
@@ -822,8 +830,12 @@ fn solve_noise_weighted(eq: &Equations, opts: &LinFitOptions) -> Result<Mat<f64>
         }
         r0 += rows;
     }
-    let mut w = Svd::of(&xd, opts.rcond)?.solve(&yd, opts.ridge);
-    let per_component = p <= NOISE_PER_COMPONENT_MAX_UNKNOWNS;
+    // Coordinates in the identified row space: W = V_r C, so X_d W = (X_d V_r) C.
+    let vr = &xs.v;
+    let k = vr.ncols();
+    let zd = xd.as_ref() * vr.as_ref();
+    let mut w = vr.as_ref() * Svd::of(&zd, opts.rcond)?.solve(&yd, opts.ridge).as_ref();
+    let per_component = k <= NOISE_PER_COMPONENT_MAX_UNKNOWNS;
     for _ in 0..NOISE_ITERATIONS {
         // v[r, i] = Var(mean^S) + sum_j A_ij^2 Var(mean^T): the variance of equation r's
         // residual for component i, target noise carried through the current A.
@@ -842,18 +854,18 @@ fn solve_noise_weighted(eq: &Equations, opts: &LinFitOptions) -> Result<Mat<f64>
             }
         }
         if per_component {
-            let mut next = Mat::<f64>::zeros(p, d_s);
+            let mut c = Mat::<f64>::zeros(k, d_s);
             for i in 0..d_s {
                 let col: Vec<f64> = (0..n).map(|r| v[r * d_s + i]).collect();
                 let sw = sqrt_weights(&col);
-                let xw = Mat::<f64>::from_fn(n, p, |r, j| sw[r] * xd[(r, j)]);
+                let zw = Mat::<f64>::from_fn(n, k, |r, j| sw[r] * zd[(r, j)]);
                 let yw = Mat::<f64>::from_fn(n, 1, |r, _| sw[r] * yd[(r, i)]);
-                let sol = Svd::of(&xw, opts.rcond)?.solve(&yw, opts.ridge);
-                for j in 0..p {
-                    next[(j, i)] = sol[(j, 0)];
+                let sol = Svd::of(&zw, opts.rcond)?.solve(&yw, opts.ridge);
+                for j in 0..k {
+                    c[(j, i)] = sol[(j, 0)];
                 }
             }
-            w = next;
+            w = vr.as_ref() * c.as_ref();
         } else {
             // One weight per equation: the mean over components of each one's variance
             // relative to its own mean, so no component's units dominate.
@@ -866,9 +878,9 @@ fn solve_noise_weighted(eq: &Equations, opts: &LinFitOptions) -> Result<Mat<f64>
                 }
             }
             let sw = sqrt_weights(&shared);
-            let xw = Mat::<f64>::from_fn(n, p, |r, j| sw[r] * xd[(r, j)]);
+            let zw = Mat::<f64>::from_fn(n, k, |r, j| sw[r] * zd[(r, j)]);
             let yw = Mat::<f64>::from_fn(n, d_s, |r, i| sw[r] * yd[(r, i)]);
-            w = Svd::of(&xw, opts.rcond)?.solve(&yw, opts.ridge);
+            w = vr.as_ref() * Svd::of(&zw, opts.rcond)?.solve(&yw, opts.ridge).as_ref();
         }
     }
     Ok(w)

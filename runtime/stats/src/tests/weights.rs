@@ -178,3 +178,53 @@ fn weights_parse_and_name_round_trip() {
     assert_eq!(Weights::parse("heavy"), None);
     assert_eq!(Weights::default(), Weights::Uniform);
 }
+
+#[test]
+fn a_rank_deficient_design_keeps_to_the_directions_it_identifies() {
+    // Fusion-like: every source coordinate seen by 3 sensors w_k x + c_k, plus a rounding
+    // error far below rcond (the f32 observations averaged over many rollouts). The sensor
+    // columns are dependent up to it; the weighted fit must stay on the directions the
+    // design identifies and lift fresh sensor readings exactly. (The real-data regression,
+    // where the weights did lift f32 rounding into ||A|| ~ 1e8, is in
+    // tests/test_e2e_weights.py.)
+    let (d_s, sensors) = (2, 3);
+    let d_t = d_s * sensors;
+    let (w, c) = ([0.5, 0.3, 0.2], [0.1, -0.3, 0.2]);
+    let mut rng = Rng::new(21);
+    let mut round = Rng::new(22);
+    let mut sense = |x: &[f64]| -> Vec<f64> {
+        (0..d_t).map(|k| w[k % sensors] * x[k / sensors] + c[k % sensors] + 1e-13 * round.sym()).collect()
+    };
+    let mut eq = Equations::new(d_s, d_t, true);
+    for _ in 0..2 {
+        let h_len = 30;
+        let (mut psi_s, mut psi_t) = (vec![0.0; h_len * d_s], vec![0.0; h_len * d_t]);
+        let (mut cs, mut ct) = (vec![0.0; d_s], vec![0.0; d_t]);
+        for t in 0..h_len {
+            let x: Vec<f64> = (0..d_s).map(|i| (0.3 * t as f64 + i as f64).sin() + 0.5 * rng.sym()).collect();
+            for (a, v) in cs.iter_mut().zip(&x) {
+                *a += v;
+            }
+            for (a, v) in ct.iter_mut().zip(sense(&x)) {
+                *a += v;
+            }
+            psi_s[t * d_s..(t + 1) * d_s].copy_from_slice(&cs);
+            psi_t[t * d_t..(t + 1) * d_t].copy_from_slice(&ct);
+        }
+        // first steps nearly exact, late ones noisy: weights over 4 orders of magnitude
+        let var_t: Vec<f64> = (0..h_len * d_t).map(|k| 1e-9 * 10f64.powf(8.0 * (k / d_t) as f64 / h_len as f64)).collect();
+        eq.push_job_with_noise(&psi_s, &psi_t, &vec![0.0; h_len * d_s], &var_t).unwrap();
+    }
+    for opts in [noise(true), LinFitOptions { affine: true, ..LinFitOptions::default() }] {
+        let f = fit_lin(&eq, &opts).unwrap();
+        assert!(f.diagnostics.rank < d_t + 1, "rank {}", f.diagnostics.rank);
+        let norm = f.a.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(norm < 10.0, "{:?}: ||A|| = {norm}", opts.weights);
+        // fresh states, the same sensors: the lifted observation is the source one
+        for _ in 0..20 {
+            let x: Vec<f64> = (0..d_s).map(|_| 2.0 * rng.sym()).collect();
+            let lifted = f.lift(&sense(&x)).unwrap();
+            assert!(max_abs_diff(&lifted, &x) < 1e-4, "{:?}: {lifted:?} vs {x:?}", opts.weights);
+        }
+    }
+}
