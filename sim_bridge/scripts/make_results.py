@@ -268,7 +268,8 @@ def fit_time(doc: Doc) -> None:
 # LUMOS sweeps of the sample-efficiency experiment: (results dir, label added to the method).
 # Each is `sample_efficiency.py run --out docs/results/<dir>` then `summarize` into its own
 # <dir>/summary.json against the same scratch curves.
-SE_PLANS = [("sample_efficiency", ""), ("sample_efficiency_twin", ", ridge twin")]
+SE_PLANS = [("sample_efficiency", ""), ("sample_efficiency_twin", ", ridge twin"),
+            ("sample_efficiency_noise", ", weights noise")]
 
 
 def sample_efficiency(doc: Doc) -> None:
@@ -287,7 +288,8 @@ def sample_efficiency(doc: Doc) -> None:
             "Samples to 95 %: the smallest budget (LUMOS) or first evaluation step (PPO) whose mean over "
             "seeds reaches 0.95 × the source return; '>' marks a method that never reached it in what it ran, "
             "so a ratio with '>' is a lower bound. 'lin' is plain least squares; 'lin, ridge twin' is "
-            "`--ridge twin` (the ridge chosen on the source calibrated against itself, docs/CALIBRATION.md).")
+            "`--ridge twin` (the ridge chosen on the source calibrated against itself, docs/CALIBRATION.md); "
+            "'lin, weights noise' is `--weights noise` (each per-step equation weighted by its noise variance).")
     rows = []
     for _, label, d in plans:
         for task, r in d["tasks"].items():
@@ -324,6 +326,7 @@ def sample_efficiency(doc: Doc) -> None:
             if recs:
                 cmd = recs[0]["commands"]["calibrate"]
                 flag = f" --ridge {recs[0]['ridge_flag']}" if recs[0].get("ridge_flag", "0") != "0" else ""
+                flag += f" --weights {recs[0]['weights']}" if recs[0].get("weights", "uniform") != "uniform" else ""
                 doc.add(f"Per budget (LUMOS {recs[0]['method']}{label}; one record per seed in "
                         f"`docs/results/{sub}/{task}/`; e.g. `{cmd}` then `{recs[0]['commands']['deploy']}`; machine: "
                         f"{recs[0]['machine']['cpu']}, {recs[0]['machine']['cores']} cores, "

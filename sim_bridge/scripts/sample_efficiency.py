@@ -116,6 +116,8 @@ def run(ns: argparse.Namespace) -> None:
     rollouts = ns.rollouts or preset["rollouts"]
     if any(r < 1 for r in rollouts):
         die(f"--rollouts must be positive, got {rollouts}")
+    if ns.weights is not None and preset["method"] != "lin":
+        die(f"--weights is a LUMOS-LIN setting; task '{ns.task}' uses LUMOS (MLP)")
     if ns.ridge is not None:
         if preset["method"] != "lin":
             die(f"--ridge is a LUMOS-LIN setting; task '{ns.task}' uses LUMOS (MLP)")
@@ -149,6 +151,8 @@ def run(ns: argparse.Namespace) -> None:
                 cal += ["--threads", str(ns.threads)]
             if ns.ridge is not None:
                 cal += ["--ridge", ns.ridge]
+            if ns.weights is not None:
+                cal += ["--weights", ns.weights]
             if preset["method"] == "mlp":
                 cal += ["--epochs", str(ns.mlp_epochs), "--device", ns.mlp_device]
             t0 = time.time()
@@ -164,6 +168,7 @@ def run(ns: argparse.Namespace) -> None:
             rec = {
                 "kind": "lumos_budget", "task": ns.task, "method": preset["method"], "seed": seed,
                 "actions": ns.actions, "ridge": report.get("ridge"), "ridge_flag": ns.ridge or "0",
+                "weights": report.get("weights", "uniform"),
                 "target_samples": report["target_samples"], "rollouts": r, "horizon": h, "sequences": m,
                 "source_rollouts": preset["source_rollouts"],
                 "calibrate": {k: report.get(k) for k in ("target_samples", "undo_error_max", "undo_error_max_raw",
@@ -324,6 +329,9 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--threads", type=int, default=0, help="MuJoCo threads per simulator (0: lumos default)")
     r.add_argument("--ridge", help="lumos calibrate --ridge (R >= 0 or twin) for LUMOS-LIN tasks; default: "
                                    "calibrate's own (0). Give each ridge its own --out")
+    r.add_argument("--weights", choices=["uniform", "noise"],
+                   help="lumos calibrate --weights for LUMOS-LIN tasks (default: calibrate's own, uniform). "
+                        "Give each weighting its own --out")
     r.add_argument("--episodes", type=int, default=10)
     r.add_argument("--deploy-seed", type=int, default=0)
     r.add_argument("--maps", help="directory for the maps (default: a temporary one)")

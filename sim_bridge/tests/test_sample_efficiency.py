@@ -98,3 +98,13 @@ def test_ridge_reaches_calibrate_and_is_recorded(tmp_path: Path):
     r = json.loads((tmp_path / "rotated-swimmer" / "40-s0.json").read_text())
     assert r["ridge_flag"] == "0.25" and r["ridge"] == pytest.approx(0.25)
     assert "--ridge 0.25" in r["commands"]["calibrate"]
+
+
+@pytest.mark.skipif(not LUMOS.is_file(), reason="lumos binary not built")
+def test_weights_reach_calibrate_and_are_recorded(tmp_path: Path):
+    se.main(["run", "--task", "rotated-swimmer", "--out", str(tmp_path), "--seeds", "0",
+             "--rollouts", "2", "--episodes", "2", "--weights", "noise", "--maps", str(tmp_path / "maps")])
+    r = json.loads((tmp_path / "rotated-swimmer" / "40-s0.json").read_text())
+    assert r["weights"] == "noise" and "--weights noise" in r["commands"]["calibrate"]
+    with pytest.raises(SystemExit, match="--weights is a LUMOS-LIN setting"):
+        se.main(["run", "--task", "polar-halfcheetah", "--mlp", "--out", str(tmp_path), "--weights", "noise"])
