@@ -29,8 +29,9 @@
 //! Why: the rollouts start from a narrow initial-state distribution and spread as the
 //! open-loop actions act, so the first steps' means are nearly exact and the late ones
 //! noisy; uniform weights on cumulative sums let the late, noisy (and mutually correlated)
-//! rows dominate. Measured on RotatedWalker2d at 90k target samples: ‖Û−U*‖_max falls from
-//! 0.3–0.97 to 0.02–0.09 (docs/CALIBRATION.md).
+//! rows dominate. Measured at the paper's budget on the same samples (docs/CALIBRATION.md):
+//! ‖Û−U*‖_max falls from 0.35–1.14 to 0.02–0.24 on four RotatedWalker2d draws and from
+//! 0.25–0.31 to 0.06–0.09 on three RotatedHalfCheetah draws.
 
 use faer::Mat;
 use serde::{Deserialize, Serialize};
