@@ -872,8 +872,7 @@ fn solve_noise_weighted(eq: &Equations, xs: &Svd, opts: &LinFitOptions) -> Resul
             // relative to its own mean, so no component's units dominate.
             let mut shared = vec![0.0f64; n];
             for i in 0..d_s {
-                let finite: Vec<f64> = (0..n).map(|r| v[r * d_s + i]).filter(|x| x.is_finite()).collect();
-                let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
+                let (mean, _) = finite_mean((0..n).map(|r| v[r * d_s + i]));
                 for (r, sh) in shared.iter_mut().enumerate() {
                     *sh += if mean > 0.0 { v[r * d_s + i] / mean } else { 1.0 } / d_s as f64;
                 }
@@ -891,15 +890,20 @@ fn solve_noise_weighted(eq: &Equations, xs: &Svd, opts: &LinFitOptions) -> Resul
 /// finite variance; an infinite variance gets weight 0), `v` floored at
 /// [`NOISE_FLOOR_REL`] times its mean. All-zero variances give uniform weights.
 fn sqrt_weights(v: &[f64]) -> Vec<f64> {
-    let finite: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
+    let (mean, finite) = finite_mean(v.iter().copied());
     if !(mean > 0.0) {
         return v.iter().map(|x| if x.is_finite() { 1.0 } else { 0.0 }).collect();
     }
     let floor = NOISE_FLOOR_REL * mean;
     let w: Vec<f64> = v.iter().map(|&x| if x.is_finite() { 1.0 / x.max(floor) } else { 0.0 }).collect();
-    let wmean = w.iter().sum::<f64>() / finite.len() as f64;
+    let wmean = w.iter().sum::<f64>() / finite as f64;
     w.iter().map(|x| (x / wmean).sqrt()).collect()
+}
+
+/// Mean of the finite values (0 when there are none) and how many there are.
+fn finite_mean(values: impl Iterator<Item = f64>) -> (f64, usize) {
+    let (sum, count) = values.filter(|x| x.is_finite()).fold((0.0, 0usize), |(s, c), x| (s + x, c + 1));
+    (sum / count.max(1) as f64, count)
 }
 
 /// A thin SVD with the singular values above `rcond * s_max` counted as the rank.
