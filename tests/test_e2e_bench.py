@@ -64,3 +64,6 @@ def test_bench_deploy_script_runs_every_loop_on_a_tiny_budget(tmp_path):
     returns = {k: v[0]["return_mean"] for k, v in r["runs"].items() if k.startswith("lumos_")}
     assert returns["lumos_spin"] == returns["lumos_polite"], returns
     assert "cpus (" in r["machine"]
+    probe = r["summary"]["host_probe"]
+    assert len(probe["per_repeat_us"]) == 1 and probe["per_repeat_us"][0] > 0
+    assert probe["max_over_min"] == 1.0 and probe["spearman_vs_socket_whole_p50"] is None

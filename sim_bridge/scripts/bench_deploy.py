@@ -188,6 +188,30 @@ def lumos_loop(task: str, undo: str, steps: int, episode_steps: int, mode: str, 
     return {"whole_loop": row["whole_loop"], "runtime_hop": row["runtime_hop"], "return_mean": row["return_mean"]}
 
 
+def host_probe() -> float:
+    """Median µs of a fixed single-threaded Python workload, timed before each repeat.
+
+    A guest VM's speed moves with its host's load (session 11 measured 2x swings between
+    repeats a minute apart, in the socket loop and the lumos loop alike). Recording the same
+    fixed work beside every repeat tells a slow host apart from a slow loop."""
+    ts = []
+    for _ in range(31):
+        t = time.perf_counter_ns()
+        sum(i * i for i in range(5000))
+        ts.append((time.perf_counter_ns() - t) / 1e3)
+    return float(np.median(ts))
+
+
+def spearman(x: list[float], y: list[float]) -> float | None:
+    """Rank correlation of two equal-length lists (None below 3 points or without spread)."""
+    if len(x) < 3:
+        return None
+    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    if rx.std() == 0 or ry.std() == 0:
+        return None
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
 def median_of(runs: list[dict], key: str, field: str) -> float:
     return float(np.median([r[key][field] for r in runs]))
 
@@ -203,7 +227,9 @@ def main() -> None:
     for mode in modes:
         results[f"lumos_{mode}"] = []
     t0 = time.time()
+    probes: list[float] = []
     for rep in range(args.repeats):
+        probes.append(host_probe())
         for mode in modes:
             results[f"lumos_{mode}"].append(lumos_loop(args.task, undo, args.steps, args.episode_steps, mode, rep))
         results["socket"].append(socket_loop(args.task, a, b, args.steps, args.episode_steps, rep))
@@ -216,6 +242,14 @@ def main() -> None:
         s, l = summary["socket"], summary[f"lumos_{mode}"]
         summary[f"ratio_socket_over_lumos_{mode}"] = {
             k: {f: s[k][f] / l[k][f] for f in ("p50_us", "p99_us")} for k in ("whole_loop", "runtime_hop")}
+    # How much the host itself moved during the run, and whether the loops moved with it.
+    summary["host_probe"] = {
+        "per_repeat_us": probes,
+        "max_over_min": max(probes) / min(probes),
+        "spearman_vs_socket_whole_p50": spearman(probes, [r["whole_loop"]["p50_us"] for r in results["socket"]]),
+        **{f"spearman_vs_lumos_{m}_hop_p50": spearman(probes, [r["runtime_hop"]["p50_us"] for r in results[f"lumos_{m}"]])
+           for m in modes},
+    }
     out = {"task": args.task, "undo": undo, "steps": args.steps, "repeats": args.repeats,
            "machine": f"{platform.node()} {os.cpu_count()} cpus ({cpu_model() or 'unknown cpu'}), load {os.getloadavg()}",
            "command": " ".join(sys.argv), "summary": summary, "runs": results}
