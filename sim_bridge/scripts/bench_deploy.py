@@ -191,9 +191,12 @@ def lumos_loop(task: str, undo: str, steps: int, episode_steps: int, mode: str, 
 def host_probe() -> float:
     """Median µs of a fixed single-threaded Python workload, timed before each repeat.
 
-    A guest VM's speed moves with its host's load (session 11 measured 2x swings between
-    repeats a minute apart, in the socket loop and the lumos loop alike). Recording the same
-    fixed work beside every repeat tells a slow host apart from a slow loop."""
+    A guest VM's speed moves with its host's load: session 11 saw the socket loop and the
+    lumos loop slow down together by up to 2x between repeats a minute apart, on a machine
+    running nothing else. The same fixed work timed before every repeat shows how far the
+    host itself moved during a run. It is a snapshot: on session 11's VM it varied 2x while
+    its rank correlation with the loops' p50 stayed below 0.3, because the host changes
+    speed within a repeat too (docs/BENCHMARKS.md)."""
     ts = []
     for _ in range(31):
         t = time.perf_counter_ns()

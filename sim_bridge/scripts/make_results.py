@@ -43,6 +43,12 @@ NOTES = {
                          "for latency): `lumos calibrate --task fusion-ant --rollouts 8 --source-rollouts 8 --horizon 64 "
                          "--sims 1 --out runs/s9/fa.json` (report: `deploy/latency-quiet-vm-s9-fusion-ant.calibrate-report.json`). "
                          "The p99s on this VM swing up to 4x between identical runs (docs/BENCHMARKS.md, session 9).",
+    "deploy/latency-quiet-vm-s11-fusion-ant.json": "The 105 x 1050 map is only a shape: `lumos calibrate --task fusion-ant "
+                         "--rollouts 8 --source-rollouts 8 --horizon 64 --sims 1 --json --out runs/s11/lat/fa.json` (report: "
+                         "`deploy/latency-quiet-vm-s11-fusion-ant.calibrate-report.json`); run B uses the same map. The host "
+                         "changed speed during both runs (docs/BENCHMARKS.md, session 11).",
+    "deploy/latency-quiet-vm-s11b-fusion-ant.json": "The same 105 x 1050 map as run A (`runs/s11/lat/fa.json`). Run B "
+                         "records a host probe per repeat (`summary.host_probe`): it varied 1.9x with nothing else running.",
 }
 KNOWN_MACHINES = {
     "bench/calibrate_halfcheetah.json": "the project's 2-core x86-64 VM (AMD EPYC), quiet (docs/BENCHMARKS.md)",
@@ -167,6 +173,12 @@ LATENCY_RUNS = (
     ("deploy/latency-quiet-vm-s9-rotated-halfcheetah.json", "session 9's 2-core VM (Intel Xeon), quiet, dT = 17"),
     ("deploy/latency-quiet-vm-s9-rotated-ant.json", "session 9's 2-core VM (Intel Xeon), quiet, dT = 105"),
     ("deploy/latency-quiet-vm-s9-fusion-ant.json", "session 9's 2-core VM (Intel Xeon), quiet, dT = 1050 (105 x 1050 map)"),
+    ("deploy/latency-quiet-vm-s11-rotated-halfcheetah.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run A, dT = 17"),
+    ("deploy/latency-quiet-vm-s11-rotated-ant.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run A, dT = 105"),
+    ("deploy/latency-quiet-vm-s11-fusion-ant.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run A, dT = 1050 (105 x 1050 map)"),
+    ("deploy/latency-quiet-vm-s11b-rotated-halfcheetah.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run B, dT = 17"),
+    ("deploy/latency-quiet-vm-s11b-rotated-ant.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run B, dT = 105"),
+    ("deploy/latency-quiet-vm-s11b-fusion-ant.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run B, dT = 1050 (105 x 1050 map)"),
 )
 
 
