@@ -67,3 +67,8 @@ def test_bench_deploy_script_runs_every_loop_on_a_tiny_budget(tmp_path):
     probe = r["summary"]["host_probe"]
     assert len(probe["per_repeat_us"]) == 1 and probe["per_repeat_us"][0] > 0
     assert probe["max_over_min"] == 1.0 and probe["spearman_vs_socket_whole_p50"] is None
+    # every run records the host's steal time during it (Linux /proc/stat)
+    for runs in r["runs"].values():
+        f = runs[0]["host_steal_fraction"]
+        assert f is not None and 0.0 <= f <= 1.0, f
+    assert r["summary"]["host_steal"]["spearman_vs_lumos_spin_hop_p99"] is None

@@ -205,6 +205,30 @@ def host_probe() -> float:
     return float(np.median(ts))
 
 
+def cpu_ticks() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs from /proc/stat; None where there is none.
+
+    Steal is the time the hypervisor kept a runnable vCPU off its physical core: the one
+    host interference a guest can count directly."""
+    try:
+        f = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    except OSError:
+        return None
+    if f[0] != "cpu" or len(f) < 9:
+        return None
+    v = [int(x) for x in f[1:]]
+    return v[7], sum(v[:8])
+
+
+def with_steal(run) -> dict:
+    """Runs `run()` and adds the fraction of CPU time stolen by the host meanwhile."""
+    t0 = cpu_ticks()
+    r = run()
+    t1 = cpu_ticks()
+    r["host_steal_fraction"] = ((t1[0] - t0[0]) / max(1, t1[1] - t0[1])) if t0 and t1 else None
+    return r
+
+
 def spearman(x: list[float], y: list[float]) -> float | None:
     """Rank correlation of two equal-length lists (None below 3 points or without spread)."""
     if len(x) < 3:
@@ -234,8 +258,8 @@ def main() -> None:
     for rep in range(args.repeats):
         probes.append(host_probe())
         for mode in modes:
-            results[f"lumos_{mode}"].append(lumos_loop(args.task, undo, args.steps, args.episode_steps, mode, rep))
-        results["socket"].append(socket_loop(args.task, a, b, args.steps, args.episode_steps, rep))
+            results[f"lumos_{mode}"].append(with_steal(lambda: lumos_loop(args.task, undo, args.steps, args.episode_steps, mode, rep)))
+        results["socket"].append(with_steal(lambda: socket_loop(args.task, a, b, args.steps, args.episode_steps, rep)))
         print(f"[{time.time() - t0:.0f} s] repeat {rep + 1}/{args.repeats} done", flush=True)
     summary = {}
     for name, runs in results.items():
@@ -252,6 +276,13 @@ def main() -> None:
         "spearman_vs_socket_whole_p50": spearman(probes, [r["whole_loop"]["p50_us"] for r in results["socket"]]),
         **{f"spearman_vs_lumos_{m}_hop_p50": spearman(probes, [r["runtime_hop"]["p50_us"] for r in results[f"lumos_{m}"]])
            for m in modes},
+    }
+    # Host steal during each run, and whether the hop's tail followed it.
+    steal = {name: [r["host_steal_fraction"] for r in runs] for name, runs in results.items()}
+    summary["host_steal"] = {
+        "max_fraction": max((x for v in steal.values() for x in v if x is not None), default=None),
+        **{f"spearman_vs_lumos_{m}_hop_p99": spearman(steal[f"lumos_{m}"], [r["runtime_hop"]["p99_us"] for r in results[f"lumos_{m}"]])
+           if all(x is not None for x in steal[f"lumos_{m}"]) else None for m in modes},
     }
     out = {"task": args.task, "undo": undo, "steps": args.steps, "repeats": args.repeats,
            "machine": f"{platform.node()} {os.cpu_count()} cpus ({cpu_model() or 'unknown cpu'}), load {os.getloadavg()}",

@@ -2,23 +2,27 @@
 # Designed vs source-anchored vs random action sequences: calibrate at a few target
 # budgets, then deploy pi_S o U^ on the target (10 episodes, 10 worlds, seed 0).
 # Usage: bash docs/results/design/run_design_compare.sh TASK HORIZON SEQUENCES "R1 R2 ..." "SEEDS" [SOURCE_ROLLOUTS] [DESIGN_BUDGET]
-# Env: ACTIONS (default "design random source"), DESIGN_CRITERION (default min-eig).
+# Env: ACTIONS (default "design random source"), DESIGN_CRITERION (default min-eig),
+# WEIGHTS (default uniform; noise adds --weights noise and the suffix -noise to the name).
 # Writes docs/results/design/<task>/<name>-r<R>-s<seed>.{calibrate,deploy}.json, name =
-# random | source | design-<criterion>
+# random | source | design-<criterion>, then -noise with WEIGHTS=noise
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 TASK=$1; H=$2; SEQ=$3; BUDGETS=$4; SEEDS=$5; SRC=${6:-2000}; DB=${7:-4096}
 BIN=${LUMOS_BIN:-target/release/lumos}
 OUT=docs/results/design/$TASK; mkdir -p "$OUT" /tmp/design-maps
 CRIT=${DESIGN_CRITERION:-min-eig}
+WEIGHTS=${WEIGHTS:-uniform}
 for seed in $SEEDS; do
   for actions in ${ACTIONS:-design random source}; do
     name=$actions; [ "$actions" = design ] && name=design-$CRIT
+    [ "$WEIGHTS" = uniform ] || name=$name-$WEIGHTS
     for r in $BUDGETS; do
       base=$OUT/$name-r$r-s$seed
       [ -s "$base.deploy.json" ] && continue
       extra=()
       [ "$actions" = design ] && extra=(--design-budget "$DB" --design-criterion "$CRIT")
+      extra+=(--weights "$WEIGHTS")
       map=/tmp/design-maps/$TASK-$name-r$r-s$seed.json
       nice -n 5 "$BIN" calibrate --task "$TASK" --actions "$actions" --rollouts "$r" \
         --source-rollouts "$SRC" --horizon "$H" --sequences "$SEQ" --seed "$seed" "${extra[@]}" \
