@@ -71,3 +71,49 @@ def test_bad_design_criterion_in_a_config_file(tmp_path):
     cfg.write_text('{"task": "rotated-swimmer", "actions": "design", "design_criterion": "det"}')
     line = one_line_error(lumos("calibrate", "--config", str(cfg)))
     assert "design_criterion" in line and "min-eig" in line
+
+
+def test_policy_criterion_weighs_with_the_source_policys_state_statistics(tmp_path):
+    # --design-criterion policy: 1 / tr(C Sigma^+), C from models/swimmer/obs_norm.json.
+    r = calibrate_json(*BUDGET, "--actions", "design", "--design-criterion", "policy",
+                       "--design-budget", "400", "--design-population", "8", "--design-rollouts", "4",
+                       "--out", str(tmp_path / "p.json"))
+    d = r["design"]
+    assert d["criterion"] == "policy" and d["target_samples"] == 0
+    assert d["policy_statistics"].endswith("models/swimmer/obs_norm.json"), d
+    assert d["designed"]["rank"] == d["random"]["rank"] == 9
+    # the search improves on the seeded random incumbent by its own measure
+    assert d["designed"]["value"] > d["random"]["value"] > 0, d
+    assert r["target_samples"] == 200 * 40
+    assert_balanced(r)
+    # the other criteria do not name a statistics file
+    m = calibrate_json(*BUDGET, "--actions", "design", "--design-budget", "200", "--design-population", "4",
+                       "--design-rollouts", "4", "--out", str(tmp_path / "m.json"))
+    assert "policy_statistics" not in m["design"]
+
+
+@pytest.mark.parametrize("content,needle", [
+    (None, "cannot read the source policy's observation statistics"),
+    ("{not json", "not observation statistics with `mean` and `var`"),
+    ('{"mean": [0, 0], "var": [1, 1]}', "`mean` has 2 values, the source task observes 8"),
+    ('{"mean": [0, 0, 0, 0, 0, 0, 0, 0], "var": [1, 1, 1, -1, 1, 1, 1, 1]}', "policy state variance"),
+])
+def test_policy_criterion_with_bad_statistics_fails_before_any_target_sample(tmp_path, content, needle):
+    import shutil
+
+    from _helpers import ROOT
+    models = tmp_path / "models"
+    shutil.copytree(ROOT / "models/tasks", models / "tasks")
+    shutil.copytree(ROOT / "models/swimmer", models / "swimmer")
+    stats = models / "swimmer/obs_norm.json"
+    if content is None:
+        stats.unlink()
+    else:
+        stats.write_text(content)
+    res = lumos("calibrate", *BUDGET, "--actions", "design", "--design-criterion", "policy",
+                "--design-budget", "400", "--design-population", "8", "--design-rollouts", "4",
+                "--out", str(tmp_path / "p.json"),
+                env={"LUMOS_MODELS_DIR": str(models), "LUMOS_TASKS_DIR": str(models / "tasks")})
+    line = one_line_error(res)
+    assert "--design-criterion policy" in line and str(stats) in line and needle in line, line
+    assert not (tmp_path / "p.json").exists()

@@ -280,7 +280,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let run_id = session.run_id().to_string();
     let stale = session.stale_cleanup();
     let horizon = cfg.horizon.unwrap_or(d_t + usize::from(cfg.affine));
-    let (sequences, design) = fresh_sequences(&mut session, cfg, horizon, progress)?;
+    let (sequences, design) = fresh_sequences(project, &mut session, cfg, horizon, progress)?;
     let k = any.groups as u64;
     // Equal groups: the fewest whole rounds of K chunks that respect the chunk cap.
     let equal_chunks = |rollouts: u64, dim: usize| {

@@ -668,7 +668,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
             ck.sequences.clone()
         }
         (None, _) => {
-            let (seqs, report) = fresh_sequences(&mut session, cfg, horizon, progress)?;
+            let (seqs, report) = fresh_sequences(project, &mut session, cfg, horizon, progress)?;
             design = report;
             seqs
         }
@@ -800,7 +800,7 @@ fn source_task(project: &Project, cfg: &CalibrateConfig) -> Result<String, Calib
 /// The action sequences of a run that starts fresh (no checkpoint), by `cfg.actions`, and
 /// the design search's report for `ActionPlan::Design`. Shared by the fixed-budget and the
 /// anytime calibration.
-pub(crate) fn fresh_sequences(session: &mut Session, cfg: &CalibrateConfig, horizon: usize, progress: &dyn Progress) -> Result<(Vec<Vec<f32>>, Option<crate::design::DesignReport>), CalibrateError> {
+pub(crate) fn fresh_sequences(project: &Project, session: &mut Session, cfg: &CalibrateConfig, horizon: usize, progress: &dyn Progress) -> Result<(Vec<Vec<f32>>, Option<crate::design::DesignReport>), CalibrateError> {
     Ok(match cfg.actions {
         plan @ (ActionPlan::Random | ActionPlan::Extreme | ActionPlan::Mixed) => {
             (seeded_sequences(plan, cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()).expect("a seeded plan"), None)
@@ -810,7 +810,11 @@ pub(crate) fn fresh_sequences(session: &mut Session, cfg: &CalibrateConfig, hori
             (session.policy_sequences(cfg.sequences, horizon)?, None)
         }
         ActionPlan::Design => {
-            let (seqs, report) = crate::design::design_sequences(session, &cfg.design, cfg.seed, cfg.sequences, horizon, cfg.affine, progress)?;
+            let policy = match cfg.design.criterion {
+                lumos_stats::criterion::Criterion::Policy => Some(crate::design::policy_moment(&project.models().join(&session.task().source), session.d_s(), cfg.affine)?),
+                _ => None,
+            };
+            let (seqs, report) = crate::design::design_sequences(session, &cfg.design, cfg.seed, cfg.sequences, horizon, cfg.affine, policy, progress)?;
             (seqs, Some(report))
         }
     })

@@ -27,7 +27,7 @@
 use std::time::Instant;
 
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
-use lumos_stats::criterion::{score, snr_score, Criterion, Score};
+use lumos_stats::criterion::{moment_from_mean_var, policy_score, score, snr_score, Criterion, Score};
 use lumos_stats::fit::Equations;
 use lumos_wire::Role;
 use rand::{Rng, SeedableRng};
@@ -111,7 +111,7 @@ impl DesignConfig {
 /// are source rollouts, reported here and not in the calibration's target or source counts.
 #[derive(Debug, Clone, Serialize)]
 pub struct DesignReport {
-    /// `min-eig` or `logdet`.
+    /// `min-eig`, `logdet`, `snr` or `policy`.
     pub criterion: String,
     /// The source-rollout budget given.
     pub budget_rollouts: u64,
@@ -141,6 +141,31 @@ pub struct DesignReport {
     pub designed: Score,
     /// Simulators that died during the search (their work was re-issued).
     pub dead_simulators: Vec<String>,
+    /// For `policy`: the file of the source policy's state statistics weighed with.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub policy_statistics: Option<String>,
+}
+
+/// The second moment of the source policy's states that [`Criterion::Policy`] weighs
+/// with, from the observation-normalisation statistics the policy was trained with
+/// (`<source model dir>/obs_norm.json`: running `mean` and `var` of its observations over
+/// training, so of the states it learned to visit). Source-side data only.
+pub fn policy_moment(source_dir: &std::path::Path, d_s: usize, affine: bool) -> Result<(Vec<f64>, String), CalibrateError> {
+    #[derive(serde::Deserialize)]
+    struct ObsNorm {
+        mean: Vec<f64>,
+        var: Vec<f64>,
+    }
+    let path = source_dir.join("obs_norm.json");
+    let shown = path.display().to_string();
+    let bad = |m: String| CalibrateError::Config(format!("--design-criterion policy: {shown}: {m}"));
+    let text = std::fs::read_to_string(&path).map_err(|e| bad(format!("cannot read the source policy's observation statistics ({e})")))?;
+    let n: ObsNorm = serde_json::from_str(&text).map_err(|e| bad(format!("not observation statistics with `mean` and `var` ({e})")))?;
+    if n.mean.len() != d_s {
+        return Err(bad(format!("`mean` has {} values, the source task observes {d_s}", n.mean.len())));
+    }
+    let c = moment_from_mean_var(&n.mean, &n.var, affine).map_err(|e| bad(e.to_string()))?;
+    Ok((c, shown))
 }
 
 /// Renames the sampler's "sampling" phase, so a progress bar shows that the design runs.
@@ -252,7 +277,7 @@ type Sums = Option<Evaluated>;
 
 /// Scores the stack of `chosen` plus `extra` as a source design; a diverged member makes
 /// the stack the worst score.
-pub fn stack_score(chosen: &[Evaluated], extra: Option<&Evaluated>, d_s: usize, affine: bool, criterion: Criterion) -> Result<Score, CalibrateError> {
+pub fn stack_score(chosen: &[Evaluated], extra: Option<&Evaluated>, d_s: usize, affine: bool, criterion: Criterion, moment: Option<&[f64]>) -> Result<Score, CalibrateError> {
     let fit_err = |e: lumos_stats::fit::FitError| CalibrateError::Fit(format!("design: {e}"));
     let mut eq = Equations::new(d_s, d_s, affine);
     let p = d_s + usize::from(affine);
@@ -275,6 +300,12 @@ pub fn stack_score(chosen: &[Evaluated], extra: Option<&Evaluated>, d_s: usize, 
         let rows = eq.rows().max(1) as f64;
         omega.iter_mut().for_each(|v| *v /= rows);
         return snr_score(&eq, &omega, rcond).map_err(fit_err);
+    }
+    if criterion == Criterion::Policy {
+        let Some(c) = moment else {
+            return Err(CalibrateError::Config("design: --design-criterion policy needs the source policy's state statistics".into()));
+        };
+        return policy_score(&eq, c, rcond).map_err(fit_err);
     }
     score(&eq, criterion, rcond).map_err(fit_err)
 }
@@ -333,8 +364,17 @@ impl Evaluator<'_, '_> {
 
 /// Designs `count` sequences of `horizon` observations on the source task of `session`
 /// (row-major `horizon x act_dim` each, as [`random_sequences`] makes them).
-pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, count: usize, horizon: usize, affine: bool, progress: &dyn Progress) -> Result<(Vec<Vec<f32>>, DesignReport), CalibrateError> {
+/// `policy` is the second moment of [`policy_moment`] and the file it came from; it is
+/// required for [`Criterion::Policy`] and ignored otherwise.
+#[allow(clippy::too_many_arguments)]
+pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, count: usize, horizon: usize, affine: bool, policy: Option<(Vec<f64>, String)>, progress: &dyn Progress) -> Result<(Vec<Vec<f32>>, DesignReport), CalibrateError> {
     cfg.validate(count)?;
+    let (moment, policy_statistics) = match (cfg.criterion, policy) {
+        (Criterion::Policy, Some((c, from))) => (Some(c), Some(from)),
+        (Criterion::Policy, None) => return Err(CalibrateError::Config("design: --design-criterion policy needs the source policy's state statistics".into())),
+        _ => (None, None),
+    };
+    let moment = moment.as_deref();
     let t0 = Instant::now();
     let (low, high) = (session.act_low().to_vec(), session.act_high().to_vec());
     let d_s = session.d_s();
@@ -347,7 +387,7 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
     let random = random_sequences(seed, count, horizon, &low, &high);
     let random_sums = ev.eval(&random)?;
     let random_score = match random_sums.iter().cloned().collect::<Option<Vec<_>>>() {
-        Some(all) => stack_score(&all, None, d_s, affine, crit)?,
+        Some(all) => stack_score(&all, None, d_s, affine, crit, moment)?,
         None => Score::worst(d_s + usize::from(affine)),
     };
 
@@ -362,7 +402,7 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
         // Incumbent: the random sequence of this slot, already evaluated.
         let (mut best, mut best_sums) = (random[slot].clone(), random_sums[slot].clone());
         best_score = match &best_sums {
-            Some(s) => stack_score(&chosen_sums, Some(s), d_s, affine, crit)?,
+            Some(s) => stack_score(&chosen_sums, Some(s), d_s, affine, crit, moment)?,
             None => Score::worst(d_s + usize::from(affine)),
         };
         let mut mean: Vec<f64> = (0..len).map(|k| 0.5 * f64::from(low[k % act] + high[k % act])).collect();
@@ -393,7 +433,7 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
             let mut scored: Vec<(usize, Score)> = Vec::with_capacity(pop.len());
             for (i, s) in sums.iter().enumerate() {
                 let sc = match s {
-                    Some(s) => stack_score(&chosen_sums, Some(s), d_s, affine, crit)?,
+                    Some(s) => stack_score(&chosen_sums, Some(s), d_s, affine, crit, moment)?,
                     None => Score::worst(d_s + usize::from(affine)),
                 };
                 scored.push((i, sc));
@@ -435,6 +475,7 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
         random: random_score,
         designed: best_score,
         dead_simulators: ev.dead,
+        policy_statistics,
     };
     Ok((chosen, report))
 }
@@ -473,8 +514,8 @@ mod tests {
         // Cumulative sums of a 2-d signal; the second job adds rows, so rank can only grow.
         let a = Evaluated { sums: vec![1.0, 0.0, 2.0, 0.0, 3.0, 0.0], noise: None };
         let b = Evaluated { sums: vec![0.0, 1.0, 0.0, 2.0, 0.0, 3.0], noise: None };
-        let one = stack_score(std::slice::from_ref(&a), None, 2, false, Criterion::LogDet).unwrap();
-        let two = stack_score(&[a], Some(&b), 2, false, Criterion::LogDet).unwrap();
+        let one = stack_score(std::slice::from_ref(&a), None, 2, false, Criterion::LogDet, None).unwrap();
+        let two = stack_score(&[a], Some(&b), 2, false, Criterion::LogDet, None).unwrap();
         assert_eq!((one.rank, two.rank), (1, 2));
     }
 }

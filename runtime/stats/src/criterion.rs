@@ -16,6 +16,15 @@
 //!   chaotic motion raises `Omega` with it and gains nothing. This ratio is also invariant
 //!   under any invertible linear change of state coordinates (both matrices transform by
 //!   the same `G`), so its value on the source is exactly its value on the target.
+//! * [`Criterion::Policy`] (I-optimal at the policy's states, [`policy_score`]):
+//!   `1 / tr(C Sigma^+)`, with `C` the second moment of `(phi_S, 1)` over the states the
+//!   source policy visits. With noise of variance `sigma_i^2` on the fitted sums, row `i`
+//!   of the map has covariance `sigma_i^2 (X^T X)^{-1}`, so the mean squared error of the
+//!   lifted observation at a policy state is `sum_i sigma_i^2 tr(C Sigma^{-1}) / N`: this
+//!   criterion spends the excitation where the deployed policy will need the map, not in
+//!   the worst direction overall. It is invariant under an invertible change of
+//!   coordinates too (`C` and `Sigma` both transform by `G`, and the trace of their
+//!   product does not see it).
 //!
 //! The spectrum is computed from the singular values of `X` exactly as `fit_lin` does
 //! (`lambda_i = s_i^2 / N`), so a design's score and the fit's reported `lambda_min`
@@ -42,6 +51,9 @@ pub enum Criterion {
     /// `lambda_min(Omega^{-1/2} Sigma Omega^{-1/2})`: the worst direction's signal to
     /// per-rollout noise (needs the rows' noise covariance, see [`snr_score`]).
     Snr,
+    /// `1 / tr(C Sigma^+)`: the inverse mean prediction variance at the source policy's
+    /// states (needs their second moment `C`, see [`policy_score`]).
+    Policy,
 }
 
 impl Criterion {
@@ -51,6 +63,7 @@ impl Criterion {
             Criterion::MinEig => "min-eig",
             Criterion::LogDet => "logdet",
             Criterion::Snr => "snr",
+            Criterion::Policy => "policy",
         }
     }
 
@@ -60,6 +73,7 @@ impl Criterion {
             "min-eig" => Some(Criterion::MinEig),
             "logdet" => Some(Criterion::LogDet),
             "snr" => Some(Criterion::Snr),
+            "policy" => Some(Criterion::Policy),
             _ => None,
         }
     }
@@ -103,7 +117,8 @@ impl Score {
 
 /// Scores the stacked equations' design matrix with `criterion`, counting singular values
 /// `<= rcond * s_max` as zero (use the fit's `rcond`, default `1e-10`).
-/// [`Criterion::Snr`] needs the rows' noise: use [`snr_score`].
+/// [`Criterion::Snr`] needs the rows' noise: use [`snr_score`]; [`Criterion::Policy`]
+/// needs the policy's second moment: use [`policy_score`].
 pub fn score(eq: &Equations, criterion: Criterion, rcond: f64) -> Result<Score, FitError> {
     if !(rcond >= 0.0 && rcond < 1.0) {
         return Err(FitError::InvalidRcond { rcond });
@@ -114,6 +129,9 @@ pub fn score(eq: &Equations, criterion: Criterion, rcond: f64) -> Result<Score, 
     }
     if criterion == Criterion::Snr {
         return Err(FitError::Length { what: "noise covariance (snr needs snr_score)", expected: p * p, got: 0 });
+    }
+    if criterion == Criterion::Policy {
+        return Err(FitError::Length { what: "policy second moment (policy needs policy_score)", expected: p * p, got: 0 });
     }
     let xs = eq.design_matrix();
     let x = Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]);
@@ -134,6 +152,8 @@ pub fn score_singular_values(s: &[f64], n: usize, p: usize, criterion: Criterion
             // Snr without noise: the noise-free limit, which is lambda_min.
             Criterion::MinEig | Criterion::Snr => lambda(s[rank - 1]),
             Criterion::LogDet => s[..rank].iter().map(|&v| lambda(v).ln()).sum(),
+            // Policy without its moment: C = I, the A-optimal 1 / tr(Sigma^+).
+            Criterion::Policy => 1.0 / s[..rank].iter().map(|&v| 1.0 / lambda(v)).sum::<f64>(),
         }
     };
     // The fit's convention: lambda_min is 0 for an underdetermined design.
@@ -176,4 +196,81 @@ pub fn snr_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, Fit
     let skip = p - base.rank.min(p);
     let value = ev.get(skip).copied().unwrap_or(f64::NEG_INFINITY);
     Ok(Score { value, ..base })
+}
+
+/// [`Criterion::Policy`]: `1 / tr(C Sigma^+)` with `Sigma = X^T X / N` of `eq` and `moment`
+/// the row-major `p x p` second moment `C` of a design row's single-state counterpart
+/// (`(phi_S, 1)` in affine mode) over the source policy's states.
+///
+/// `Sigma^+` is taken over the identified directions only (singular values above
+/// `rcond * s_max`), as the fit takes it; a design that leaves a direction unidentified
+/// already ranks below every full-rank one. `moment` must be symmetric positive
+/// semi-definite (it is symmetrised here; a negative quadratic form is an error).
+/// `rank` and `lambda_min` / `lambda_max` are those of `Sigma`, as in [`score`].
+pub fn policy_score(eq: &Equations, moment: &[f64], rcond: f64) -> Result<Score, FitError> {
+    let base = score(eq, Criterion::MinEig, rcond)?;
+    let (n, p) = (eq.rows(), eq.unknowns_per_row());
+    if moment.len() != p * p {
+        return Err(FitError::Length { what: "policy second moment", expected: p * p, got: moment.len() });
+    }
+    if let Some(index) = moment.iter().position(|v| !v.is_finite()) {
+        return Err(FitError::NonFinite { what: "policy second moment", index });
+    }
+    if base.rank == 0 {
+        return Ok(Score { value: f64::NEG_INFINITY, ..base });
+    }
+    let xs = eq.design_matrix();
+    let x = Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]);
+    let svd = x.thin_svd().map_err(|_| FitError::SvdNoConvergence { rows: n, cols: p })?;
+    let s: Vec<f64> = svd.S().column_vector().iter().copied().collect();
+    let v = svd.V();
+    let mut trace = 0.0;
+    for k in 0..base.rank {
+        // v_k^T C v_k, weighted by the variance N / s_k^2 of the fit along v_k.
+        let mut q = 0.0;
+        for i in 0..p {
+            for j in 0..p {
+                q += v[(i, k)] * 0.5 * (moment[i * p + j] + moment[j * p + i]) * v[(j, k)];
+            }
+        }
+        if q < -1e-12 * moment.iter().map(|m| m.abs()).sum::<f64>() {
+            return Err(FitError::InvalidVariance { what: "policy second moment along identified direction", index: k, value: q });
+        }
+        trace += q.max(0.0) * n as f64 / (s[k] * s[k]);
+    }
+    // A moment with no weight on any identified direction cannot tell designs apart.
+    let value = if trace > 0.0 { 1.0 / trace } else { f64::INFINITY };
+    Ok(Score { value, ..base })
+}
+
+/// The second moment `C` that [`policy_score`] weighs with, from per-component means and
+/// variances of the source policy's states (e.g. the observation-normalisation statistics
+/// it was trained with): `C = diag(var) + mean mean^T`, bordered by `(mean, 1)` in affine
+/// mode. Cross-covariances are not in such statistics and are taken as zero.
+pub fn moment_from_mean_var(mean: &[f64], var: &[f64], affine: bool) -> Result<Vec<f64>, FitError> {
+    if mean.len() != var.len() {
+        return Err(FitError::Length { what: "policy state variances", expected: mean.len(), got: var.len() });
+    }
+    if let Some(index) = mean.iter().chain(var).position(|v| !v.is_finite()) {
+        return Err(FitError::NonFinite { what: "policy state statistics", index });
+    }
+    if let Some((index, &value)) = var.iter().enumerate().find(|(_, v)| **v < 0.0) {
+        return Err(FitError::InvalidVariance { what: "policy state variance", index, value });
+    }
+    let d = mean.len();
+    let p = d + usize::from(affine);
+    let mut c = vec![0.0; p * p];
+    for i in 0..d {
+        for j in 0..d {
+            c[i * p + j] = mean[i] * mean[j] + if i == j { var[i] } else { 0.0 };
+        }
+        if affine {
+            c[i * p + d] = mean[i];
+            c[d * p + i] = mean[i];
+        }
+    }
+    if affine {
+        c[d * p + d] = 1.0;
+    }
+    Ok(c)
 }

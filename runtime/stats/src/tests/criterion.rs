@@ -144,3 +144,46 @@ fn snr_is_the_generalised_eigenvalue_and_invariant_under_a_change_of_coordinates
     assert!(score(&equations_of(&x, 3), Criterion::Snr, 1e-10).is_err());
     assert!(snr_score(&equations_of(&x, 3), &omega[..4], 1e-10).is_err());
 }
+
+#[test]
+fn policy_score_by_hand_and_invariant_under_a_change_of_coordinates() {
+    use crate::criterion::{moment_from_mean_var, policy_score};
+    // Sigma = diag(0.5, 4.5); C = diag(1, 0): tr(C Sigma^-1) = 2, value 0.5. C = diag(0, 9):
+    // 9 / 4.5 = 2 as well; C = I: 2 + 2/9.
+    let eq = equations_of(&[1.0, 0.0, 0.0, 3.0], 2);
+    let a = policy_score(&eq, &[1.0, 0.0, 0.0, 0.0], 1e-10).unwrap();
+    assert!((a.value - 0.5).abs() < 1e-12 && a.rank == 2, "{a:?}");
+    let b = policy_score(&eq, &[0.0, 0.0, 0.0, 9.0], 1e-10).unwrap();
+    assert!((b.value - 0.5).abs() < 1e-12, "{b:?}");
+    let i = policy_score(&eq, &[1.0, 0.0, 0.0, 1.0], 1e-10).unwrap();
+    assert!((i.value - 1.0 / (2.0 + 2.0 / 9.0)).abs() < 1e-12, "{i:?}");
+    // Without a moment, score() is the C = I limit.
+    let s = crate::criterion::score_singular_values(&[3.0, 1.0], 2, 2, Criterion::Policy, 1e-10);
+    assert!((s.value - i.value).abs() < 1e-12, "{s:?}");
+    assert!(score(&eq, Criterion::Policy, 1e-10).is_err());
+    assert!(policy_score(&eq, &[1.0, 0.0, 0.0], 1e-10).is_err());
+    assert!(policy_score(&eq, &[-1.0, 0.0, 0.0, -1.0], 1e-10).is_err());
+    assert_eq!(Criterion::parse("policy").map(Criterion::name), Some("policy"));
+
+    // Seeded: X -> X G^T and C -> G C G^T leave the value unchanged, as does the fit's
+    // own affine design with a moment built from means and variances.
+    let mut rng = Rng::new(11);
+    let x = rng.sym_vec(12 * 3);
+    let mean = [0.3, -1.0];
+    let var = [0.5, 2.0];
+    let c = moment_from_mean_var(&mean, &var, true).unwrap();
+    assert_eq!(c, vec![0.59, -0.3, 0.3, -0.3, 3.0, -1.0, 0.3, -1.0, 1.0]);
+    let g = rng.sym_vec(9);
+    let xg: Vec<f64> = (0..12).flat_map(|r| (0..3).map(move |i| (r, i))).map(|(r, i)| (0..3).map(|k| x[r * 3 + k] * g[i * 3 + k]).sum()).collect();
+    let mut cg = [0.0; 9];
+    for i in 0..3 {
+        for j in 0..3 {
+            cg[i * 3 + j] = (0..3).flat_map(|a| (0..3).map(move |b| (a, b))).map(|(a, b)| g[i * 3 + a] * c[a * 3 + b] * g[j * 3 + b]).sum();
+        }
+    }
+    let before = policy_score(&equations_of(&x, 3), &c, 1e-10).unwrap();
+    let after = policy_score(&equations_of(&xg, 3), &cg, 1e-10).unwrap();
+    assert!((before.value - after.value).abs() < 1e-9 * before.value, "{before:?} vs {after:?}");
+    assert!(moment_from_mean_var(&mean, &[0.5, -1.0], false).is_err());
+    assert!(moment_from_mean_var(&mean, &[0.5], false).is_err());
+}
