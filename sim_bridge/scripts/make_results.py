@@ -391,20 +391,46 @@ def sample_efficiency(doc: Doc) -> None:
 
 def action_sequences(doc: Doc) -> None:
     doc.add("## 6. Action sequences: source-anchored vs random (Fig. 7)")
-    files = sorted(glob.glob(str(doc.results / "source_anchored" / "*.json")))
+    # calibration reports; `<name>.deploy.json` beside one is its `lumos deploy --json`
+    files = sorted(f for f in glob.glob(str(doc.results / "source_anchored" / "*.json")) if not f.endswith(".deploy.json"))
     if not files:
         doc.missing("source_anchored/<task>*.json", "lumos calibrate --actions source ... --json")
         return
     rows = []
     for f in files:
         r = json.loads(Path(f).read_text())
+        dep = Path(f[: -len(".json")] + ".deploy.json")
+        ratio = json.loads(dep.read_text()).get("ratio_lifted_over_source") if dep.exists() else None
         rows.append([r["task"], r["actions"], str(r["seed"]), f"{r['target_samples']:,}", str(r["horizon"]),
-                     fmt(r["undo_error_max"]), fmt(r["lambda_min"]), fmt(r["condition_number"])])
-    doc.add(table(["task", "actions", "seed", "target samples", "H", "‖Û−U*‖_max", "λ_min(Σ)", "cond(Σ)"], rows))
-    doc.add("Files `docs/results/source_anchored/`. Command: `lumos calibrate --task rotated-swimmer --actions "
-            "source|random --rollouts 1000 --source-rollouts 5000 --horizon 40 --seed S --json` "
-            "(docs/CALIBRATION.md). Machine: the project's 2-core VM. The paper's Fig. 7 tasks (LUMOS-LIN on "
-            "RotatedAnt, LUMOS on a Polar task) are not measured yet.")
+                     fmt(r["undo_error_max"]), fmt(r["lambda_min"]), fmt(r["condition_number"]),
+                     "" if ratio is None else fmt(ratio)])
+    doc.add(table(["task", "actions", "seed", "target samples", "H", "‖Û−U*‖_max", "λ_min(Σ)", "cond(Σ)",
+                   "deploy (b)/(a)"], rows))
+    doc.add("Files `docs/results/source_anchored/`. Commands: rotated-swimmer `lumos calibrate --task rotated-swimmer "
+            "--actions source|random --rollouts 1000 --source-rollouts 5000 --horizon 40 --seed S --json` "
+            "(docs/CALIBRATION.md); rotated-ant (the paper's Fig. 7 LUMOS-LIN task, at its budget) `lumos calibrate "
+            "--task rotated-ant --actions source|random --rollouts 5000 --seed S --sims 1 --out MAP --json`, then "
+            "`lumos deploy --task rotated-ant --undo MAP --episodes 10 --worlds 10 --seed 0 --wait polite --rows "
+            "source,lifted --json` (`<name>.deploy.json`; `runs/s11/fig7.sh` in docs/DESIGN_ACTIONS.md). Machine: the "
+            "project's 2-core VM.")
+    # LUMOS (MLP) on PolarHalfCheetah: 5-member residual ensembles, 400 epochs, 85,000 target samples.
+    mlp = doc.results / "mlp" / "ensemble_s5"
+    rows = []
+    for actions, tag in (("random", "ens5_s{s}"), ("source", "src_ens5_e400_s{s}")):
+        for seed in range(3):
+            rep, dep = mlp / f"polar-halfcheetah_{tag.format(s=seed)}.report.json", mlp / f"polar-halfcheetah_{tag.format(s=seed)}.deploy700k.json"
+            if not (rep.exists() and dep.exists()):
+                continue
+            r, d = json.loads(rep.read_text()), json.loads(dep.read_text())
+            rows.append(["polar-halfcheetah (LUMOS)", r["actions"], str(r["seed"]), f"{r['target_samples']:,}", str(r["horizon"]),
+                         fmt(r["verification"]["relative_rms"]), fmt(d["ratio_lifted_over_source"])])
+    if rows:
+        doc.add(table(["task", "actions", "seed", "target samples", "H", "verification rel. RMS", "deploy (b)/(a)"], rows))
+        doc.add("Files `docs/results/mlp/ensemble_s5/polar-halfcheetah_{ens5,src_ens5_e400}_s<S>.{report,deploy700k}.json`. "
+                "Commands: `bash docs/results/mlp/ensemble_s5/run_ens.sh 5 400` (random sequences: retrained from the "
+                "paper-budget checkpoints of `--actions random`, 500 sequences x 10 rollouts x 17 steps) and "
+                "`ACTIONS=source bash docs/results/mlp/ensemble_s5/run_ens.sh 5 400` (source-anchored, the same budget); "
+                "each then `lumos deploy --task polar-halfcheetah --undo MAP --episodes 10 --worlds 10 --wait polite`.")
 
 
 def main(argv: list[str] | None = None) -> None:
