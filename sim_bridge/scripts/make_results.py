@@ -281,7 +281,8 @@ def fit_time(doc: Doc) -> None:
 # Each is `sample_efficiency.py run --out docs/results/<dir>` then `summarize` into its own
 # <dir>/summary.json against the same scratch curves.
 SE_PLANS = [("sample_efficiency", ""), ("sample_efficiency_twin", ", ridge twin"),
-            ("sample_efficiency_noise", ", weights noise")]
+            ("sample_efficiency_noise", ", weights noise"),
+            ("sample_efficiency_design_snr", ", weights noise, design snr")]
 
 
 def sample_efficiency(doc: Doc) -> None:
@@ -301,7 +302,9 @@ def sample_efficiency(doc: Doc) -> None:
             "seeds reaches 0.95 × the source return; '>' marks a method that never reached it in what it ran, "
             "so a ratio with '>' is a lower bound. 'lin' is plain least squares; 'lin, ridge twin' is "
             "`--ridge twin` (the ridge chosen on the source calibrated against itself, docs/CALIBRATION.md); "
-            "'lin, weights noise' is `--weights noise` (each per-step equation weighted by its noise variance).")
+            "'lin, weights noise' is `--weights noise` (each per-step equation weighted by its noise variance); "
+            "'lin, weights noise, design snr' adds `--actions design --design-criterion snr --design-budget 2048` "
+            "(sequences searched on the source only, docs/DESIGN_ACTIONS.md).")
     rows = []
     for _, label, d in plans:
         for task, r in d["tasks"].items():

@@ -116,6 +116,8 @@ def run(ns: argparse.Namespace) -> None:
     rollouts = ns.rollouts or preset["rollouts"]
     if any(r < 1 for r in rollouts):
         die(f"--rollouts must be positive, got {rollouts}")
+    if (ns.design_criterion or ns.design_budget) and ns.actions != "design":
+        die("--design-criterion / --design-budget need --actions design")
     if ns.weights is not None and preset["method"] != "lin":
         die(f"--weights is a LUMOS-LIN setting; task '{ns.task}' uses LUMOS (MLP)")
     if ns.ridge is not None:
@@ -153,6 +155,10 @@ def run(ns: argparse.Namespace) -> None:
                 cal += ["--ridge", ns.ridge]
             if ns.weights is not None:
                 cal += ["--weights", ns.weights]
+            if ns.design_criterion:
+                cal += ["--design-criterion", ns.design_criterion]
+            if ns.design_budget:
+                cal += ["--design-budget", str(ns.design_budget)]
             if preset["method"] == "mlp":
                 cal += ["--epochs", str(ns.mlp_epochs), "--device", ns.mlp_device]
             t0 = time.time()
@@ -169,6 +175,7 @@ def run(ns: argparse.Namespace) -> None:
                 "kind": "lumos_budget", "task": ns.task, "method": preset["method"], "seed": seed,
                 "actions": ns.actions, "ridge": report.get("ridge"), "ridge_flag": ns.ridge or "0",
                 "weights": report.get("weights", "uniform"),
+                **({"design": report["design"]} if report.get("design") else {}),
                 "target_samples": report["target_samples"], "rollouts": r, "horizon": h, "sequences": m,
                 "source_rollouts": preset["source_rollouts"],
                 "calibrate": {k: report.get(k) for k in ("target_samples", "undo_error_max", "undo_error_max_raw",
@@ -326,6 +333,9 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--sims", type=int, default=1)
     r.add_argument("--actions", default="random", choices=["random", "extreme", "mixed", "source", "design"],
                    help="lumos calibrate --actions (give each plan its own --out)")
+    r.add_argument("--design-criterion", choices=["min-eig", "logdet", "snr", "policy"],
+                   help="lumos calibrate --design-criterion (with --actions design)")
+    r.add_argument("--design-budget", type=int, help="lumos calibrate --design-budget (source rollouts)")
     r.add_argument("--threads", type=int, default=0, help="MuJoCo threads per simulator (0: lumos default)")
     r.add_argument("--ridge", help="lumos calibrate --ridge (R >= 0 or twin) for LUMOS-LIN tasks; default: "
                                    "calibrate's own (0). Give each ridge its own --out")

@@ -108,3 +108,16 @@ def test_weights_reach_calibrate_and_are_recorded(tmp_path: Path):
     assert r["weights"] == "noise" and "--weights noise" in r["commands"]["calibrate"]
     with pytest.raises(SystemExit, match="--weights is a LUMOS-LIN setting"):
         se.main(["run", "--task", "polar-halfcheetah", "--mlp", "--out", str(tmp_path), "--weights", "noise"])
+
+
+@pytest.mark.skipif(not LUMOS.is_file(), reason="lumos binary not built")
+def test_design_flags_reach_calibrate_and_are_recorded(tmp_path: Path):
+    se.main(["run", "--task", "rotated-swimmer", "--out", str(tmp_path), "--seeds", "0",
+             "--rollouts", "2", "--episodes", "2", "--actions", "design", "--design-criterion", "snr",
+             "--design-budget", "300", "--maps", str(tmp_path / "maps")])
+    r = json.loads((tmp_path / "rotated-swimmer" / "40-s0.json").read_text())
+    assert r["actions"] == "design" and r["design"]["criterion"] == "snr"
+    assert r["design"]["target_samples"] == 0 and r["design"]["source_rollouts"] <= 300
+    assert "--design-criterion snr --design-budget 300" in r["commands"]["calibrate"]
+    with pytest.raises(SystemExit, match="need --actions design"):
+        se.main(["run", "--task", "rotated-swimmer", "--out", str(tmp_path), "--design-criterion", "snr"])
