@@ -26,4 +26,4 @@ for (samples, name), v in sorted(rows.items()):
     v.sort()
     errs = " / ".join(f"{e:.3f}" for _, e, _ in v)
     ratios = " / ".join(f"{q:.3f}" for _, _, q in v)
-    print(f"| {samples:,} | {name} | {errs} | {st.median(e for _, e, _ in v):.3f} | {ratios} | **{st.mean(q for _, _, q in v):.3f}** |")
+    print(f"| {samples:,} | {name} | {errs} | {st.median(e for _, e, _ in v):.3f} | {ratios} | **{st.mean(q for _, _, q in v):.4f}** |")
