@@ -414,7 +414,7 @@ def action_sequences(doc: Doc) -> None:
             "(docs/CALIBRATION.md); rotated-ant (the paper's Fig. 7 LUMOS-LIN task, at its budget) `lumos calibrate "
             "--task rotated-ant --actions source|random --rollouts 5000 --seed S --sims 1 --out MAP --json`, then "
             "`lumos deploy --task rotated-ant --undo MAP --episodes 10 --worlds 10 --seed 0 --wait polite --rows "
-            "source,lifted --json` (`<name>.deploy.json`; `runs/s11/fig7.sh` in docs/DESIGN_ACTIONS.md). Machine: the "
+            "source,lifted --json` (`<name>.deploy.json`; `bash docs/results/source_anchored/run_fig7.sh`). Machine: the "
             "project's 2-core VM.")
     # LUMOS (MLP) on PolarHalfCheetah: 5-member residual ensembles, 400 epochs, 85,000 target samples.
     mlp = doc.results / "mlp" / "ensemble_s5"

@@ -161,6 +161,17 @@ pub fn score_singular_values(s: &[f64], n: usize, p: usize, criterion: Criterion
     Score { rank, unknowns: p, value, lambda_min, lambda_max: lambda(s_max) }
 }
 
+/// A row-major `p x p` matrix argument: its length, and every value finite.
+fn check_square(what: &'static str, m: &[f64], p: usize) -> Result<(), FitError> {
+    if m.len() != p * p {
+        return Err(FitError::Length { what, expected: p * p, got: m.len() });
+    }
+    match m.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(FitError::NonFinite { what, index }),
+        None => Ok(()),
+    }
+}
+
 /// [`Criterion::Snr`]: the smallest generalised eigenvalue of `(Sigma, Omega)`, with
 /// `Sigma = X^T X / N` of `eq` and `noise` the row-major `p x p` covariance `Omega` of one
 /// design row's per-rollout noise (averaged over rows).
@@ -172,12 +183,7 @@ pub fn score_singular_values(s: &[f64], n: usize, p: usize, criterion: Criterion
 pub fn snr_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, FitError> {
     let base = score(eq, Criterion::MinEig, rcond)?;
     let (n, p) = (eq.rows(), eq.unknowns_per_row());
-    if noise.len() != p * p {
-        return Err(FitError::Length { what: "noise", expected: p * p, got: noise.len() });
-    }
-    if let Some(index) = noise.iter().position(|v| !v.is_finite()) {
-        return Err(FitError::NonFinite { what: "noise", index });
-    }
+    check_square("noise", noise, p)?;
     let xs = eq.design_matrix();
     let x = Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]);
     let sigma = x.transpose() * x.as_ref() * (1.0 / n as f64);
@@ -210,12 +216,7 @@ pub fn snr_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, Fit
 pub fn policy_score(eq: &Equations, moment: &[f64], rcond: f64) -> Result<Score, FitError> {
     let base = score(eq, Criterion::MinEig, rcond)?;
     let (n, p) = (eq.rows(), eq.unknowns_per_row());
-    if moment.len() != p * p {
-        return Err(FitError::Length { what: "policy second moment", expected: p * p, got: moment.len() });
-    }
-    if let Some(index) = moment.iter().position(|v| !v.is_finite()) {
-        return Err(FitError::NonFinite { what: "policy second moment", index });
-    }
+    check_square("policy second moment", moment, p)?;
     if base.rank == 0 {
         return Ok(Score { value: f64::NEG_INFINITY, ..base });
     }

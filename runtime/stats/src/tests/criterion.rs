@@ -110,6 +110,16 @@ fn bad_inputs_are_errors() {
     assert_eq!(Criterion::parse("det"), None);
 }
 
+/// The rows of `x` (3 columns) in the coordinates `G` maps to: `X G^T`.
+fn rows_times_gt(x: &[f64], g: &[f64]) -> Vec<f64> {
+    x.chunks(3).flat_map(|r| (0..3).map(move |i| (0..3).map(|k| r[k] * g[i * 3 + k]).sum::<f64>())).collect()
+}
+
+/// `G M G^T` of 3 x 3 row-major matrices: how a second moment of the rows transforms.
+fn congruence(g: &[f64], m: &[f64]) -> Vec<f64> {
+    (0..9).map(|ij| (ij / 3, ij % 3)).map(|(i, j)| (0..9).map(|ab| g[i * 3 + ab / 3] * m[ab] * g[j * 3 + ab % 3]).sum()).collect()
+}
+
 #[test]
 fn snr_is_the_generalised_eigenvalue_and_invariant_under_a_change_of_coordinates() {
     // Sigma = diag(0.5, 4.5) (as above), Omega = diag(0.25, 9): ratios 2 and 0.5.
@@ -129,13 +139,7 @@ fn snr_is_the_generalised_eigenvalue_and_invariant_under_a_change_of_coordinates
         }
     }
     let g = rng.sym_vec(9);
-    let xg: Vec<f64> = (0..12).flat_map(|r| (0..3).map(move |i| (r, i))).map(|(r, i)| (0..3).map(|k| x[r * 3 + k] * g[i * 3 + k]).sum()).collect();
-    let mut og = [0.0; 9];
-    for i in 0..3 {
-        for j in 0..3 {
-            og[i * 3 + j] = (0..3).flat_map(|a| (0..3).map(move |b| (a, b))).map(|(a, b)| g[i * 3 + a] * omega[a * 3 + b] * g[j * 3 + b]).sum();
-        }
-    }
+    let (xg, og) = (rows_times_gt(&x, &g), congruence(&g, &omega));
     let before = snr_score(&equations_of(&x, 3), &omega, 1e-10).unwrap();
     let after = snr_score(&equations_of(&xg, 3), &og, 1e-10).unwrap();
     assert!((before.value - after.value).abs() < 1e-9 * before.value, "{before:?} vs {after:?}");
@@ -174,13 +178,7 @@ fn policy_score_by_hand_and_invariant_under_a_change_of_coordinates() {
     let c = moment_from_mean_var(&mean, &var, true).unwrap();
     assert_eq!(c, vec![0.59, -0.3, 0.3, -0.3, 3.0, -1.0, 0.3, -1.0, 1.0]);
     let g = rng.sym_vec(9);
-    let xg: Vec<f64> = (0..12).flat_map(|r| (0..3).map(move |i| (r, i))).map(|(r, i)| (0..3).map(|k| x[r * 3 + k] * g[i * 3 + k]).sum()).collect();
-    let mut cg = [0.0; 9];
-    for i in 0..3 {
-        for j in 0..3 {
-            cg[i * 3 + j] = (0..3).flat_map(|a| (0..3).map(move |b| (a, b))).map(|(a, b)| g[i * 3 + a] * c[a * 3 + b] * g[j * 3 + b]).sum();
-        }
-    }
+    let (xg, cg) = (rows_times_gt(&x, &g), congruence(&g, &c));
     let before = policy_score(&equations_of(&x, 3), &c, 1e-10).unwrap();
     let after = policy_score(&equations_of(&xg, 3), &cg, 1e-10).unwrap();
     assert!((before.value - after.value).abs() < 1e-9 * before.value, "{before:?} vs {after:?}");
