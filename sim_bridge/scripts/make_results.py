@@ -61,7 +61,9 @@ def load(results: Path, rel: str) -> dict | None:
     return json.loads(p.read_text()) if p.is_file() else None
 
 
-def fmt(x: float | None, digits: int = 3) -> str:
+def fmt(x: float | str | None, digits: int = 3) -> str:
+    if isinstance(x, str):  # JSON has no inf: reports write a non-finite value as a string
+        return x
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "n/a"
     if abs(x) >= 1000:
