@@ -49,6 +49,8 @@ NOTES = {
                          "changed speed during both runs (docs/BENCHMARKS.md, session 11).",
     "deploy/latency-quiet-vm-s11b-fusion-ant.json": "The same 105 x 1050 map as run A (`runs/s11/lat/fa.json`). Run B "
                          "records a host probe per repeat (`summary.host_probe`): it varied 1.9x with nothing else running.",
+    "deploy/latency-quiet-vm-s11c-fusion-ant.json": "The same 105 x 1050 map as run A. Run C also records the host's steal "
+                         "fraction per run (`summary.host_steal`): up to 6 %, rank-correlated 0.61 with the spin hop's p99.",
 }
 KNOWN_MACHINES = {
     "bench/calibrate_halfcheetah.json": "the project's 2-core x86-64 VM (AMD EPYC), quiet (docs/BENCHMARKS.md)",
@@ -181,6 +183,8 @@ LATENCY_RUNS = (
     ("deploy/latency-quiet-vm-s11b-rotated-halfcheetah.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run B, dT = 17"),
     ("deploy/latency-quiet-vm-s11b-rotated-ant.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run B, dT = 105"),
     ("deploy/latency-quiet-vm-s11b-fusion-ant.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run B, dT = 1050 (105 x 1050 map)"),
+    ("deploy/latency-quiet-vm-s11c-rotated-ant.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run C, dT = 105"),
+    ("deploy/latency-quiet-vm-s11c-fusion-ant.json", "session 11's 2-core VM (AMD EPYC Zen 4), quiet, run C, dT = 1050 (105 x 1050 map)"),
 )
 
 
