@@ -72,3 +72,16 @@ def test_bench_deploy_script_runs_every_loop_on_a_tiny_budget(tmp_path):
         f = runs[0]["host_steal_fraction"]
         assert f is not None and 0.0 <= f <= 1.0, f
     assert r["summary"]["host_steal"]["spearman_vs_lumos_spin_hop_p99"] is None
+
+
+def test_bench_deploy_rank_correlation_averages_ties():
+    # steal fractions are often exactly 0: tied values share the mean of their ranks
+    import sys
+
+    from _helpers import ROOT
+    sys.path.insert(0, str(ROOT / "sim_bridge/scripts"))
+    import bench_deploy
+    assert list(bench_deploy.average_ranks([0.0, 0.0, 1.0, 0.0, 2.0])) == [1.0, 1.0, 3.0, 1.0, 4.0]
+    assert abs(bench_deploy.spearman([0.0, 0.0, 1.0], [1.0, 2.0, 3.0]) - 0.75 ** 0.5) < 1e-12
+    assert bench_deploy.spearman([3.0, 2.0, 1.0], [1.0, 2.0, 3.0]) == -1.0
+    assert bench_deploy.spearman([0.0, 0.0, 0.0], [1.0, 2.0, 3.0]) is None

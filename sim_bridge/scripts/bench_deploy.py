@@ -229,11 +229,24 @@ def with_steal(run) -> dict:
     return r
 
 
+def average_ranks(v: list[float]) -> np.ndarray:
+    """Ranks 0..n-1 with ties given the mean of their ranks (steal is often exactly 0)."""
+    a = np.asarray(v, dtype=float)
+    order = np.argsort(a, kind="stable")
+    ranks = np.empty(len(a))
+    ranks[order] = np.arange(len(a))
+    for value in np.unique(a):
+        tied = a == value
+        ranks[tied] = ranks[tied].mean()
+    return ranks
+
+
 def spearman(x: list[float], y: list[float]) -> float | None:
-    """Rank correlation of two equal-length lists (None below 3 points or without spread)."""
+    """Spearman rank correlation of two equal-length lists, ties averaged (None below 3
+    points or without spread)."""
     if len(x) < 3:
         return None
-    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    rx, ry = average_ranks(x), average_ranks(y)
     if rx.std() == 0 or ry.std() == 0:
         return None
     return float(np.corrcoef(rx, ry)[0, 1])
