@@ -425,9 +425,10 @@ def action_sequences(doc: Doc) -> None:
     # LUMOS (MLP) on PolarHalfCheetah: 5-member residual ensembles, 400 epochs, 85,000 target samples.
     mlp = doc.results / "mlp" / "ensemble_s5"
     rows = []
-    for actions, tag in (("random", "ens5_s{s}"), ("source", "src_ens5_e400_s{s}")):
+    for tag in ("ens5_s{s}", "src_ens5_e400_s{s}"):  # random, then source-anchored sequences
         for seed in range(3):
-            rep, dep = mlp / f"polar-halfcheetah_{tag.format(s=seed)}.report.json", mlp / f"polar-halfcheetah_{tag.format(s=seed)}.deploy700k.json"
+            stem = mlp / f"polar-halfcheetah_{tag.format(s=seed)}"
+            rep, dep = stem.with_name(stem.name + ".report.json"), stem.with_name(stem.name + ".deploy700k.json")
             if not (rep.exists() and dep.exists()):
                 continue
             r, d = json.loads(rep.read_text()), json.loads(dep.read_text())

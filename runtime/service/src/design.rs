@@ -168,6 +168,11 @@ pub fn policy_moment(source_dir: &std::path::Path, d_s: usize, affine: bool) -> 
     Ok((c, shown))
 }
 
+/// [`Criterion::Policy`] was asked for without the moment of [`policy_moment`].
+fn missing_policy_statistics() -> CalibrateError {
+    CalibrateError::Config("design: --design-criterion policy needs the source policy's state statistics".into())
+}
+
 /// Renames the sampler's "sampling" phase, so a progress bar shows that the design runs.
 struct DesignProgress<'a>(&'a dyn Progress);
 
@@ -303,7 +308,7 @@ pub fn stack_score(chosen: &[Evaluated], extra: Option<&Evaluated>, d_s: usize, 
     }
     if criterion == Criterion::Policy {
         let Some(c) = moment else {
-            return Err(CalibrateError::Config("design: --design-criterion policy needs the source policy's state statistics".into()));
+            return Err(missing_policy_statistics());
         };
         return policy_score(&eq, c, rcond).map_err(fit_err);
     }
@@ -371,7 +376,7 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
     cfg.validate(count)?;
     let (moment, policy_statistics) = match (cfg.criterion, policy) {
         (Criterion::Policy, Some((c, from))) => (Some(c), Some(from)),
-        (Criterion::Policy, None) => return Err(CalibrateError::Config("design: --design-criterion policy needs the source policy's state statistics".into())),
+        (Criterion::Policy, None) => return Err(missing_policy_statistics()),
         _ => (None, None),
     };
     let moment = moment.as_deref();

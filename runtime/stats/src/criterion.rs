@@ -120,6 +120,19 @@ impl Score {
 /// [`Criterion::Snr`] needs the rows' noise: use [`snr_score`]; [`Criterion::Policy`]
 /// needs the policy's second moment: use [`policy_score`].
 pub fn score(eq: &Equations, criterion: Criterion, rcond: f64) -> Result<Score, FitError> {
+    let x = design(eq, rcond)?;
+    let p = x.ncols();
+    if criterion == Criterion::Snr {
+        return Err(FitError::Length { what: "noise covariance (snr needs snr_score)", expected: p * p, got: 0 });
+    }
+    if criterion == Criterion::Policy {
+        return Err(FitError::Length { what: "policy second moment (policy needs policy_score)", expected: p * p, got: 0 });
+    }
+    singular_score(&x, criterion, rcond)
+}
+
+/// The checked design matrix `X` of `eq` (`rows x unknowns_per_row`), built once per score.
+fn design(eq: &Equations, rcond: f64) -> Result<Mat<f64>, FitError> {
     if !(rcond >= 0.0 && rcond < 1.0) {
         return Err(FitError::InvalidRcond { rcond });
     }
@@ -127,14 +140,13 @@ pub fn score(eq: &Equations, criterion: Criterion, rcond: f64) -> Result<Score, 
     if n == 0 {
         return Err(FitError::NoEquations);
     }
-    if criterion == Criterion::Snr {
-        return Err(FitError::Length { what: "noise covariance (snr needs snr_score)", expected: p * p, got: 0 });
-    }
-    if criterion == Criterion::Policy {
-        return Err(FitError::Length { what: "policy second moment (policy needs policy_score)", expected: p * p, got: 0 });
-    }
     let xs = eq.design_matrix();
-    let x = Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]);
+    Ok(Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]))
+}
+
+/// [`score_singular_values`] of `x` itself.
+fn singular_score(x: &Mat<f64>, criterion: Criterion, rcond: f64) -> Result<Score, FitError> {
+    let (n, p) = (x.nrows(), x.ncols());
     let s = x.singular_values().map_err(|_| FitError::SvdNoConvergence { rows: n, cols: p })?;
     Ok(score_singular_values(&s, n, p, criterion, rcond))
 }
@@ -181,11 +193,10 @@ fn check_square(what: &'static str, m: &[f64], p: usize) -> Result<(), FitError>
 /// singular: they count as well identified, not infinitely so. `rank` and `lambda_min` /
 /// `lambda_max` are those of `Sigma`, as in [`score`], so scores stay comparable by rank.
 pub fn snr_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, FitError> {
-    let base = score(eq, Criterion::MinEig, rcond)?;
-    let (n, p) = (eq.rows(), eq.unknowns_per_row());
+    let x = design(eq, rcond)?;
+    let (n, p) = (x.nrows(), x.ncols());
     check_square("noise", noise, p)?;
-    let xs = eq.design_matrix();
-    let x = Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]);
+    let base = singular_score(&x, Criterion::MinEig, rcond)?;
     let sigma = x.transpose() * x.as_ref() * (1.0 / n as f64);
     let omega = Mat::<f64>::from_fn(p, p, |i, j| 0.5 * (noise[i * p + j] + noise[j * p + i]));
     let evd = omega.self_adjoint_eigen(faer::Side::Lower).map_err(|_| FitError::SvdNoConvergence { rows: p, cols: p })?;
@@ -214,27 +225,29 @@ pub fn snr_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, Fit
 /// semi-definite (it is symmetrised here; a negative quadratic form is an error).
 /// `rank` and `lambda_min` / `lambda_max` are those of `Sigma`, as in [`score`].
 pub fn policy_score(eq: &Equations, moment: &[f64], rcond: f64) -> Result<Score, FitError> {
-    let base = score(eq, Criterion::MinEig, rcond)?;
-    let (n, p) = (eq.rows(), eq.unknowns_per_row());
+    let x = design(eq, rcond)?;
+    let (n, p) = (x.nrows(), x.ncols());
     check_square("policy second moment", moment, p)?;
+    // One SVD gives both the base score (its singular values) and the directions v_k.
+    let svd = x.thin_svd().map_err(|_| FitError::SvdNoConvergence { rows: n, cols: p })?;
+    let s: Vec<f64> = svd.S().column_vector().iter().copied().collect();
+    let base = score_singular_values(&s, n, p, Criterion::MinEig, rcond);
     if base.rank == 0 {
         return Ok(Score { value: f64::NEG_INFINITY, ..base });
     }
-    let xs = eq.design_matrix();
-    let x = Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]);
-    let svd = x.thin_svd().map_err(|_| FitError::SvdNoConvergence { rows: n, cols: p })?;
-    let s: Vec<f64> = svd.S().column_vector().iter().copied().collect();
     let v = svd.V();
+    let c = Mat::<f64>::from_fn(p, p, |i, j| 0.5 * (moment[i * p + j] + moment[j * p + i]));
+    let tolerance = -1e-12 * moment.iter().map(|m| m.abs()).sum::<f64>();
     let mut trace = 0.0;
     for k in 0..base.rank {
         // v_k^T C v_k, weighted by the variance N / s_k^2 of the fit along v_k.
         let mut q = 0.0;
         for i in 0..p {
             for j in 0..p {
-                q += v[(i, k)] * 0.5 * (moment[i * p + j] + moment[j * p + i]) * v[(j, k)];
+                q += v[(i, k)] * c[(i, j)] * v[(j, k)];
             }
         }
-        if q < -1e-12 * moment.iter().map(|m| m.abs()).sum::<f64>() {
+        if q < tolerance {
             return Err(FitError::InvalidVariance { what: "policy second moment along identified direction", index: k, value: q });
         }
         trace += q.max(0.0) * n as f64 / (s[k] * s[k]);
