@@ -170,3 +170,45 @@ def test_obs_dim_mismatch_with_mlp(tmp_path):
     line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--rollouts", "4",
                                 "--device", "cpu", env={"LUMOS_TASKS_DIR": str(tasks)}))
     assert "obs_dim" in line
+
+
+@pytest.mark.parametrize("flags,needle", [
+    (["--branch-inputs", "0,0"], "distinct"),
+    (["--branch-inputs", "x"], "expected `all`, `auto`"),
+    (["--branch-inputs", "auto", "--holdout", "0"], "--holdout"),
+    (["--branch-inputs", "1", "--mlp-arch", "plain"], "--mlp-arch residual"),
+    (["--branch-inputs", "3,99"], "0..8"),
+])
+def test_bad_branch_inputs_are_one_line_errors_before_any_sample(flags, needle):
+    res = lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--sequences", "8", "--rollouts", "4",
+                "--device", "cpu", "--json", *flags)
+    line = one_line_error(res)
+    assert needle in line, line
+    assert "target samples" not in line or "0 target samples" in line
+
+
+def test_branch_inputs_auto_picks_a_prefix_by_held_out_loss_and_masks_the_branch(tmp_path):
+    """polar-halfcheetah, tiny budget: `auto` trains the all-input network, then candidates
+    on the top-ranked components; the report lists them with their held-out losses, and the
+    map's first layer reads only the chosen components (the skip reads all)."""
+    out = tmp_path / "auto.json"
+    r = calibrate_json("--task", "polar-halfcheetah", "--method", "mlp", "--sequences", "40", "--rollouts", "6",
+                       "--source-rollouts", "6", "--hidden", "32", "--epochs", "40", "--final-epochs", "40",
+                       "--batch-sequences", "10", "--idle-ms", "0", "--device", "cpu", "--verify-rollouts", "16",
+                       "--branch-inputs", "auto", "--out", str(out))
+    b = r["branch_inputs"]
+    assert b["mode"] == "auto" and len(b["scores"]) == 17
+    assert b["candidates"][0][0] is None and len(b["candidates"]) >= 3
+    losses = [c[1] for c in b["candidates"]]
+    best = min(range(len(losses)), key=lambda i: (losses[i], i))
+    assert b["inputs"] == b["candidates"][best][0]
+    # Candidate k holds the k highest-scoring components.
+    order = sorted(range(17), key=lambda j: (-b["scores"][j], j))
+    for k, (keep, _) in enumerate(b["candidates"][1:], start=1):
+        assert keep == sorted(order[:k])
+    m = json.loads(out.read_text())
+    w0 = np.asarray(m["layers"][0]["w"])
+    keep = b["inputs"] if b["inputs"] is not None else list(range(17))
+    masked = [j for j in range(17) if j not in keep]
+    assert np.all(w0[:, masked] == 0.0) and np.any(w0[:, keep] != 0.0)
+    assert r["target_samples"] == r["target"]["accumulated"] == 40 * 6 * 17

@@ -179,6 +179,13 @@ pub struct TrainerConfig {
     /// `lumos_stats::MlpExtrapolation`); otherwise the network is used everywhere.
     #[serde(default)]
     pub extrapolate: bool,
+    /// Residual architecture only: the target components the non-linear branch reads
+    /// (sorted, distinct, each `< d_t`); `None` = all. The skip still reads every
+    /// component. Why: a branch that may read every input also fits spurious
+    /// dependences that the data barely constrain (e.g. on a component whose true map is
+    /// linear), and those extrapolate badly on states the calibration never reached.
+    #[serde(default)]
+    pub branch_inputs: Option<Vec<usize>>,
 }
 
 fn default_holdout_every() -> f64 {
@@ -216,6 +223,7 @@ impl TrainerConfig {
             patience: 0,
             member: 0,
             extrapolate: false,
+            branch_inputs: None,
         }
     }
 
@@ -261,6 +269,14 @@ impl TrainerConfig {
         }
         if !(0.0..0.9).contains(&self.holdout_fraction) {
             return bad(format!("--holdout must be in [0, 0.9), got {}", self.holdout_fraction));
+        }
+        if let Some(b) = &self.branch_inputs {
+            if self.arch != Arch::Residual {
+                return bad("--branch-inputs needs --mlp-arch residual (the plain network has no skip to carry the other components)".into());
+            }
+            if b.is_empty() || b.windows(2).any(|w| w[0] >= w[1]) || b.iter().any(|&j| j >= self.d_t) {
+                return bad(format!("--branch-inputs must list distinct target components in 0..{} in increasing order, got {b:?}", self.d_t));
+            }
         }
         if !(self.holdout_every > 0.0 && self.holdout_every.is_finite()) {
             return bad(format!("held-out evaluation interval must be > 0 epochs, got {}", self.holdout_every));

@@ -227,6 +227,14 @@ pub(crate) fn init_params(cfg: &TrainerConfig) -> Vec<Vec<f32>> {
         out.push((0..o * i).map(|_| rng.random_range(-bound..bound)).collect());
         out.push((0..o).map(|_| rng.random_range(-bound..bound)).collect());
     }
+    if let Some(keep) = &cfg.branch_inputs {
+        let d_t = cfg.d_t;
+        for (e, w) in out[0].iter_mut().enumerate() {
+            if !keep.contains(&(e % d_t)) {
+                *w = 0.0;
+            }
+        }
+    }
     if cfg.arch == Arch::Residual {
         let n = out.len();
         out[n - 2].iter_mut().for_each(|w| *w = 0.0);
@@ -234,6 +242,12 @@ pub(crate) fn init_params(cfg: &TrainerConfig) -> Vec<Vec<f32>> {
         out.push(vec![0.0; cfg.d_s * cfg.d_t]);
     }
     out
+}
+
+/// `1` for the target components in `keep`, `0` elsewhere (`d_t` entries).
+fn branch_mask(d_t: usize, keep: &[usize]) -> Tensor {
+    let m: Vec<f32> = (0..d_t).map(|j| if keep.contains(&j) { 1.0 } else { 0.0 }).collect();
+    Tensor::from_slice(&m)
 }
 
 /// Shapes of the parameter tensors: `[w0, b0, w1, b1, ...]`, then the skip matrix
@@ -710,6 +724,38 @@ impl Trainer {
         Ok(Some(MlpExtrapolation { lo, hi, slope }))
     }
 
+    /// Per target component `j`, how non-linearly the exported map depends on it:
+    /// `sqrt(sum_i Var_x(s_j dU_i/dx_j / s_i))` over the kept target observations, with
+    /// `s` the input and output scales (1 without normalisation). A component the map
+    /// uses only linearly scores 0 however large its slope, so the score tells which
+    /// inputs a non-linear branch needs (`TrainerConfig::branch_inputs`). Empty before
+    /// training has started.
+    pub fn nonlinearity_scores(&self) -> Result<Vec<f64>, MlpError> {
+        let (d_t, d_s) = (self.cfg.d_t, self.cfg.d_s);
+        let Some(norms) = &self.norms else { return Ok(Vec::new()) };
+        let filled = self.buffer.mask().view([-1]).nonzero().view([-1]);
+        if filled.size()[0] == 0 {
+            return Ok(Vec::new());
+        }
+        let x = self.buffer.obs().index_select(0, &filled).view([-1, d_t as i64]);
+        let params: Vec<Tensor> = self.export_params().iter().map(|p| p.detach()).collect();
+        let xg = x.detach().set_requires_grad(true);
+        let y = self.forward_with(&params, &xg);
+        let s_in = norms.input.as_ref().map_or(vec![1.0; d_t], |(_, s)| s.clone());
+        let s_out = norms.output.as_ref().map_or(vec![1.0; d_s], |(_, s)| s.clone());
+        let mut total = vec![0.0f64; d_t];
+        for c in 0..d_s {
+            let yc = y.select(1, c as i64).sum(Kind::Float);
+            let g = Tensor::f_run_backward(&[yc], &[&xg], c + 1 < d_s, false)?;
+            let var: Vec<f64> = Vec::<f64>::try_from(g[0].to_kind(Kind::Double).var_dim(0, false, false).to_device(Device::Cpu))?;
+            for j in 0..d_t {
+                let k = f64::from(s_in[j]) / f64::from(s_out[c]);
+                total[j] += var[j] * k * k;
+            }
+        }
+        Ok(total.into_iter().map(f64::sqrt).collect())
+    }
+
     /// The loss over the sequences `idx` at the current weights (a graph for backward
     /// unless in no_grad).
     fn loss_on(&self, idx: &[usize]) -> Result<Tensor, MlpError> {
@@ -995,11 +1041,17 @@ impl Trainer {
         let bc1 = 1.0 - cfg.beta1.powi(t);
         let bc2_sqrt = (1.0 - cfg.beta2.powi(t)).sqrt();
         let step_size = cfg.lr / bc1;
+        let device = self.device;
         tch::no_grad(|| -> Result<(), MlpError> {
-            for ((p, m), v) in self.params.iter_mut().zip(&mut self.adam_m).zip(&mut self.adam_v) {
+            for (k, ((p, m), v)) in self.params.iter_mut().zip(&mut self.adam_m).zip(&mut self.adam_v).enumerate() {
                 let mut g = p.grad();
                 if !g.defined() {
                     continue;
+                }
+                if let (0, Some(keep)) = (k, &cfg.branch_inputs) {
+                    // The first layer's masked columns start at zero (init_params) and,
+                    // with a zero gradient, stay exactly zero under Adam and decay.
+                    g = g * branch_mask(cfg.d_t, keep).to_device(device).view([1, cfg.d_t as i64]);
                 }
                 if cfg.weight_decay != 0.0 {
                     g = g + &*p * cfg.weight_decay;

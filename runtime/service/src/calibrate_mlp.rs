@@ -95,6 +95,43 @@ pub struct MlpCalibrateConfig {
     /// orders (member 0 is the checkpointed one); the map is their mean, merged into one
     /// wider network (`MlpUndoMap::ensemble`).
     pub ensemble: usize,
+    /// Which target components the residual network's non-linear branch reads.
+    pub branch_inputs: BranchInputs,
+}
+
+/// The inputs of the residual architecture's non-linear branch (`--branch-inputs`); the
+/// skip always reads every target component.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BranchInputs {
+    /// Every target component (the residual network as before).
+    All,
+    /// Chosen from the data: a network on all inputs ranks the components by
+    /// [`Trainer::nonlinearity_scores`]; networks whose branch reads the top 1, 2, ...
+    /// are trained on the same data, and the set with the lowest held-out loss is kept
+    /// (all inputs if none beats it). Stops after two sets in a row that do not improve,
+    /// and tries at most [`AUTO_BRANCH_MAX`] components.
+    Auto,
+    /// These components (0-based, distinct).
+    List(Vec<usize>),
+}
+
+/// The most components `--branch-inputs auto` tries for the branch.
+pub const AUTO_BRANCH_MAX: usize = 16;
+
+/// How the branch inputs were chosen, for the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct BranchSelection {
+    /// `all`, `auto` or `list`.
+    pub mode: String,
+    /// The components the exported map's branch reads (`None` = all).
+    pub inputs: Option<Vec<usize>>,
+    /// Auto: the all-input network's non-linearity score per component.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scores: Option<Vec<f64>>,
+    /// Auto: the candidates tried, as (components, best held-out loss); the first is
+    /// all of them.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub candidates: Vec<(Option<Vec<usize>>, f64)>,
 }
 
 impl MlpCalibrateConfig {
@@ -135,6 +172,12 @@ impl MlpCalibrateConfig {
         }
         if !(1..=64).contains(&self.ensemble) {
             return bad(format!("--ensemble must be in 1..=64, got {}", self.ensemble));
+        }
+        if self.branch_inputs != BranchInputs::All && self.arch != Arch::Residual {
+            return bad("--branch-inputs needs --mlp-arch residual (the plain network has no skip to carry the other components)".into());
+        }
+        if self.branch_inputs == BranchInputs::Auto && self.holdout <= 0.0 {
+            return bad("--branch-inputs auto needs held-out sequences (--holdout > 0) to compare the candidate sets".into());
         }
         Ok(())
     }
@@ -264,6 +307,8 @@ pub struct MlpCalibrationReport {
     pub ensemble: usize,
     /// Per member: where its lowest held-out loss was seen (its exported weights).
     pub member_best: Vec<Option<BestWeights>>,
+    /// Which target components the non-linear branch reads, and how that was chosen.
+    pub branch_inputs: BranchSelection,
     /// The configured loss of the exported map over the held-out sequences (`None`
     /// without held-out sequences).
     pub holdout_loss: Option<f64>,
@@ -561,7 +606,55 @@ fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usi
     tc.holdout_fraction = cfg.holdout;
     tc.patience = cfg.patience;
     tc.extrapolate = cfg.extrapolate;
+    if let BranchInputs::List(l) = &cfg.branch_inputs {
+        let mut l = l.clone();
+        l.sort_unstable();
+        tc.branch_inputs = Some(l);
+    }
     tc
+}
+
+/// `--branch-inputs auto` on a trained all-input network (see [`BranchInputs::Auto`]):
+/// the best candidate's trained network (`None` when all inputs stay best) and the record.
+fn select_branch_inputs(trainer: &Trainer, every_steps: u64, progress: &dyn Progress) -> Result<(Option<Trainer>, BranchSelection), CalibrateError> {
+    let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
+    let d_t = trainer.config().d_t;
+    let scores = trainer.nonlinearity_scores().map_err(fit_err)?;
+    let all_loss = trainer.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-inputs auto: no held-out loss was recorded for the all-input network".into()))?;
+    let mut order: Vec<usize> = (0..d_t).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+    let mut candidates = vec![(None, all_loss)];
+    let (mut best_loss, mut best): (f64, Option<(Vec<usize>, Trainer)>) = (all_loss, None);
+    let mut worse = 0;
+    let mut last = Instant::now();
+    for k in 1..d_t.min(AUTO_BRANCH_MAX + 1) {
+        let mut keep = order[..k].to_vec();
+        keep.sort_unstable();
+        let mut tc = trainer.config().clone();
+        tc.branch_inputs = Some(keep.clone());
+        let mut t = trainer.fork(tc).map_err(fit_err)?;
+        t.finish_ingest();
+        t.train_to_end(every_steps, |t| {
+            if last.elapsed() > Duration::from_millis(500) {
+                last = Instant::now();
+                progress.phase(&format!("branch inputs, candidate {k} {keep:?}: {:.0}/{} epochs", t.state().epochs, t.config().epochs));
+            }
+            Ok(true)
+        })
+        .map_err(fit_err)?;
+        let loss = t.state().best.as_ref().map_or(f64::INFINITY, |b| b.loss);
+        candidates.push((Some(keep.clone()), loss));
+        if loss < best_loss {
+            (best_loss, best, worse) = (loss, Some((keep, t)), 0);
+        } else {
+            worse += 1;
+            if worse >= 2 {
+                break;
+            }
+        }
+    }
+    let inputs = best.as_ref().map(|(k, _)| k.clone());
+    Ok((best.map(|(_, t)| t), BranchSelection { mode: "auto".into(), inputs, scores: Some(scores), candidates }))
 }
 
 /// Runs a LUMOS calibration end to end and writes the MLP map to `cfg.base.out`.
@@ -725,14 +818,25 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     if let Some(c) = &mut ckpt {
         c.maybe_save(&trainer, true).map_err(|e| CalibrateError::Fit(e.to_string()))?;
     }
+    // The branch's inputs: an automatic choice trains candidates on the same data; the
+    // chosen one (`lead`) becomes member 0 of the map, `trainer` keeps the accounting.
+    let (lead, branch) = match &cfg.branch_inputs {
+        BranchInputs::Auto => {
+            let (lead, sel) = select_branch_inputs(&trainer, every_steps, progress)?;
+            (lead, sel)
+        }
+        BranchInputs::All => (None, BranchSelection { mode: "all".into(), inputs: trainer.config().branch_inputs.clone(), scores: None, candidates: Vec::new() }),
+        BranchInputs::List(_) => (None, BranchSelection { mode: "list".into(), inputs: trainer.config().branch_inputs.clone(), scores: None, candidates: Vec::new() }),
+    };
+    let head = lead.as_ref().unwrap_or(&trainer);
     // Further ensemble members: fresh networks on copies of the same data. Each is a
     // deterministic function of the data and its index, so a resumed run retrains them
     // to the very weights of a straight run.
     let mut members: Vec<Trainer> = Vec::new();
     for m in 1..cfg.ensemble {
-        let mut tc = trainer.config().clone();
+        let mut tc = head.config().clone();
         tc.member = m as u64;
-        let mut t = trainer.fork(tc).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+        let mut t = head.fork(tc).map_err(|e| CalibrateError::Fit(e.to_string()))?;
         t.finish_ingest();
         let n = cfg.ensemble;
         t.train_to_end(every_steps, |t| {
@@ -746,7 +850,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         members.push(t);
     }
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
-    let mut map = trainer.to_map(&task.label, &task.source, serde_json::Value::Null).map_err(fit_err)?;
+    let mut map = head.to_map(&task.label, &task.source, serde_json::Value::Null).map_err(fit_err)?;
     if !members.is_empty() {
         let mut maps = vec![map];
         for t in &members {
@@ -826,16 +930,17 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         arch: trainer.config().arch.name().into(),
         loss_form: trainer.config().loss.name().into(),
         holdout_sequences: trainer.holdout_ready().len(),
-        best: st.best.clone(),
-        holdout_loss_last: trainer.holdout_loss().map_err(|e| CalibrateError::Fit(e.to_string()))?,
-        holdout_curve: st.holdout_curve.clone(),
+        best: head.state().best.clone(),
+        holdout_loss_last: head.holdout_loss().map_err(|e| CalibrateError::Fit(e.to_string()))?,
+        holdout_curve: head.state().holdout_curve.clone(),
         stopped_early: st.stopped_early,
         residual_init: st.residual_init.as_ref().map(|r| serde_json::json!({"equations": r.equations, "condition_number": r.condition_number, "rank": r.rank})),
         extrapolation: trainer.config().extrapolate,
         verification_outside_box: outside_box,
         retrained: cfg.retrain,
         ensemble: cfg.ensemble,
-        member_best: std::iter::once(&trainer).chain(&members).map(|t| t.state().best.clone()).collect(),
+        member_best: std::iter::once(head).chain(&members).map(|t| t.state().best.clone()).collect(),
+        branch_inputs: branch,
         holdout_loss: if trainer.holdout_ready().is_empty() { None } else { Some(trainer.loss_of_undo(&undo, trainer.config().loss, true).map_err(fit_err)?) },
         train_rollouts_per_s: kept as f64 * st.epochs / st.train_seconds.max(1e-9),
         epochs_per_s: st.epochs / st.train_seconds.max(1e-9),

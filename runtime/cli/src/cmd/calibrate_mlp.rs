@@ -11,7 +11,7 @@ use anyhow::Context;
 use lumos_mlp::{Activation, Arch, DeviceChoice, LossForm};
 use lumos_service::actions::ActionPlan;
 use lumos_service::calibrate::{CalibrateConfig, Progress};
-use lumos_service::calibrate_mlp::{calibrate_mlp, MlpCalibrateConfig, MlpCalibrationReport};
+use lumos_service::calibrate_mlp::{calibrate_mlp, BranchInputs, MlpCalibrateConfig, MlpCalibrationReport};
 use lumos_service::project::Project;
 
 /// Flags of `--method mlp` (ignored by `--method lin`).
@@ -93,6 +93,33 @@ pub struct MlpArgs {
     /// is the one checkpointed); the map is their mean, merged into one wider network.
     #[arg(long, default_value_t = 1)]
     pub ensemble: usize,
+    /// [mlp, residual] The target components the non-linear branch reads: `all`, `auto`
+    /// (ranked by how non-linearly an all-input network uses them; the prefix with the
+    /// lowest held-out loss wins) or a comma list of 0-based components. The linear skip
+    /// reads every component either way.
+    #[arg(long, default_value = "all")]
+    pub branch_inputs: String,
+}
+
+/// `--branch-inputs` as typed; the error is the one line after "invalid --branch-inputs: ".
+fn parse_branch_inputs(s: &str) -> Result<BranchInputs, String> {
+    match s {
+        "all" => Ok(BranchInputs::All),
+        "auto" => Ok(BranchInputs::Auto),
+        list => {
+            let v: Result<Vec<usize>, _> = list.split(',').map(|p| p.trim().parse::<usize>()).collect();
+            match v {
+                Ok(mut v) if !v.is_empty() => {
+                    v.sort_unstable();
+                    if v.windows(2).any(|w| w[0] == w[1]) {
+                        return Err(format!("expected distinct components, got {list:?}"));
+                    }
+                    Ok(BranchInputs::List(v))
+                }
+                _ => Err(format!("expected `all`, `auto` or a comma list of 0-based components such as 11,12, got {list:?}")),
+            }
+        }
+    }
 }
 
 /// The paper's sampling plan for `--method mlp` on a task (Appendix D).
@@ -171,6 +198,7 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
         extrapolate: a.extrapolate == "linear",
         retrain: a.retrain,
         ensemble: a.ensemble,
+        branch_inputs: parse_branch_inputs(&a.branch_inputs).map_err(|e| anyhow::anyhow!("invalid configuration: --branch-inputs: {e}"))?,
     })
 }
 
@@ -191,6 +219,10 @@ fn print_table(r: &MlpCalibrationReport) {
         Some(b) => rows.push(("held out", format!("{} sequences; map {:.4e}; member 0 best {:.4e} at epoch {:.0}, last {:.4e}{}", r.holdout_sequences, r.holdout_loss.unwrap_or(f64::NAN), b.loss, b.epochs, r.holdout_loss_last.unwrap_or(f64::NAN), if r.stopped_early { ", stopped early" } else { "" }))),
         None => rows.push(("held out", "none (the last weights are exported)".into())),
     }
+    rows.push(("branch inputs", match &r.branch_inputs.inputs {
+        None => format!("all ({})", r.branch_inputs.mode),
+        Some(v) => format!("{v:?} ({}; {} candidates)", r.branch_inputs.mode, r.branch_inputs.candidates.len()),
+    }));
     match &r.verification {
         Some(v) => rows.push(("|U - U*| lifted", format!("rms {:.4e}, max {:.4e}, relative rms {:.4} ({} held-out obs, {} truth)", v.rms, v.max_abs, v.relative_rms, v.samples, v.truth))),
         None => rows.push(("|U - U*| lifted", "n/a (no closed-form ground truth)".into())),
