@@ -186,6 +186,13 @@ pub struct TrainerConfig {
     /// linear), and those extrapolate badly on states the calibration never reached.
     #[serde(default)]
     pub branch_inputs: Option<Vec<usize>>,
+    /// Subtract from each sequence's loss the sampling variance of its mean lifted
+    /// observation, `s^2 / n` from its `n >= 2` kept rollouts, so the loss is an unbiased
+    /// estimate of the population loss. Why: the mean target observation the map is fed is
+    /// noisy, and least squares on a noisy regressor shrinks the fit toward zero (errors in
+    /// variables); the plain loss carries that shrinkage as an implicit ridge.
+    #[serde(default)]
+    pub debias: bool,
 }
 
 fn default_holdout_every() -> f64 {
@@ -224,6 +231,7 @@ impl TrainerConfig {
             member: 0,
             extrapolate: false,
             branch_inputs: None,
+            debias: false,
         }
     }
 

@@ -797,13 +797,26 @@ impl Trainer {
         };
         let b = idx.len() as i64;
         let y = f(&x.view([-1, d_t])).view([b, k, h, d_s]);
-        let weight = &mask / mask.sum_dim_intlist(1, true, Kind::Float).clamp_min(1.0);
-        let m = (y * weight.view([b, k, 1, 1])).sum_dim_intlist(1, false, Kind::Float);
-        let undone = match form {
-            LossForm::Cumulative => m.cumsum(1, Kind::Float),
-            LossForm::PerStep => m,
+        // Per rollout, what the loss compares: each step's lifted observation, or their
+        // running sum (the mean of the running sums is the running sum of the means).
+        let z = match form {
+            LossForm::Cumulative => y.cumsum(2, Kind::Float),
+            LossForm::PerStep => y,
         };
-        Ok((target - undone).square().sum_dim_intlist([1i64, 2].as_slice(), false, Kind::Float).mean(Kind::Float))
+        let n = mask.sum_dim_intlist(1, true, Kind::Float).clamp_min(1.0);
+        let weight = &mask / &n;
+        let undone = (&z * weight.view([b, k, 1, 1])).sum_dim_intlist(1, false, Kind::Float);
+        let mut loss = (target - &undone).square().sum_dim_intlist([1i64, 2].as_slice(), false, Kind::Float);
+        if self.cfg.debias {
+            // E||psi - mean||^2 = ||psi - E z||^2 + tr Cov(z) / n: subtract the unbiased
+            // estimate s^2 / n of the second term, where a sequence has two kept rollouts.
+            let dev = (&z - undone.unsqueeze(1)) * mask.view([b, k, 1, 1]);
+            let ss = dev.square().sum_dim_intlist([1i64, 2, 3].as_slice(), false, Kind::Float);
+            let n = n.view([b]);
+            let two = n.ge(2.0).to_kind(Kind::Float);
+            loss = loss - ss / ((&n - 1.0).clamp_min(1.0) * &n) * two;
+        }
+        Ok(loss.mean(Kind::Float))
     }
 
     /// The configured loss over the training sequences (ready, not held out) at the

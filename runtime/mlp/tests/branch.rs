@@ -1,7 +1,9 @@
 //! The residual network's branch inputs (`TrainerConfig::branch_inputs`) and the
 //! non-linearity scores that choose them: on a task whose map bends in one input only,
 //! the scores rank that input first and call a linear map linear, and a masked branch
-//! never reads the other inputs, however long it trains.
+//! never reads the other inputs, however long it trains. And the debiased loss
+//! (`TrainerConfig::debias`): with independent source and target rollouts the plain loss
+//! shrinks the linear part of the map (errors in variables); the debiased one does not.
 
 use lumos_mlp::{Arch, LossForm, Trainer, TrainerConfig};
 use rand::{Rng, SeedableRng};
@@ -118,4 +120,32 @@ fn branch_inputs_are_checked() {
         let e = Trainer::new(cfg, Device::Cpu).err().unwrap_or_else(|| panic!("{keep:?} with {arch:?} accepted")).to_string();
         assert!(e.contains(why) && !e.contains('\n'), "{keep:?}: {e}");
     }
+}
+
+/// The exported map's mean Jacobian entries on the two linear rows (true values 1, 1, -0.5).
+fn linear_slopes(t: &Trainer) -> [f64; 3] {
+    let e = t.extrapolation().unwrap().expect("configured");
+    [e.slope[0][0], e.slope[1][1], e.slope[1][0]]
+}
+
+#[test]
+fn the_debiased_loss_removes_the_shrinkage_of_noisy_mean_observations() {
+    // Few rollouts per sequence: noisy means, so the shrinkage is visible.
+    let (s, r, h) = (300, 3, 6);
+    let data = bent_task(s, r, h, 4);
+    let mut cfg = config(s, r, h);
+    cfg.extrapolate = true;
+    cfg.branch_inputs = Some(vec![0]);
+    cfg.epochs = 200;
+    cfg.final_epochs = 200;
+    let mut plain = trained(cfg.clone(), &data, r);
+    plain.train_to_end(50, |_| Ok(true)).unwrap();
+    cfg.debias = true;
+    let mut debiased = trained(cfg, &data, r);
+    debiased.train_to_end(50, |_| Ok(true)).unwrap();
+    let (p, d) = (linear_slopes(&plain), linear_slopes(&debiased));
+    eprintln!("linear slopes (true 1, 1, -0.5): plain {p:?}, debiased {d:?}");
+    let err = |v: [f64; 3]| (v[0] - 1.0).abs() + (v[1] - 1.0).abs() + (v[2] + 0.5).abs();
+    assert!(p[0] < 0.97 && p[1] < 0.97, "the plain loss shrinks the identity rows: {p:?}");
+    assert!(err(d) < 0.5 * err(p), "debiased {d:?} vs plain {p:?}");
 }

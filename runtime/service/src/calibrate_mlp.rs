@@ -97,6 +97,9 @@ pub struct MlpCalibrateConfig {
     pub ensemble: usize,
     /// Which target components the residual network's non-linear branch reads.
     pub branch_inputs: BranchInputs,
+    /// Subtract each sequence's sampling variance of its mean lifted observation from
+    /// the loss (`TrainerConfig::debias`).
+    pub debias: bool,
 }
 
 /// The inputs of the residual architecture's non-linear branch (`--branch-inputs`); the
@@ -606,6 +609,7 @@ fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usi
     tc.holdout_fraction = cfg.holdout;
     tc.patience = cfg.patience;
     tc.extrapolate = cfg.extrapolate;
+    tc.debias = cfg.debias;
     if let BranchInputs::List(l) = &cfg.branch_inputs {
         let mut l = l.clone();
         l.sort_unstable();

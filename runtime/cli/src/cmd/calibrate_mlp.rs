@@ -99,6 +99,11 @@ pub struct MlpArgs {
     /// reads every component either way.
     #[arg(long, default_value = "all")]
     pub branch_inputs: String,
+    /// [mlp] Debias the loss: subtract each sequence's sampling variance of its mean
+    /// lifted observation (from its kept rollouts), which removes the shrinkage that
+    /// noisy mean target observations put on a least-squares fit (errors in variables).
+    #[arg(long)]
+    pub debias: bool,
 }
 
 /// `--branch-inputs` as typed; the error is the one line after "invalid --branch-inputs: ".
@@ -198,6 +203,7 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
         extrapolate: a.extrapolate == "linear",
         retrain: a.retrain,
         ensemble: a.ensemble,
+        debias: a.debias,
         branch_inputs: parse_branch_inputs(&a.branch_inputs).map_err(|e| anyhow::anyhow!("invalid configuration: --branch-inputs: {e}"))?,
     })
 }
