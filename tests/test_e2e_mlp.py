@@ -188,14 +188,16 @@ def test_bad_branch_inputs_are_one_line_errors_before_any_sample(flags, needle):
 
 
 def test_branch_inputs_auto_picks_a_prefix_by_held_out_loss_and_masks_the_branch(tmp_path):
-    """polar-halfcheetah, tiny budget: `auto` trains the all-input network, then candidates
-    on the top-ranked components; the report lists them with their held-out losses, and the
-    map's first layer reads only the chosen components (the skip reads all)."""
+    """polar-halfcheetah, tiny budget, with the debiased loss: `auto` trains the all-input
+    network, then candidates on the top-ranked components; the report lists them with their
+    held-out losses, and the map's first layer reads only the chosen components (the skip
+    reads all)."""
     out = tmp_path / "auto.json"
     r = calibrate_json("--task", "polar-halfcheetah", "--method", "mlp", "--sequences", "40", "--rollouts", "6",
                        "--source-rollouts", "6", "--hidden", "32", "--epochs", "40", "--final-epochs", "40",
                        "--batch-sequences", "10", "--idle-ms", "0", "--device", "cpu", "--verify-rollouts", "16",
-                       "--branch-inputs", "auto", "--out", str(out))
+                       "--branch-inputs", "auto", "--debias", "--out", str(out))
+    assert r["debias"] is True
     b = r["branch_inputs"]
     assert b["mode"] == "auto" and len(b["scores"]) == 17
     assert b["candidates"][0][0] is None and len(b["candidates"]) >= 3

@@ -312,6 +312,8 @@ pub struct MlpCalibrationReport {
     pub member_best: Vec<Option<BestWeights>>,
     /// Which target components the non-linear branch reads, and how that was chosen.
     pub branch_inputs: BranchSelection,
+    /// Whether the loss was debiased (`--debias`).
+    pub debias: bool,
     /// The configured loss of the exported map over the held-out sequences (`None`
     /// without held-out sequences).
     pub holdout_loss: Option<f64>,
@@ -945,6 +947,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         ensemble: cfg.ensemble,
         member_best: std::iter::once(head).chain(&members).map(|t| t.state().best.clone()).collect(),
         branch_inputs: branch,
+        debias: cfg.debias,
         holdout_loss: if trainer.holdout_ready().is_empty() { None } else { Some(trainer.loss_of_undo(&undo, trainer.config().loss, true).map_err(fit_err)?) },
         train_rollouts_per_s: kept as f64 * st.epochs / st.train_seconds.max(1e-9),
         epochs_per_s: st.epochs / st.train_seconds.max(1e-9),

@@ -216,7 +216,7 @@ fn print_table(r: &MlpCalibrationReport) {
         ("target samples", format!("{} ({} rollouts; {} kept, {} dropped by the cap, {} quarantined)", r.target_samples, r.target_rollouts, r.target_rollouts_kept, r.target_rollouts_dropped_by_cap, r.target_rollouts_quarantined)),
         ("source samples", format!("{}", r.source_samples)),
         ("buffer", format!("{} rollouts per sequence, {:.1} MiB", r.buffer_quota, r.buffer_bytes as f64 / 1048576.0)),
-        ("training", format!("{:.0} epochs, {} steps ({} while sampling), lr {}, wd {}, {} arch, {} loss, ensemble of {}", r.epochs, r.steps, r.steps_during_sampling, r.lr, r.weight_decay, r.arch, r.loss_form, r.ensemble)),
+        ("training", format!("{:.0} epochs, {} steps ({} while sampling), lr {}, wd {}, {} arch, {} loss{}, ensemble of {}", r.epochs, r.steps, r.steps_during_sampling, r.lr, r.weight_decay, r.arch, r.loss_form, if r.debias { " (debiased)" } else { "" }, r.ensemble)),
         ("loss", format!("first {:.4e}, 10% {:.4e}, 50% {:.4e}, last {:.4e}, final full {:.4e} (eq. 9: {:.4e})", r.loss.first, r.loss.at_10, r.loss.at_50, r.loss.last, r.final_loss, r.final_loss_eq9)),
         ("throughput", format!("{:.3e} rollouts/s, {:.2} epochs/s in training; ingest {:.0} target rollouts/s", r.train_rollouts_per_s, r.epochs_per_s, r.ingest_rollouts_per_s)),
         ("time", format!("sampling {:.2} s, training after sampling {:.2} s (compute {:.2} s)", r.sampling_s, r.training_after_sampling_s, r.train_compute_s)),
