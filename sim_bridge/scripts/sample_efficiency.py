@@ -160,7 +160,7 @@ def run(ns: argparse.Namespace) -> None:
             if ns.design_budget:
                 cal += ["--design-budget", str(ns.design_budget)]
             if preset["method"] == "mlp":
-                cal += ["--epochs", str(ns.mlp_epochs), "--device", ns.mlp_device]
+                cal += ["--epochs", str(ns.mlp_epochs), "--device", ns.mlp_device, *shlex.split(ns.mlp_args)]
             t0 = time.time()
             report = run_json(cal, f"calibrate {ns.task} {samples} samples seed {seed}")
             t_cal = time.time() - t0
@@ -348,6 +348,8 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--mlp", action="store_true", help="run LUMOS (MLP) tasks (expensive)")
     r.add_argument("--mlp-epochs", type=int, default=10000)
     r.add_argument("--mlp-device", default="auto")
+    r.add_argument("--mlp-args", default="",
+                   help="more `lumos calibrate --method mlp` flags, one string (e.g. '--ensemble 5 --branch-inputs auto')")
     s = sub.add_parser("summarize", help="samples to 95 %% of the source return, LUMOS vs scratch PPO")
     s.add_argument("--lumos", required=True, help="the run --out directory")
     s.add_argument("--scratch", help="scratch_all.sh OUTDIR (curves OUTDIR/<task>-s<seed>/curve.json)")

@@ -68,6 +68,16 @@ def test_mlp_task_needs_the_flag(tmp_path: Path):
 LUMOS = Path(os.environ.get("LUMOS_BIN", REPO / "target" / "release" / "lumos"))
 
 
+@pytest.mark.skipif(not LUMOS.is_file(), reason="needs the lumos binary")
+def test_mlp_args_reach_calibrate(tmp_path: Path):
+    """--mlp-args is passed to `lumos calibrate` as is: a flag it does not know fails the
+    run with calibrate's own error, before any sample is drawn."""
+    with pytest.raises(SystemExit, match=r"(?s)calibrate polar-halfcheetah 8500 samples seed 0 failed.*--ensemble 2 --no-such-flag"):
+        se.main(["run", "--task", "polar-halfcheetah", "--mlp", "--rollouts", "1", "--seeds", "0",
+                 "--mlp-args", "--ensemble 2 --no-such-flag", "--out", str(tmp_path)])
+    assert not list(tmp_path.rglob("*.json"))
+
+
 @pytest.mark.skipif(not LUMOS.is_file(), reason="lumos binary not built")
 def test_one_real_budget_writes_a_record_and_skips_it_next_time(tmp_path: Path, capsys):
     argv = ["run", "--task", "rotated-swimmer", "--out", str(tmp_path), "--seeds", "0",
