@@ -443,6 +443,43 @@ def action_sequences(doc: Doc) -> None:
                 "each then `lumos deploy --task polar-halfcheetah --undo MAP --episodes 10 --worlds 10 --wait polite`.")
 
 
+def lumos_polar(doc: Doc) -> None:
+    doc.add("## 8. LUMOS on PolarHalfCheetah at the paper's budget: branch inputs and the debiased loss")
+    d = doc.results / "mlp" / "branch_s12"
+    # by run (the tag between the task and the seed), then seed
+    reports = sorted(glob.glob(str(d / "polar-halfcheetah_*_s[0-9].report.json")), key=lambda f: f.rsplit("_s", 1))
+    if not reports:
+        doc.missing("mlp/branch_s12/polar-halfcheetah_<TAG>_s<S>.report.json", "bash docs/results/mlp/branch_s12/run.sh TAG SEEDS FLAGS")
+        return
+    rows, by_tag = [], {}
+    for f in reports:
+        stem = f[: -len(".report.json")]
+        deps = [Path(f"{stem}.deploy_ds{k}.json") for k in range(3)]
+        if not all(p.exists() for p in deps):
+            continue
+        r = json.loads(Path(f).read_text())
+        ds = [json.loads(p.read_text()) for p in deps]
+        ratios = [x["ratio_lifted_over_source"] for x in ds]
+        low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in ds for v in x["rows"][1]["returns"])
+        tag = Path(stem).name[len("polar-halfcheetah_"):].rsplit("_s", 1)[0]
+        flags = f"{r['sequences']} x {r['rollouts']}" + (", debiased" if r.get("debias") else "")
+        inputs = r["branch_inputs"]["inputs"]
+        rows.append([tag, flags, str(r["seed"]), f"{r['target_samples']:,}", "all" if inputs is None else str(inputs),
+                     fmt(r["verification"]["relative_rms"]), " / ".join(fmt(x) for x in ratios), fmt(sum(ratios) / 3), f"{low} / 30"])
+        by_tag.setdefault(tag, []).append(sum(ratios) / 3)
+    doc.add(table(["run", "sequences x rollouts", "seed", "target samples", "branch inputs", "verification rel. RMS",
+                   "(b)/(a) at deploy seeds 0 / 1 / 2", "mean", "episodes below half the source"], rows))
+    doc.add("Per run, the mean over seeds of the per-seed means: "
+            + "; ".join(f"{t} {fmt(sum(v) / len(v))} ({len(v)} seed{'s' * (len(v) > 1)}, lowest {fmt(min(v))})" for t, v in by_tag.items()) + ".")
+    doc.add("Files `docs/results/mlp/branch_s12/polar-halfcheetah_<run>_s<S>.{map,report,deploy_ds0,deploy_ds1,deploy_ds2}.json`. "
+            "Command: `bash docs/results/mlp/branch_s12/run.sh auto \"0 1 2\" --branch-inputs auto` (and `auto_debias ... "
+            "--branch-inputs auto --debias`; `auto_debias_1000x5 ... --sequences 1000 --rollouts 5 --branch-inputs auto --debias`): "
+            "`lumos calibrate --task polar-halfcheetah --method mlp --seed S --epochs 400 --final-epochs 400 --ensemble 5 "
+            "--batch-sequences 25 --device cpu FLAGS`, then `lumos deploy --task polar-halfcheetah --undo MAP --episodes 10 "
+            "--worlds 10 --seed D --wait polite` for D = 0, 1, 2 (the shipped 700k HalfCheetah policy). Machine: the project's "
+            "2-core VM. Before this session (5 members, all inputs, deploy seed 0 only): 0.865 / 0.937 / 0.807 (section 6).")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--results", default=str(REPO / "docs" / "results"))
@@ -456,7 +493,7 @@ def main(argv: list[str] | None = None) -> None:
             "wrote its file and the machine it ran on. Discussion: docs/BENCHMARKS.md, "
             "docs/CALIBRATION.md, docs/DEPLOY.md, docs/MLP.md.")
     for section in (calibration_throughput, ingest, deploy_latency, fit_time, sample_efficiency, action_sequences,
-                    gpu_e2e):
+                    gpu_e2e, lumos_polar):
         section(doc)
     out.write_text("\n".join(doc.parts))
     print(f"wrote {out} and {len(list(doc.plots.glob('*.png')))} plots in {doc.plots}")
