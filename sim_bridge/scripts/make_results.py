@@ -452,9 +452,13 @@ def lumos_polar(doc: Doc) -> None:
         doc.missing("mlp/branch_s12/polar-halfcheetah_<TAG>_s<S>.report.json", "bash docs/results/mlp/branch_s12/run.sh TAG SEEDS FLAGS")
         return
     rows, by_tag = [], {}
-    for f in reports:
+    # The session-5 maps (all inputs), redeployed on the same three deploy seeds.
+    base = doc.results / "mlp" / "ensemble_s5"
+    before = [str(base / f"polar-halfcheetah_ens5_s{k}.report.json") for k in range(3)]
+    for f in before + reports:
         stem = f[: -len(".report.json")]
-        deps = [Path(f"{stem}.deploy_ds{k}.json") for k in range(3)]
+        first = Path(f"{stem}.deploy700k.json") if f in before else Path(f"{stem}.deploy_ds0.json")
+        deps = [first] + [Path(f"{stem}.deploy_ds{k}.json") for k in (1, 2)]
         if not all(p.exists() for p in deps):
             continue
         r = json.loads(Path(f).read_text())
@@ -462,8 +466,10 @@ def lumos_polar(doc: Doc) -> None:
         ratios = [x["ratio_lifted_over_source"] for x in ds]
         low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in ds for v in x["rows"][1]["returns"])
         tag = Path(stem).name[len("polar-halfcheetah_"):].rsplit("_s", 1)[0]
+        if f in before:
+            tag = "session 5 (all inputs)"
         flags = f"{r['sequences']} x {r['rollouts']}" + (", debiased" if r.get("debias") else "")
-        inputs = r["branch_inputs"]["inputs"]
+        inputs = (r.get("branch_inputs") or {}).get("inputs")
         rows.append([tag, flags, str(r["seed"]), f"{r['target_samples']:,}", "all" if inputs is None else str(inputs),
                      fmt(r["verification"]["relative_rms"]), " / ".join(fmt(x) for x in ratios), fmt(sum(ratios) / 3), f"{low} / 30"])
         by_tag.setdefault(tag, []).append(sum(ratios) / 3)
@@ -477,7 +483,8 @@ def lumos_polar(doc: Doc) -> None:
             "`lumos calibrate --task polar-halfcheetah --method mlp --seed S --epochs 400 --final-epochs 400 --ensemble 5 "
             "--batch-sequences 25 --device cpu FLAGS`, then `lumos deploy --task polar-halfcheetah --undo MAP --episodes 10 "
             "--worlds 10 --seed D --wait polite` for D = 0, 1, 2 (the shipped 700k HalfCheetah policy). Machine: the project's "
-            "2-core VM. Before this session (5 members, all inputs, deploy seed 0 only): 0.865 / 0.937 / 0.807 (section 6).")
+            "2-core VM. The session-5 rows are `docs/results/mlp/ensemble_s5/polar-halfcheetah_ens5_s<S>.map.json` (5 members, all "
+            "inputs), deploy seed 0 from section 6 (`.deploy700k.json`), seeds 1 and 2 redeployed with the same command (`.deploy_ds<D>.json`).")
 
 
 def main(argv: list[str] | None = None) -> None:
