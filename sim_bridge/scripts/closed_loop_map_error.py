@@ -11,6 +11,10 @@ Nothing here feeds back into calibration: the truth is read only to measure.
 
     .venv/bin/python sim_bridge/scripts/closed_loop_map_error.py --task polar-halfcheetah \
         --undo MAP.json --episodes 3 --out report.json
+
+With `--drive truth` the policy acts on the true source observation instead, so every map
+is measured on the same states (the source gait); polar tasks also get the transformed
+pair's error by radius.
 """
 
 from __future__ import annotations
@@ -41,6 +45,10 @@ class Args:
     """study: replace an MLP map's box by the [q, 1-q] quantiles of fresh calibration-like
     target observations (uniform-random open-loop rollouts of d_T steps); -1 keeps the map's"""
     box_rollouts: int = 2000
+    drive: str = "map"
+    """`map`: pi_S acts on the lifted observation (the transferred policy's own states);
+    `truth`: on the true source observation, so the states are the source gait whatever the
+    map (the same states for every map compared)"""
     write_map: str | None = None
     """with --box-quantile: write the re-boxed map there (for `lumos deploy`) and stop"""
     out: str | None = None
@@ -92,7 +100,9 @@ def main(argv=None) -> dict:
             return {}
     m = map_file.prepare(m)
     info = task_info(args.task)  # read once: true_undo would load the task file every step
-    lifted, true, outside, returns = [], [], [], []
+    if args.drive not in ("map", "truth"):
+        raise SystemExit(f"--drive must be map or truth, got {args.drive}")
+    lifted, true, outside, returns, obs_t = [], [], [], [], []
     t0 = time.time()
     for ep in range(args.episodes):
         obs, _ = env.reset(seed=args.seed + ep)
@@ -102,7 +112,9 @@ def main(argv=None) -> dict:
             lifted.append(y)
             true.append(true_undo(info, obs))
             outside.append(bool(map_file.outside_box(m, obs)))
-            obs, r, term, trunc, _ = env.step(policy.act(y[None])[0])
+            act_on = y if args.drive == "map" else true[-1]
+            obs_t.append(obs)
+            obs, r, term, trunc, _ = env.step(policy.act(act_on[None])[0])
             total += float(r)
             if term or trunc:
                 break
@@ -123,8 +135,23 @@ def main(argv=None) -> dict:
         "outside_box_fraction": float(outside.mean()),
         "rel_rms_inside_box": rms(~outside),
         "rel_rms_outside_box": rms(outside),
+        "drive": args.drive,
         "seconds": time.time() - t0,
     }
+    pairs = info.get("ground_truth", {}).get("pairs") if isinstance(info.get("ground_truth"), dict) else None
+    if pairs:
+        # Polar tasks: the transformed outputs' RMS error (raw units) by the target's radius.
+        x = np.array(obs_t)
+        edges = [0, 2, 5, 10, 15, 20, float("inf")]
+        report["polar_rms_by_radius"] = []
+        for i, j in pairs:
+            r = x[:, i]
+            for a, b in zip(edges[:-1], edges[1:]):
+                k = (r >= a) & (r < b)
+                if k.any():
+                    e = (lifted - true)[k][:, [i, j]]
+                    report["polar_rms_by_radius"].append({"pair": [i, j], "r": [a, b if b < float("inf") else None], "steps": int(k.sum()),
+                                                          "rms": float(np.sqrt((e ** 2).mean()))})
     print(json.dumps({k: v for k, v in report.items() if k != "rel_rms_per_component"}))
     print("per component:", report["rel_rms_per_component"])
     if args.out:

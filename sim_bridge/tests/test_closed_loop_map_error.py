@@ -50,3 +50,15 @@ def test_a_map_for_another_task_is_refused(tmp_path: Path):
     p.write_text(json.dumps(m))
     with pytest.raises(SystemExit, match="a map for task rotated-ant"):
         closed_loop_map_error.main(["--task", "rotated-swimmer", "--undo", str(p), "--episodes", "1"])
+
+
+def test_drive_truth_measures_every_map_on_the_same_states(tmp_path: Path):
+    m = json.loads(MAP.read_text())
+    m["a"] = np.eye(m["d_s"], m["d_t"]).tolist()
+    m["b"] = [0.0] * m["d_s"]
+    wrong = tmp_path / "identity.json"
+    wrong.write_text(json.dumps(m))
+    args = ["--task", "rotated-swimmer", "--episodes", "1", "--max-steps", "50", "--drive", "truth"]
+    good, bad = (closed_loop_map_error.main(["--undo", str(p), *args]) for p in (MAP, wrong))
+    assert good["drive"] == "truth" and good["returns"] == bad["returns"]  # the same states
+    assert good["rel_rms_all"] < 0.5 * bad["rel_rms_all"]
