@@ -797,17 +797,21 @@ impl Trainer {
         };
         let b = idx.len() as i64;
         let y = f(&x.view([-1, d_t])).view([b, k, h, d_s]);
-        // Per rollout, what the loss compares: each step's lifted observation, or their
-        // running sum (the mean of the running sums is the running sum of the means).
-        let z = match form {
-            LossForm::Cumulative => y.cumsum(2, Kind::Float),
-            LossForm::PerStep => y,
-        };
         let n = mask.sum_dim_intlist(1, true, Kind::Float).clamp_min(1.0);
         let weight = &mask / &n;
-        let undone = (&z * weight.view([b, k, 1, 1])).sum_dim_intlist(1, false, Kind::Float);
+        let m = (&y * weight.view([b, k, 1, 1])).sum_dim_intlist(1, false, Kind::Float);
+        let undone = match form {
+            LossForm::Cumulative => m.cumsum(1, Kind::Float),
+            LossForm::PerStep => m,
+        };
         let mut loss = (target - &undone).square().sum_dim_intlist([1i64, 2].as_slice(), false, Kind::Float);
         if self.cfg.debias {
+            // Per rollout, what the loss compares: each step's lifted observation, or their
+            // running sum (whose mean is the running sum of the means, `undone`).
+            let z = match form {
+                LossForm::Cumulative => y.cumsum(2, Kind::Float),
+                LossForm::PerStep => y,
+            };
             // E||psi - mean||^2 = ||psi - E z||^2 + tr Cov(z) / n: subtract the unbiased
             // estimate s^2 / n of the second term, where a sequence has two kept rollouts.
             let dev = (&z - undone.unsqueeze(1)) * mask.view([b, k, 1, 1]);

@@ -827,12 +827,11 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     // The branch's inputs: an automatic choice trains candidates on the same data; the
     // chosen one (`lead`) becomes member 0 of the map, `trainer` keeps the accounting.
     let (lead, branch) = match &cfg.branch_inputs {
-        BranchInputs::Auto => {
-            let (lead, sel) = select_branch_inputs(&trainer, every_steps, progress)?;
-            (lead, sel)
+        BranchInputs::Auto => select_branch_inputs(&trainer, every_steps, progress)?,
+        fixed => {
+            let mode = if *fixed == BranchInputs::All { "all" } else { "list" };
+            (None, BranchSelection { mode: mode.into(), inputs: trainer.config().branch_inputs.clone(), scores: None, candidates: Vec::new() })
         }
-        BranchInputs::All => (None, BranchSelection { mode: "all".into(), inputs: trainer.config().branch_inputs.clone(), scores: None, candidates: Vec::new() }),
-        BranchInputs::List(_) => (None, BranchSelection { mode: "list".into(), inputs: trainer.config().branch_inputs.clone(), scores: None, candidates: Vec::new() }),
     };
     let head = lead.as_ref().unwrap_or(&trainer);
     // Further ensemble members: fresh networks on copies of the same data. Each is a
