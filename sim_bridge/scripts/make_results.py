@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import shlex
 import math
 import sys
 from pathlib import Path
@@ -348,6 +349,13 @@ def sample_efficiency(doc: Doc) -> None:
                 cmd = recs[0]["commands"]["calibrate"]
                 flag = f" --ridge {recs[0]['ridge_flag']}" if recs[0].get("ridge_flag", "0") != "0" else ""
                 flag += f" --weights {recs[0]['weights']}" if recs[0].get("weights", "uniform") != "uniform" else ""
+                if recs[0]["method"] == "mlp":
+                    # The sweep's MLP flags, read back from the recorded calibrate command.
+                    t = shlex.split(cmd)
+                    i = t.index("--device")
+                    more = shlex.join(t[i + 2:])
+                    flag += f" --mlp --mlp-epochs {t[t.index('--epochs') + 1]} --mlp-device {t[i + 1]}"
+                    flag += f" --mlp-args {shlex.quote(more)}" if more else ""
                 doc.add(f"Per budget (LUMOS {recs[0]['method']}{label}; one record per seed in "
                         f"`docs/results/{sub}/{task}/`; e.g. `{cmd}` then `{recs[0]['commands']['deploy']}`; machine: "
                         f"{recs[0]['machine']['cpu']}, {recs[0]['machine']['cores']} cores, "
