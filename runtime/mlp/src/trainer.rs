@@ -196,6 +196,9 @@ pub struct Trainer {
     /// The extrapolation rule of the exported weights, cached by the step count it was
     /// computed at.
     extrapolation: std::cell::RefCell<Option<(u64, Option<MlpExtrapolation>)>>,
+    /// `[1, d_t]` on the device: 1 for the branch's inputs (`TrainerConfig::branch_inputs`),
+    /// 0 elsewhere; built once, applied to the first layer's gradient every step.
+    branch_mask: Option<Tensor>,
 }
 
 struct NormTensors {
@@ -244,10 +247,10 @@ pub(crate) fn init_params(cfg: &TrainerConfig) -> Vec<Vec<f32>> {
     out
 }
 
-/// `1` for the target components in `keep`, `0` elsewhere (`d_t` entries).
-fn branch_mask(d_t: usize, keep: &[usize]) -> Tensor {
+/// `[1, d_t]` on `device`: `1` for the target components in `keep`, `0` elsewhere.
+fn branch_mask(d_t: usize, keep: &[usize], device: Device) -> Tensor {
     let m: Vec<f32> = (0..d_t).map(|j| if keep.contains(&j) { 1.0 } else { 0.0 }).collect();
-    Tensor::from_slice(&m)
+    Tensor::from_slice(&m).to_device(device).view([1, d_t as i64])
 }
 
 /// Shapes of the parameter tensors: `[w0, b0, w1, b1, ...]`, then the skip matrix
@@ -318,6 +321,7 @@ impl Trainer {
             holdout: holdout_mask(&cfg),
             best_params: None,
             extrapolation: std::cell::RefCell::new(None),
+            branch_mask: cfg.branch_inputs.as_ref().map(|k| branch_mask(cfg.d_t, k, device)),
             src_sum: vec![0.0; s * h * ds],
             src_sumsq: vec![0.0; s * h * ds],
             src: SourceMeta { rollouts: vec![0; s], committed: vec![Vec::new(); s] },
@@ -373,6 +377,7 @@ impl Trainer {
         let src_step = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
         let norm_t = norms.as_ref().map(|n| norm_tensors(n, device));
         let holdout = holdout_mask(&cfg);
+        let mask = cfg.branch_inputs.as_ref().map(|k| branch_mask(cfg.d_t, k, device));
         let mut t = Self {
             cfg,
             device,
@@ -393,6 +398,7 @@ impl Trainer {
             holdout,
             best_params,
             extrapolation: std::cell::RefCell::new(None),
+            branch_mask: mask,
         };
         for job in 0..s {
             if t.src.rollouts[job] > 0 {
@@ -701,27 +707,40 @@ impl Trainer {
     }
 
     fn compute_extrapolation(&self) -> Result<Option<MlpExtrapolation>, MlpError> {
-        let (d_t, d_s) = (self.cfg.d_t as i64, self.cfg.d_s);
-        let filled = self.buffer.mask().view([-1]).nonzero().view([-1]);
-        if filled.size()[0] == 0 {
-            return Ok(None);
-        }
-        let x = self.buffer.obs().index_select(0, &filled).view([-1, d_t]);
+        let Some(x) = self.kept_obs() else { return Ok(None) };
         let to_vec = |t: Tensor| -> Result<Vec<f64>, MlpError> { Ok(Vec::<f64>::try_from(t.to_kind(Kind::Double).to_device(Device::Cpu))?) };
         let lo = to_vec(x.amin(0, false))?;
         let hi = to_vec(x.amax(0, false))?;
+        let n = x.size()[0] as f64;
+        let mut slope = Vec::with_capacity(self.cfg.d_s);
+        self.output_gradients(&x, |_, g| {
+            slope.push(to_vec(g.sum_dim_intlist(0, false, Kind::Double) / n)?);
+            Ok(())
+        })?;
+        Ok(Some(MlpExtrapolation { lo, hi, slope }))
+    }
+
+    /// The kept target observations, `[N, d_t]` on the training device; `None` when the
+    /// buffer holds none.
+    fn kept_obs(&self) -> Option<Tensor> {
+        let filled = self.buffer.mask().view([-1]).nonzero().view([-1]);
+        (filled.size()[0] > 0).then(|| self.buffer.obs().index_select(0, &filled).view([-1, self.cfg.d_t as i64]))
+    }
+
+    /// The exported map's Jacobian at the rows `x` (`[N, d_t]`), one output at a time:
+    /// `f(c, dU_c/dx)` with the gradient `[N, d_t]` (raw units).
+    fn output_gradients(&self, x: &Tensor, mut f: impl FnMut(usize, &Tensor) -> Result<(), MlpError>) -> Result<(), MlpError> {
+        let d_s = self.cfg.d_s;
         // Detached copies: the Jacobian is taken with respect to the inputs only.
         let params: Vec<Tensor> = self.export_params().iter().map(|p| p.detach()).collect();
         let xg = x.detach().set_requires_grad(true);
         let y = self.forward_with(&params, &xg);
-        let n = xg.size()[0] as f64;
-        let mut slope = Vec::with_capacity(d_s);
         for c in 0..d_s {
             let yc = y.select(1, c as i64).sum(Kind::Float);
             let g = Tensor::f_run_backward(&[yc], &[&xg], c + 1 < d_s, false)?;
-            slope.push(to_vec(g[0].sum_dim_intlist(0, false, Kind::Double) / n)?);
+            f(c, &g[0])?;
         }
-        Ok(Some(MlpExtrapolation { lo, hi, slope }))
+        Ok(())
     }
 
     /// Per target component `j`, how non-linearly the exported map depends on it:
@@ -733,26 +752,18 @@ impl Trainer {
     pub fn nonlinearity_scores(&self) -> Result<Vec<f64>, MlpError> {
         let (d_t, d_s) = (self.cfg.d_t, self.cfg.d_s);
         let Some(norms) = &self.norms else { return Ok(Vec::new()) };
-        let filled = self.buffer.mask().view([-1]).nonzero().view([-1]);
-        if filled.size()[0] == 0 {
-            return Ok(Vec::new());
-        }
-        let x = self.buffer.obs().index_select(0, &filled).view([-1, d_t as i64]);
-        let params: Vec<Tensor> = self.export_params().iter().map(|p| p.detach()).collect();
-        let xg = x.detach().set_requires_grad(true);
-        let y = self.forward_with(&params, &xg);
+        let Some(x) = self.kept_obs() else { return Ok(Vec::new()) };
         let s_in = norms.input.as_ref().map_or(vec![1.0; d_t], |(_, s)| s.clone());
         let s_out = norms.output.as_ref().map_or(vec![1.0; d_s], |(_, s)| s.clone());
         let mut total = vec![0.0f64; d_t];
-        for c in 0..d_s {
-            let yc = y.select(1, c as i64).sum(Kind::Float);
-            let g = Tensor::f_run_backward(&[yc], &[&xg], c + 1 < d_s, false)?;
-            let var: Vec<f64> = Vec::<f64>::try_from(g[0].to_kind(Kind::Double).var_dim(0, false, false).to_device(Device::Cpu))?;
-            for j in 0..d_t {
+        self.output_gradients(&x, |c, g| {
+            let var: Vec<f64> = Vec::<f64>::try_from(g.to_kind(Kind::Double).var_dim(0, false, false).to_device(Device::Cpu))?;
+            for (j, (t, v)) in total.iter_mut().zip(&var).enumerate() {
                 let k = f64::from(s_in[j]) / f64::from(s_out[c]);
-                total[j] += var[j] * k * k;
+                *t += v * k * k;
             }
-        }
+            Ok(())
+        })?;
         Ok(total.into_iter().map(f64::sqrt).collect())
     }
 
@@ -1058,17 +1069,17 @@ impl Trainer {
         let bc1 = 1.0 - cfg.beta1.powi(t);
         let bc2_sqrt = (1.0 - cfg.beta2.powi(t)).sqrt();
         let step_size = cfg.lr / bc1;
-        let device = self.device;
+        let mask = &self.branch_mask;
         tch::no_grad(|| -> Result<(), MlpError> {
             for (k, ((p, m), v)) in self.params.iter_mut().zip(&mut self.adam_m).zip(&mut self.adam_v).enumerate() {
                 let mut g = p.grad();
                 if !g.defined() {
                     continue;
                 }
-                if let (0, Some(keep)) = (k, &cfg.branch_inputs) {
+                if let (0, Some(mask)) = (k, mask) {
                     // The first layer's masked columns start at zero (init_params) and,
                     // with a zero gradient, stay exactly zero under Adam and decay.
-                    g = g * branch_mask(cfg.d_t, keep).to_device(device).view([1, cfg.d_t as i64]);
+                    g = g * mask;
                 }
                 if cfg.weight_decay != 0.0 {
                     g = g + &*p * cfg.weight_decay;
@@ -1190,6 +1201,7 @@ impl Trainer {
             holdout: self.holdout.clone(),
             best_params: None,
             extrapolation: std::cell::RefCell::new(None),
+            branch_mask: self.branch_mask.as_ref().map(Tensor::shallow_clone),
         };
         copy.retrain(cfg)
     }
