@@ -178,6 +178,8 @@ def test_obs_dim_mismatch_with_mlp(tmp_path):
     (["--branch-inputs", "auto", "--holdout", "0"], "--holdout"),
     (["--branch-inputs", "1", "--mlp-arch", "plain"], "--mlp-arch residual"),
     (["--branch-inputs", "3,99"], "0..8"),
+    (["--loss-weights", "noise", "--mlp-loss", "cumulative"], "--mlp-loss per-step"),
+    (["--loss-weights", "noise", "--source-rollouts", "1"], "--source-rollouts >= 2"),
 ])
 def test_bad_branch_inputs_are_one_line_errors_before_any_sample(flags, needle):
     res = lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--sequences", "8", "--rollouts", "4",
@@ -214,3 +216,21 @@ def test_branch_inputs_auto_picks_a_prefix_by_held_out_loss_and_masks_the_branch
     masked = [j for j in range(17) if j not in keep]
     assert np.all(w0[:, masked] == 0.0) and np.any(w0[:, keep] != 0.0)
     assert r["target_samples"] == r["target"]["accumulated"] == 40 * 6 * 17
+
+
+def test_noise_loss_weights_run_end_to_end_and_are_reported(tmp_path):
+    """polar-halfcheetah, tiny budget: `--loss-weights noise` trains, its report gives the
+    weights' range (the first steps, known almost exactly, weigh far more than the late
+    ones), and the uniform run reports no range."""
+    common = ("--task", "polar-halfcheetah", "--method", "mlp", "--sequences", "30", "--rollouts", "4",
+              "--source-rollouts", "4", "--hidden", "16", "--epochs", "20", "--final-epochs", "20",
+              "--batch-sequences", "10", "--idle-ms", "0", "--device", "cpu", "--verify-rollouts", "8")
+    r = calibrate_json(*common, "--loss-weights", "noise", "--out", str(tmp_path / "noise.json"))
+    lw = r["loss_weights"]
+    assert lw["mode"] == "noise"
+    lo, hi = lw["range"]
+    assert 0 < lo < hi and hi / lo > 10, lw
+    assert r["target_samples"] == 30 * 4 * r["horizon"]
+    assert np.isfinite(r["verification"]["relative_rms"])
+    u = calibrate_json(*common, "--out", str(tmp_path / "uniform.json"))
+    assert u["loss_weights"] == {"mode": "uniform", "range": None}

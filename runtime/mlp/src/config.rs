@@ -76,6 +76,34 @@ impl LossForm {
     }
 }
 
+/// How the per-step loss weighs its equations (step `t`, source component `c`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossWeights {
+    /// Every equation alike, in raw source units (the paper).
+    #[default]
+    Uniform,
+    /// Each equation by the inverse of its sampling variance, feasible weighted least
+    /// squares as LUMOS-LIN's `--weights noise`. The variance is the source's per-step
+    /// variance of component `c`, pooled over the sequences: at the undo map the lifted
+    /// target observations have the source's distribution, so the same variance describes
+    /// both sides of the equation, and it needs no current map. Why: the rollouts start
+    /// from a narrow initial-state distribution and spread as the open-loop actions act,
+    /// so the first steps' means are nearly exact and the late ones noisy; uniform weights
+    /// let the noisy steps (and the components with large raw units) dominate.
+    Noise,
+}
+
+impl LossWeights {
+    /// The name used in reports and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            LossWeights::Uniform => "uniform",
+            LossWeights::Noise => "noise",
+        }
+    }
+}
+
 /// Where training runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -193,6 +221,9 @@ pub struct TrainerConfig {
     /// variables); the plain loss carries that shrinkage as an implicit ridge.
     #[serde(default)]
     pub debias: bool,
+    /// How the per-step loss weighs its equations (`--loss-weights`).
+    #[serde(default)]
+    pub loss_weights: LossWeights,
 }
 
 fn default_holdout_every() -> f64 {
@@ -232,6 +263,7 @@ impl TrainerConfig {
             extrapolate: false,
             branch_inputs: None,
             debias: false,
+            loss_weights: LossWeights::Uniform,
         }
     }
 
@@ -285,6 +317,9 @@ impl TrainerConfig {
             if b.is_empty() || b.windows(2).any(|w| w[0] >= w[1]) || b.iter().any(|&j| j >= self.d_t) {
                 return bad(format!("--branch-inputs must list distinct target components in 0..{} in increasing order, got {b:?}", self.d_t));
             }
+        }
+        if self.loss_weights == LossWeights::Noise && self.loss != LossForm::PerStep {
+            return bad("--loss-weights noise needs --mlp-loss per-step (a cumulative sum mixes the noise of every earlier step)".into());
         }
         if !(self.holdout_every > 0.0 && self.holdout_every.is_finite()) {
             return bad(format!("held-out evaluation interval must be > 0 epochs, got {}", self.holdout_every));

@@ -35,7 +35,7 @@ pub mod eval;
 pub mod trainer;
 
 pub use buffer::{InsertOutcome, ReplayBuffer};
-pub use config::{Activation, Arch, DeviceChoice, LossForm, TrainerConfig};
+pub use config::{Activation, Arch, DeviceChoice, LossForm, LossWeights, TrainerConfig};
 pub use error::MlpError;
 pub use eval::TchUndo;
 pub use trainer::{BestWeights, LossSummary, Norms, ResidualInit, StepBudget, StepReport, Trainer};

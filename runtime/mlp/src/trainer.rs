@@ -12,7 +12,7 @@ use lumos_stats::fit::{fit_lin, Equations, LinFitOptions};
 use lumos_stats::map_file::{MlpExtrapolation, MlpLayer, MlpSkip, MlpTraining, MlpUndoMap, Normalisation};
 
 use crate::buffer::{claim, InsertOutcome, ReplayBuffer};
-use crate::config::{Activation, Arch, LossForm, TrainerConfig};
+use crate::config::{Activation, Arch, LossForm, LossWeights, TrainerConfig};
 use crate::MlpError;
 
 /// How much [`Trainer::step_some`] may do.
@@ -199,6 +199,9 @@ pub struct Trainer {
     /// `[1, d_t]` on the device: 1 for the branch's inputs (`TrainerConfig::branch_inputs`),
     /// 0 elsewhere; built once, applied to the first layer's gradient every step.
     branch_mask: Option<Tensor>,
+    /// `[1, H, d_s]` on the device: the per-step loss's noise weights
+    /// (`LossWeights::Noise`), cached until the source statistics change.
+    step_weights: std::cell::RefCell<Option<Tensor>>,
 }
 
 struct NormTensors {
@@ -322,6 +325,7 @@ impl Trainer {
             best_params: None,
             extrapolation: std::cell::RefCell::new(None),
             branch_mask: cfg.branch_inputs.as_ref().map(|k| branch_mask(cfg.d_t, k, device)),
+            step_weights: std::cell::RefCell::new(None),
             src_sum: vec![0.0; s * h * ds],
             src_sumsq: vec![0.0; s * h * ds],
             src: SourceMeta { rollouts: vec![0; s], committed: vec![Vec::new(); s] },
@@ -399,6 +403,7 @@ impl Trainer {
             best_params,
             extrapolation: std::cell::RefCell::new(None),
             branch_mask: mask,
+            step_weights: std::cell::RefCell::new(None),
         };
         for job in 0..s {
             if t.src.rollouts[job] > 0 {
@@ -541,7 +546,80 @@ impl Trainer {
         self.psi.get(job as i64).f_copy_(&src)?;
         let src = Tensor::from_slice(&step).view([h as i64, ds as i64]).to_device(self.device);
         self.src_step.get(job as i64).f_copy_(&src)?;
+        *self.step_weights.borrow_mut() = None;
         Ok(())
+    }
+
+    /// The per-step loss's weights `[1, H, d_s]` (`None` for uniform weights): the inverse
+    /// of the source's per-step variance of each component, pooled over the sequences with
+    /// at least two source rollouts, plus a floor of 1e-3 of that component's mean
+    /// variance (a step with no spread is not infinitely exact), capped at 1e3 times the
+    /// median weight (a component that never moves would otherwise swamp the rest) and
+    /// scaled so that the weighted noise floor `sum w v` equals the uniform one `sum v`,
+    /// which keeps the loss, and so the weight decay's relative strength, on its usual
+    /// scale.
+    fn noise_weights(&self) -> Result<Option<Tensor>, MlpError> {
+        if self.cfg.loss_weights != LossWeights::Noise {
+            return Ok(None);
+        }
+        if let Some(w) = self.step_weights.borrow().as_ref() {
+            return Ok(Some(w.shallow_clone()));
+        }
+        let w = self.noise_weight_values()?;
+        let (h, ds) = (self.cfg.horizon as i64, self.cfg.d_s as i64);
+        let t = Tensor::from_slice(&w).view([1, h, ds]).to_device(self.device);
+        *self.step_weights.borrow_mut() = Some(t.shallow_clone());
+        Ok(Some(t))
+    }
+
+    /// The values behind [`noise_weights`](Self::noise_weights), row-major `H x d_s`.
+    fn noise_weight_values(&self) -> Result<Vec<f32>, MlpError> {
+        let (s, h, ds) = (self.cfg.sequences, self.cfg.horizon, self.cfg.d_s);
+        let mut var = vec![0.0f64; h * ds];
+        let mut jobs = 0usize;
+        for job in 0..s {
+            let n = self.src.rollouts[job] as f64;
+            if n < 2.0 {
+                continue;
+            }
+            jobs += 1;
+            let base = job * h * ds;
+            for (e, v) in var.iter_mut().enumerate() {
+                let m = self.src_sum[base + e] / n;
+                *v += ((self.src_sumsq[base + e] - n * m * m) / (n - 1.0)).max(0.0);
+            }
+        }
+        if jobs == 0 {
+            return Err(MlpError::Config("--loss-weights noise needs at least 2 source rollouts of a sequence to estimate the noise".into()));
+        }
+        var.iter_mut().for_each(|v| *v /= jobs as f64);
+        let mut w = vec![0.0f64; h * ds];
+        for c in 0..ds {
+            let mean = (0..h).map(|t| var[t * ds + c]).sum::<f64>() / h as f64;
+            let floor = 1e-3 * mean + f64::MIN_POSITIVE;
+            for t in 0..h {
+                w[t * ds + c] = 1.0 / (var[t * ds + c] + floor);
+            }
+        }
+        let mut sorted = w.clone();
+        sorted.sort_by(f64::total_cmp);
+        let cap = 1e3 * sorted[sorted.len() / 2];
+        w.iter_mut().for_each(|x| *x = x.min(cap));
+        let (num, den): (f64, f64) = var.iter().zip(&w).fold((0.0, 0.0), |(a, b), (v, x)| (a + v, b + x * v));
+        let scale = if den > 0.0 && num > 0.0 { num / den } else { 1.0 };
+        Ok(w.into_iter().map(|x| (x * scale) as f32).collect())
+    }
+
+    /// The smallest and largest per-step loss weight (`None` for uniform weights or
+    /// before the source statistics allow them).
+    pub fn loss_weight_range(&self) -> Option<(f64, f64)> {
+        if self.cfg.loss_weights != LossWeights::Noise {
+            return None;
+        }
+        let w = self.noise_weight_values().ok()?;
+        let lo = w.iter().copied().fold(f32::INFINITY, f32::min);
+        let hi = w.iter().copied().fold(0.0f32, f32::max);
+        Some((f64::from(lo), f64::from(hi)))
     }
 
     /// `psi^S` of `job`, row-major `horizon x d_s` (rows `h = 1..=H`).
@@ -815,7 +893,12 @@ impl Trainer {
             LossForm::Cumulative => m.cumsum(1, Kind::Float),
             LossForm::PerStep => m,
         };
-        let mut loss = (target - &undone).square().sum_dim_intlist([1i64, 2].as_slice(), false, Kind::Float);
+        let weights = self.noise_weights()?;
+        let weigh = |t: Tensor| match &weights {
+            Some(w) => t * w,
+            None => t,
+        };
+        let mut loss = weigh((target - &undone).square()).sum_dim_intlist([1i64, 2].as_slice(), false, Kind::Float);
         if self.cfg.debias {
             // Per rollout, what the loss compares: each step's lifted observation, or their
             // running sum (whose mean is the running sum of the means, `undone`).
@@ -826,7 +909,7 @@ impl Trainer {
             // E||psi - mean||^2 = ||psi - E z||^2 + tr Cov(z) / n: subtract the unbiased
             // estimate s^2 / n of the second term, where a sequence has two kept rollouts.
             let dev = (&z - undone.unsqueeze(1)) * mask.view([b, k, 1, 1]);
-            let ss = dev.square().sum_dim_intlist([1i64, 2, 3].as_slice(), false, Kind::Float);
+            let ss = weigh(dev.square()).sum_dim_intlist([1i64, 2, 3].as_slice(), false, Kind::Float);
             let n = n.view([b]);
             let two = n.ge(2.0).to_kind(Kind::Float);
             loss = loss - ss / ((&n - 1.0).clamp_min(1.0) * &n) * two;
@@ -1202,6 +1285,7 @@ impl Trainer {
             best_params: None,
             extrapolation: std::cell::RefCell::new(None),
             branch_mask: self.branch_mask.as_ref().map(Tensor::shallow_clone),
+            step_weights: std::cell::RefCell::new(None),
         };
         copy.retrain(cfg)
     }

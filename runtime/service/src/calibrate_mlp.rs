@@ -20,7 +20,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use lumos_mlp::tch::Device;
-use lumos_mlp::{checkpoint, Activation, Arch, BestWeights, DeviceChoice, LossForm, LossSummary, StepBudget, TchUndo, Trainer, TrainerConfig};
+use lumos_mlp::{checkpoint, Activation, Arch, BestWeights, DeviceChoice, LossForm, LossSummary, LossWeights, StepBudget, TchUndo, Trainer, TrainerConfig};
 use lumos_stats::map_file::MlpUndoMap;
 use lumos_stats::map_file::Undo;
 use lumos_wire::Role;
@@ -100,6 +100,17 @@ pub struct MlpCalibrateConfig {
     /// Subtract each sequence's sampling variance of its mean lifted observation from
     /// the loss (`TrainerConfig::debias`).
     pub debias: bool,
+    /// How the per-step loss weighs its equations (`TrainerConfig::loss_weights`).
+    pub loss_weights: LossWeights,
+}
+
+/// How the loss weighed its equations, in a report.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LossWeightsReport {
+    /// `uniform` or `noise`.
+    pub mode: String,
+    /// The smallest and largest weight (`noise` only).
+    pub range: Option<(f64, f64)>,
 }
 
 /// The inputs of the residual architecture's non-linear branch (`--branch-inputs`); the
@@ -181,6 +192,14 @@ impl MlpCalibrateConfig {
         }
         if self.branch_inputs == BranchInputs::Auto && self.holdout <= 0.0 {
             return bad("--branch-inputs auto needs held-out sequences (--holdout > 0) to compare the candidate sets".into());
+        }
+        if self.loss_weights == LossWeights::Noise {
+            if self.loss != LossForm::PerStep {
+                return bad("--loss-weights noise needs --mlp-loss per-step (a cumulative sum mixes the noise of every earlier step)".into());
+            }
+            if self.base.source_rollouts < 2 {
+                return bad(format!("--loss-weights noise needs --source-rollouts >= 2 to estimate each step's noise, got {}", self.base.source_rollouts));
+            }
         }
         Ok(())
     }
@@ -314,6 +333,8 @@ pub struct MlpCalibrationReport {
     pub branch_inputs: BranchSelection,
     /// Whether the loss was debiased (`--debias`).
     pub debias: bool,
+    /// How the per-step loss weighed its equations (`--loss-weights`).
+    pub loss_weights: LossWeightsReport,
     /// The configured loss of the exported map over the held-out sequences (`None`
     /// without held-out sequences).
     pub holdout_loss: Option<f64>,
@@ -612,6 +633,7 @@ fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usi
     tc.patience = cfg.patience;
     tc.extrapolate = cfg.extrapolate;
     tc.debias = cfg.debias;
+    tc.loss_weights = cfg.loss_weights;
     if let BranchInputs::List(l) = &cfg.branch_inputs {
         let mut l = l.clone();
         l.sort_unstable();
@@ -947,6 +969,10 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         member_best: std::iter::once(head).chain(&members).map(|t| t.state().best.clone()).collect(),
         branch_inputs: branch,
         debias: cfg.debias,
+        loss_weights: LossWeightsReport {
+            mode: cfg.loss_weights.name().into(),
+            range: trainer.loss_weight_range(),
+        },
         holdout_loss: if trainer.holdout_ready().is_empty() { None } else { Some(trainer.loss_of_undo(&undo, trainer.config().loss, true).map_err(fit_err)?) },
         train_rollouts_per_s: kept as f64 * st.epochs / st.train_seconds.max(1e-9),
         epochs_per_s: st.epochs / st.train_seconds.max(1e-9),

@@ -8,7 +8,7 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use lumos_mlp::{Activation, Arch, DeviceChoice, LossForm};
+use lumos_mlp::{Activation, Arch, DeviceChoice, LossForm, LossWeights};
 use lumos_service::actions::ActionPlan;
 use lumos_service::calibrate::{CalibrateConfig, Progress};
 use lumos_service::calibrate_mlp::{calibrate_mlp, BranchInputs, MlpCalibrateConfig, MlpCalibrationReport};
@@ -104,6 +104,12 @@ pub struct MlpArgs {
     /// noisy mean target observations put on a least-squares fit (errors in variables).
     #[arg(long)]
     pub debias: bool,
+    /// [mlp] How the per-step loss weighs its equations: `uniform` (the paper) or `noise`
+    /// (each step and source component by the inverse of the source's per-step variance,
+    /// pooled over the sequences: the first steps' means are nearly exact, the late ones
+    /// noisy). Needs --mlp-loss per-step and --source-rollouts >= 2.
+    #[arg(long, default_value = "uniform", value_parser = ["uniform", "noise"])]
+    pub loss_weights: String,
 }
 
 /// `--branch-inputs` as typed; the error is the one line after "invalid --branch-inputs: ".
@@ -204,6 +210,7 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
         retrain: a.retrain,
         ensemble: a.ensemble,
         debias: a.debias,
+        loss_weights: if a.loss_weights == "noise" { LossWeights::Noise } else { LossWeights::Uniform },
         branch_inputs: parse_branch_inputs(&a.branch_inputs).map_err(|e| anyhow::anyhow!("invalid configuration: --branch-inputs: {e}"))?,
     })
 }
@@ -216,7 +223,7 @@ fn print_table(r: &MlpCalibrationReport) {
         ("target samples", format!("{} ({} rollouts; {} kept, {} dropped by the cap, {} quarantined)", r.target_samples, r.target_rollouts, r.target_rollouts_kept, r.target_rollouts_dropped_by_cap, r.target_rollouts_quarantined)),
         ("source samples", format!("{}", r.source_samples)),
         ("buffer", format!("{} rollouts per sequence, {:.1} MiB", r.buffer_quota, r.buffer_bytes as f64 / 1048576.0)),
-        ("training", format!("{:.0} epochs, {} steps ({} while sampling), lr {}, wd {}, {} arch, {} loss{}, ensemble of {}", r.epochs, r.steps, r.steps_during_sampling, r.lr, r.weight_decay, r.arch, r.loss_form, if r.debias { " (debiased)" } else { "" }, r.ensemble)),
+        ("training", format!("{:.0} epochs, {} steps ({} while sampling), lr {}, wd {}, {} arch, {} loss{}, ensemble of {}", r.epochs, r.steps, r.steps_during_sampling, r.lr, r.weight_decay, r.arch, r.loss_form, match (r.debias, r.loss_weights.mode.as_str()) { (true, "noise") => " (debiased, noise weights)", (true, _) => " (debiased)", (false, "noise") => " (noise weights)", _ => "" }, r.ensemble)),
         ("loss", format!("first {:.4e}, 10% {:.4e}, 50% {:.4e}, last {:.4e}, final full {:.4e} (eq. 9: {:.4e})", r.loss.first, r.loss.at_10, r.loss.at_50, r.loss.last, r.final_loss, r.final_loss_eq9)),
         ("throughput", format!("{:.3e} rollouts/s, {:.2} epochs/s in training; ingest {:.0} target rollouts/s", r.train_rollouts_per_s, r.epochs_per_s, r.ingest_rollouts_per_s)),
         ("time", format!("sampling {:.2} s, training after sampling {:.2} s (compute {:.2} s)", r.sampling_s, r.training_after_sampling_s, r.train_compute_s)),
