@@ -178,6 +178,10 @@ def test_obs_dim_mismatch_with_mlp(tmp_path):
     (["--branch-inputs", "auto", "--holdout", "0"], "--holdout"),
     (["--branch-inputs", "1", "--mlp-arch", "plain"], "--mlp-arch residual"),
     (["--branch-inputs", "3,99"], "0..8"),
+    (["--branch-outputs", "0,0"], "distinct"),
+    (["--branch-outputs", "auto", "--holdout", "0"], "--holdout"),
+    (["--branch-outputs", "1", "--mlp-arch", "plain"], "--mlp-arch residual"),
+    (["--branch-outputs", "3,99"], "0..8"),
     (["--loss-weights", "noise", "--mlp-loss", "cumulative"], "--mlp-loss per-step"),
     (["--loss-weights", "noise", "--source-rollouts", "1"], "--source-rollouts >= 2"),
 ])
@@ -234,3 +238,35 @@ def test_noise_loss_weights_run_end_to_end_and_are_reported(tmp_path):
     assert np.isfinite(r["verification"]["relative_rms"])
     u = calibrate_json(*common, "--out", str(tmp_path / "uniform.json"))
     assert u["loss_weights"] == {"mode": "uniform", "range": None}
+
+
+def test_branch_outputs_auto_and_list(tmp_path):
+    """polar-halfcheetah, tiny budget. A listed set: the map's last layer writes only those
+    source components (the others are the skip's and the bias's). `auto`: after the
+    inputs' choice, candidates on the top-ranked outputs; the report's choice is the
+    candidate with the lowest held-out loss, and the map honours it."""
+    common = ("--task", "polar-halfcheetah", "--method", "mlp", "--sequences", "40", "--rollouts", "6",
+              "--source-rollouts", "6", "--hidden", "32", "--epochs", "40", "--final-epochs", "40",
+              "--batch-sequences", "10", "--idle-ms", "0", "--device", "cpu", "--verify-rollouts", "16")
+
+    def written(path):
+        w = np.asarray(json.loads(path.read_text())["layers"][-1]["w"])
+        return [i for i in range(w.shape[0]) if np.any(w[i] != 0.0)]
+
+    out = tmp_path / "list.json"
+    r = calibrate_json(*common, "--branch-inputs", "11,12", "--branch-outputs", "12,11", "--out", str(out))
+    assert r["branch_outputs"] == {"mode": "list", "outputs": [11, 12]}
+    assert written(out) == [11, 12]
+    out = tmp_path / "auto.json"
+    r = calibrate_json(*common, "--branch-inputs", "11,12", "--branch-outputs", "auto", "--out", str(out))
+    b = r["branch_outputs"]
+    assert b["mode"] == "auto" and len(b["scores"]) == 17
+    assert b["candidates"][0][0] is None and len(b["candidates"]) >= 3
+    losses = [c[1] for c in b["candidates"]]
+    best = min(range(len(losses)), key=lambda i: (losses[i], i))
+    assert b["outputs"] == b["candidates"][best][0]
+    order = sorted(range(17), key=lambda j: (-b["scores"][j], j))
+    for k, (keep, _) in enumerate(b["candidates"][1:], start=1):
+        assert keep == sorted(order[:k])
+    if b["outputs"] is not None:
+        assert set(written(out)) <= set(b["outputs"])

@@ -214,6 +214,12 @@ pub struct TrainerConfig {
     /// linear), and those extrapolate badly on states the calibration never reached.
     #[serde(default)]
     pub branch_inputs: Option<Vec<usize>>,
+    /// Residual architecture only: the source components the non-linear branch writes
+    /// (sorted, distinct, each `< d_s`); `None` = all. The others come from the skip and
+    /// the bias alone, an affine map. Why: the output-side twin of `branch_inputs`; a
+    /// component whose undo is linear gets no spurious bend from the branch.
+    #[serde(default)]
+    pub branch_outputs: Option<Vec<usize>>,
     /// Subtract from each sequence's loss the sampling variance of its mean lifted
     /// observation, `s^2 / n` from its `n >= 2` kept rollouts, so the loss is an unbiased
     /// estimate of the population loss. Why: the mean target observation the map is fed is
@@ -262,6 +268,7 @@ impl TrainerConfig {
             member: 0,
             extrapolate: false,
             branch_inputs: None,
+            branch_outputs: None,
             debias: false,
             loss_weights: LossWeights::Uniform,
         }
@@ -316,6 +323,14 @@ impl TrainerConfig {
             }
             if b.is_empty() || b.windows(2).any(|w| w[0] >= w[1]) || b.iter().any(|&j| j >= self.d_t) {
                 return bad(format!("--branch-inputs must list distinct target components in 0..{} in increasing order, got {b:?}", self.d_t));
+            }
+        }
+        if let Some(b) = &self.branch_outputs {
+            if self.arch != Arch::Residual {
+                return bad("--branch-outputs needs --mlp-arch residual (the plain network has no skip to carry the other components)".into());
+            }
+            if b.is_empty() || b.windows(2).any(|w| w[0] >= w[1]) || b.iter().any(|&j| j >= self.d_s) {
+                return bad(format!("--branch-outputs must list distinct source components in 0..{} in increasing order, got {b:?}", self.d_s));
             }
         }
         if self.loss_weights == LossWeights::Noise && self.loss != LossForm::PerStep {

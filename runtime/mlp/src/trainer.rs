@@ -199,6 +199,10 @@ pub struct Trainer {
     /// `[1, d_t]` on the device: 1 for the branch's inputs (`TrainerConfig::branch_inputs`),
     /// 0 elsewhere; built once, applied to the first layer's gradient every step.
     branch_mask: Option<Tensor>,
+    /// `[d_s, 1]` on the device: 1 for the branch's outputs
+    /// (`TrainerConfig::branch_outputs`), 0 elsewhere; applied to the last layer's
+    /// gradient every step.
+    output_mask: Option<Tensor>,
     /// `[1, H, d_s]` on the device: the per-step loss's noise weights
     /// (`LossWeights::Noise`), cached until the source statistics change.
     step_weights: std::cell::RefCell<Option<Tensor>>,
@@ -325,6 +329,7 @@ impl Trainer {
             best_params: None,
             extrapolation: std::cell::RefCell::new(None),
             branch_mask: cfg.branch_inputs.as_ref().map(|k| branch_mask(cfg.d_t, k, device)),
+            output_mask: cfg.branch_outputs.as_ref().map(|k| branch_mask(cfg.d_s, k, device).view([cfg.d_s as i64, 1])),
             step_weights: std::cell::RefCell::new(None),
             src_sum: vec![0.0; s * h * ds],
             src_sumsq: vec![0.0; s * h * ds],
@@ -382,6 +387,7 @@ impl Trainer {
         let norm_t = norms.as_ref().map(|n| norm_tensors(n, device));
         let holdout = holdout_mask(&cfg);
         let mask = cfg.branch_inputs.as_ref().map(|k| branch_mask(cfg.d_t, k, device));
+        let output_mask = cfg.branch_outputs.as_ref().map(|k| branch_mask(cfg.d_s, k, device).view([cfg.d_s as i64, 1]));
         let mut t = Self {
             cfg,
             device,
@@ -403,6 +409,7 @@ impl Trainer {
             best_params,
             extrapolation: std::cell::RefCell::new(None),
             branch_mask: mask,
+            output_mask,
             step_weights: std::cell::RefCell::new(None),
         };
         for job in 0..s {
@@ -828,21 +835,42 @@ impl Trainer {
     /// inputs a non-linear branch needs (`TrainerConfig::branch_inputs`). Empty before
     /// training has started.
     pub fn nonlinearity_scores(&self) -> Result<Vec<f64>, MlpError> {
+        let m = self.nonlinearity_matrix()?;
+        let d_t = self.cfg.d_t;
+        Ok(if m.is_empty() { Vec::new() } else { (0..d_t).map(|j| m.iter().map(|row| row[j]).sum::<f64>().sqrt()).collect() })
+    }
+
+    /// Per source component `i`, how non-linearly the exported map computes it:
+    /// `sqrt(sum_j Var_x(s_j dU_i/dx_j / s_i))`, the output-side twin of
+    /// [`nonlinearity_scores`](Self::nonlinearity_scores): an output the map computes
+    /// affinely scores 0 (`TrainerConfig::branch_outputs`). Empty before training has
+    /// started.
+    pub fn output_nonlinearity_scores(&self) -> Result<Vec<f64>, MlpError> {
+        Ok(self.nonlinearity_matrix()?.iter().map(|row| row.iter().sum::<f64>().sqrt()).collect())
+    }
+
+    /// `[d_s][d_t]`: `Var_x(s_j dU_i/dx_j / s_i)` over the kept target observations.
+    fn nonlinearity_matrix(&self) -> Result<Vec<Vec<f64>>, MlpError> {
         let (d_t, d_s) = (self.cfg.d_t, self.cfg.d_s);
         let Some(norms) = &self.norms else { return Ok(Vec::new()) };
         let Some(x) = self.kept_obs() else { return Ok(Vec::new()) };
         let s_in = norms.input.as_ref().map_or(vec![1.0; d_t], |(_, s)| s.clone());
         let s_out = norms.output.as_ref().map_or(vec![1.0; d_s], |(_, s)| s.clone());
-        let mut total = vec![0.0f64; d_t];
+        let mut m = Vec::with_capacity(d_s);
         self.output_gradients(&x, |c, g| {
             let var: Vec<f64> = Vec::<f64>::try_from(g.to_kind(Kind::Double).var_dim(0, false, false).to_device(Device::Cpu))?;
-            for (j, (t, v)) in total.iter_mut().zip(&var).enumerate() {
-                let k = f64::from(s_in[j]) / f64::from(s_out[c]);
-                *t += v * k * k;
-            }
+            m.push(
+                var.iter()
+                    .enumerate()
+                    .map(|(j, v)| {
+                        let k = f64::from(s_in[j]) / f64::from(s_out[c]);
+                        v * k * k
+                    })
+                    .collect(),
+            );
             Ok(())
         })?;
-        Ok(total.into_iter().map(f64::sqrt).collect())
+        Ok(m)
     }
 
     /// The loss over the sequences `idx` at the current weights (a graph for backward
@@ -1153,6 +1181,9 @@ impl Trainer {
         let bc2_sqrt = (1.0 - cfg.beta2.powi(t)).sqrt();
         let step_size = cfg.lr / bc1;
         let mask = &self.branch_mask;
+        // The last layer's weight: `[w0, b0, ..., w_last, b_last, skip]`.
+        let last_w = self.params.len().saturating_sub(3);
+        let out_mask = &self.output_mask;
         tch::no_grad(|| -> Result<(), MlpError> {
             for (k, ((p, m), v)) in self.params.iter_mut().zip(&mut self.adam_m).zip(&mut self.adam_v).enumerate() {
                 let mut g = p.grad();
@@ -1163,6 +1194,11 @@ impl Trainer {
                     // The first layer's masked columns start at zero (init_params) and,
                     // with a zero gradient, stay exactly zero under Adam and decay.
                     g = g * mask;
+                }
+                if let Some(om) = out_mask.as_ref().filter(|_| k == last_w) {
+                    // The residual start zeroes the last layer, so the masked output rows
+                    // stay zero: those outputs are the skip's and the bias's alone.
+                    g = g * om;
                 }
                 if cfg.weight_decay != 0.0 {
                     g = g + &*p * cfg.weight_decay;
@@ -1285,6 +1321,7 @@ impl Trainer {
             best_params: None,
             extrapolation: std::cell::RefCell::new(None),
             branch_mask: self.branch_mask.as_ref().map(Tensor::shallow_clone),
+            output_mask: self.output_mask.as_ref().map(Tensor::shallow_clone),
             step_weights: std::cell::RefCell::new(None),
         };
         copy.retrain(cfg)

@@ -1,7 +1,8 @@
 //! The residual network's branch inputs (`TrainerConfig::branch_inputs`) and the
 //! non-linearity scores that choose them: on a task whose map bends in one input only,
 //! the scores rank that input first and call a linear map linear, and a masked branch
-//! never reads the other inputs, however long it trains. And the debiased loss
+//! never reads the other inputs, however long it trains; a branch restricted to some
+//! outputs never writes the others. And the debiased loss
 //! (`TrainerConfig::debias`): with independent source and target rollouts the plain loss
 //! shrinks the linear part of the map (errors in variables); the debiased one does not.
 
@@ -106,6 +107,25 @@ fn a_masked_branch_never_reads_the_other_inputs_and_still_fits_the_bend() {
 }
 
 #[test]
+fn a_branch_restricted_to_the_bending_output_leaves_the_others_affine() {
+    let (s, r, h) = (100, 8, 6);
+    let data = bent_task(s, r, h, 3);
+    let mut cfg = config(s, r, h);
+    cfg.branch_inputs = Some(vec![0]);
+    cfg.branch_outputs = Some(vec![2]);
+    let mut t = trained(cfg, &data, r);
+    t.train_to_end(50, |_| Ok(true)).unwrap();
+    let map = t.to_map("bent", "bent", serde_json::Value::Null).unwrap();
+    let last = map.layers.last().unwrap();
+    assert!(last.w[0].iter().chain(&last.w[1]).all(|w| *w == 0.0), "the branch writes a linear output");
+    assert!(last.w[2].iter().any(|w| *w != 0.0), "the branch writes the bending output");
+    let best = t.state().best.as_ref().unwrap().loss;
+    let init_loss = t.state().holdout_curve.first().unwrap().1;
+    eprintln!("output-masked branch: held-out loss {best} vs the linear start's {init_loss}");
+    assert!(best < 0.8 * init_loss, "held-out loss {best} vs the linear start's {init_loss}");
+}
+
+#[test]
 fn branch_inputs_are_checked() {
     let base = config(10, 2, 3);
     for (keep, arch, why) in [
@@ -119,6 +139,11 @@ fn branch_inputs_are_checked() {
         cfg.arch = arch;
         let e = Trainer::new(cfg, Device::Cpu).err().unwrap_or_else(|| panic!("{keep:?} with {arch:?} accepted")).to_string();
         assert!(e.contains(why) && !e.contains('\n'), "{keep:?}: {e}");
+        let mut cfg = base.clone();
+        cfg.branch_outputs = Some(keep.clone());
+        cfg.arch = arch;
+        let e = Trainer::new(cfg, Device::Cpu).err().unwrap_or_else(|| panic!("outputs {keep:?} with {arch:?} accepted")).to_string();
+        assert!(e.contains(why) && e.contains("--branch-outputs") && !e.contains('\n'), "outputs {keep:?}: {e}");
     }
 }
 

@@ -102,6 +102,10 @@ pub struct MlpCalibrateConfig {
     pub debias: bool,
     /// How the per-step loss weighs its equations (`TrainerConfig::loss_weights`).
     pub loss_weights: LossWeights,
+    /// Which source components the residual network's non-linear branch writes
+    /// (`TrainerConfig::branch_outputs`); `Auto` ranks them by
+    /// [`Trainer::output_nonlinearity_scores`] and runs after the inputs are chosen.
+    pub branch_outputs: BranchInputs,
 }
 
 /// How the loss weighed its equations, in a report.
@@ -113,17 +117,18 @@ pub struct LossWeightsReport {
     pub range: Option<(f64, f64)>,
 }
 
-/// The inputs of the residual architecture's non-linear branch (`--branch-inputs`); the
-/// skip always reads every target component.
+/// The inputs (`--branch-inputs`) or outputs (`--branch-outputs`) of the residual
+/// architecture's non-linear branch; the skip always reads and writes every component.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum BranchInputs {
-    /// Every target component (the residual network as before).
+    /// Every component (the residual network as before).
     All,
     /// Chosen from the data: a network on all inputs ranks the components by
-    /// [`Trainer::nonlinearity_scores`]; networks whose branch reads the top 1, 2, ...
-    /// are trained on the same data, and the set with the lowest held-out loss is kept
-    /// (all inputs if none beats it). Stops after two sets in a row that do not improve,
-    /// and tries at most [`AUTO_BRANCH_MAX`] components.
+    /// [`Trainer::nonlinearity_scores`] (outputs: [`Trainer::output_nonlinearity_scores`]);
+    /// networks whose branch reads (writes) the top 1, 2, ... are trained on the same
+    /// data, and the set with the lowest held-out loss is kept (all components if none
+    /// beats it). Stops after two sets in a row that do not improve, and tries at most
+    /// [`AUTO_BRANCH_MAX`] components.
     Auto,
     /// These components (0-based, distinct).
     List(Vec<usize>),
@@ -131,6 +136,22 @@ pub enum BranchInputs {
 
 /// The most components `--branch-inputs auto` tries for the branch.
 pub const AUTO_BRANCH_MAX: usize = 16;
+
+/// How the branch outputs were chosen, for the report (as [`BranchSelection`]).
+#[derive(Debug, Clone, Serialize)]
+pub struct OutputSelection {
+    /// `all`, `auto` or `list`.
+    pub mode: String,
+    /// The source components the exported map's branch writes (`None` = all).
+    pub outputs: Option<Vec<usize>>,
+    /// Auto: the all-input network's output non-linearity score per component.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scores: Option<Vec<f64>>,
+    /// Auto: the candidates tried, as (components, best held-out loss); the first is
+    /// all of them (the network the inputs' choice kept).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub candidates: Vec<(Option<Vec<usize>>, f64)>,
+}
 
 /// How the branch inputs were chosen, for the report.
 #[derive(Debug, Clone, Serialize)]
@@ -192,6 +213,12 @@ impl MlpCalibrateConfig {
         }
         if self.branch_inputs == BranchInputs::Auto && self.holdout <= 0.0 {
             return bad("--branch-inputs auto needs held-out sequences (--holdout > 0) to compare the candidate sets".into());
+        }
+        if self.branch_outputs != BranchInputs::All && self.arch != Arch::Residual {
+            return bad("--branch-outputs needs --mlp-arch residual (the plain network has no skip to carry the other components)".into());
+        }
+        if self.branch_outputs == BranchInputs::Auto && self.holdout <= 0.0 {
+            return bad("--branch-outputs auto needs held-out sequences (--holdout > 0) to compare the candidate sets".into());
         }
         if self.loss_weights == LossWeights::Noise {
             if self.loss != LossForm::PerStep {
@@ -335,6 +362,8 @@ pub struct MlpCalibrationReport {
     pub debias: bool,
     /// How the per-step loss weighed its equations (`--loss-weights`).
     pub loss_weights: LossWeightsReport,
+    /// Which source components the non-linear branch writes, and how that was chosen.
+    pub branch_outputs: OutputSelection,
     /// The configured loss of the exported map over the held-out sequences (`None`
     /// without held-out sequences).
     pub holdout_loss: Option<f64>,
@@ -634,6 +663,11 @@ fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usi
     tc.extrapolate = cfg.extrapolate;
     tc.debias = cfg.debias;
     tc.loss_weights = cfg.loss_weights;
+    if let BranchInputs::List(l) = &cfg.branch_outputs {
+        let mut l = l.clone();
+        l.sort_unstable();
+        tc.branch_outputs = Some(l);
+    }
     if let BranchInputs::List(l) = &cfg.branch_inputs {
         let mut l = l.clone();
         l.sort_unstable();
@@ -646,26 +680,58 @@ fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usi
 /// the best candidate's trained network (`None` when all inputs stay best) and the record.
 fn select_branch_inputs(trainer: &Trainer, every_steps: u64, progress: &dyn Progress) -> Result<(Option<Trainer>, BranchSelection), CalibrateError> {
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
-    let d_t = trainer.config().d_t;
     let scores = trainer.nonlinearity_scores().map_err(fit_err)?;
     let all_loss = trainer.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-inputs auto: no held-out loss was recorded for the all-input network".into()))?;
-    let mut order: Vec<usize> = (0..d_t).collect();
+    let (best, candidates) = select_prefix(trainer, trainer.config(), &scores, all_loss, "inputs", |tc, keep| tc.branch_inputs = Some(keep), every_steps, progress)?;
+    let inputs = best.as_ref().map(|(k, _)| k.clone());
+    Ok((best.map(|(_, t)| t), BranchSelection { mode: "auto".into(), inputs, scores: Some(scores), candidates }))
+}
+
+/// `--branch-outputs auto`, after the inputs' choice: `head` is the network that choice
+/// kept (trained on `trainer`'s data), the scores come from the all-input `trainer`.
+fn select_branch_outputs(trainer: &Trainer, head: &Trainer, every_steps: u64, progress: &dyn Progress) -> Result<(Option<Trainer>, OutputSelection), CalibrateError> {
+    let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
+    let scores = trainer.output_nonlinearity_scores().map_err(fit_err)?;
+    let head_loss = head.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-outputs auto: no held-out loss was recorded for the all-output network".into()))?;
+    let (best, candidates) = select_prefix(trainer, head.config(), &scores, head_loss, "outputs", |tc, keep| tc.branch_outputs = Some(keep), every_steps, progress)?;
+    let outputs = best.as_ref().map(|(k, _)| k.clone());
+    Ok((best.map(|(_, t)| t), OutputSelection { mode: "auto".into(), outputs, scores: Some(scores), candidates }))
+}
+
+/// The prefix search of [`BranchInputs::Auto`]: networks under `base` with `set(cfg,
+/// top-k components by score)` for k = 1, 2, ... on `trainer`'s data, against
+/// `start_loss` (the held-out loss of `base` as it is). Returns the best candidate that
+/// beat it, if any, and every candidate's loss (the first being `base`'s).
+#[allow(clippy::type_complexity, clippy::too_many_arguments)]
+fn select_prefix(
+    trainer: &Trainer,
+    base: &TrainerConfig,
+    scores: &[f64],
+    start_loss: f64,
+    what: &str,
+    set: impl Fn(&mut TrainerConfig, Vec<usize>),
+    every_steps: u64,
+    progress: &dyn Progress,
+) -> Result<(Option<(Vec<usize>, Trainer)>, Vec<(Option<Vec<usize>>, f64)>), CalibrateError> {
+    let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
+    let d = scores.len();
+    let mut order: Vec<usize> = (0..d).collect();
     order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
-    let mut candidates = vec![(None, all_loss)];
-    let (mut best_loss, mut best): (f64, Option<(Vec<usize>, Trainer)>) = (all_loss, None);
+    let mut candidates = vec![(None, start_loss)];
+    let (mut best_loss, mut best): (f64, Option<(Vec<usize>, Trainer)>) = (start_loss, None);
     let mut worse = 0;
     let mut last = Instant::now();
-    for k in 1..d_t.min(AUTO_BRANCH_MAX + 1) {
+    for k in 1..d.min(AUTO_BRANCH_MAX + 1) {
         let mut keep = order[..k].to_vec();
         keep.sort_unstable();
-        let mut tc = trainer.config().clone();
-        tc.branch_inputs = Some(keep.clone());
+        let mut tc = base.clone();
+        set(&mut tc, keep.clone());
         let mut t = trainer.fork(tc).map_err(fit_err)?;
         t.finish_ingest();
         t.train_to_end(every_steps, |t| {
             if last.elapsed() > Duration::from_millis(500) {
                 last = Instant::now();
-                progress.phase(&format!("branch inputs, candidate {k} {keep:?}: {:.0}/{} epochs", t.state().epochs, t.config().epochs));
+                progress.phase(&format!("branch {what}, candidate {k} {keep:?}: {:.0}/{} epochs", t.state().epochs, t.config().epochs));
             }
             Ok(true)
         })
@@ -681,8 +747,7 @@ fn select_branch_inputs(trainer: &Trainer, every_steps: u64, progress: &dyn Prog
             }
         }
     }
-    let inputs = best.as_ref().map(|(k, _)| k.clone());
-    Ok((best.map(|(_, t)| t), BranchSelection { mode: "auto".into(), inputs, scores: Some(scores), candidates }))
+    Ok((best, candidates))
 }
 
 /// Runs a LUMOS calibration end to end and writes the MLP map to `cfg.base.out`.
@@ -855,6 +920,17 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
             (None, BranchSelection { mode: mode.into(), inputs: trainer.config().branch_inputs.clone(), scores: None, candidates: Vec::new() })
         }
     };
+    // Then its outputs, on top of that choice.
+    let (lead, outputs) = match &cfg.branch_outputs {
+        BranchInputs::Auto => {
+            let (picked, sel) = select_branch_outputs(&trainer, lead.as_ref().unwrap_or(&trainer), every_steps, progress)?;
+            (picked.or(lead), sel)
+        }
+        fixed => {
+            let mode = if *fixed == BranchInputs::All { "all" } else { "list" };
+            (lead, OutputSelection { mode: mode.into(), outputs: trainer.config().branch_outputs.clone(), scores: None, candidates: Vec::new() })
+        }
+    };
     let head = lead.as_ref().unwrap_or(&trainer);
     // Further ensemble members: fresh networks on copies of the same data. Each is a
     // deterministic function of the data and its index, so a resumed run retrains them
@@ -969,6 +1045,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         member_best: std::iter::once(head).chain(&members).map(|t| t.state().best.clone()).collect(),
         branch_inputs: branch,
         debias: cfg.debias,
+        branch_outputs: outputs,
         loss_weights: LossWeightsReport {
             mode: cfg.loss_weights.name().into(),
             range: trainer.loss_weight_range(),

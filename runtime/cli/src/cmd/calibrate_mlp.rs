@@ -110,6 +110,12 @@ pub struct MlpArgs {
     /// noisy). Needs --mlp-loss per-step and --source-rollouts >= 2.
     #[arg(long, default_value = "uniform", value_parser = ["uniform", "noise"])]
     pub loss_weights: String,
+    /// [mlp, residual] The source components the non-linear branch writes: `all`, `auto`
+    /// (ranked by how non-linearly an all-input network computes them; after the inputs'
+    /// choice, the prefix with the lowest held-out loss wins) or a comma list of 0-based
+    /// components. The others are the linear skip's and the bias's (an affine map).
+    #[arg(long, default_value = "all")]
+    pub branch_outputs: String,
 }
 
 /// `--branch-inputs` as typed; the error is the one line after "invalid --branch-inputs: ".
@@ -210,6 +216,7 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
         retrain: a.retrain,
         ensemble: a.ensemble,
         debias: a.debias,
+        branch_outputs: parse_branch_inputs(&a.branch_outputs).map_err(|e| anyhow::anyhow!("invalid configuration: --branch-outputs: {e}"))?,
         loss_weights: if a.loss_weights == "noise" { LossWeights::Noise } else { LossWeights::Uniform },
         branch_inputs: parse_branch_inputs(&a.branch_inputs).map_err(|e| anyhow::anyhow!("invalid configuration: --branch-inputs: {e}"))?,
     })
@@ -235,6 +242,10 @@ fn print_table(r: &MlpCalibrationReport) {
     rows.push(("branch inputs", match &r.branch_inputs.inputs {
         None => format!("all ({})", r.branch_inputs.mode),
         Some(v) => format!("{v:?} ({}; {} candidates)", r.branch_inputs.mode, r.branch_inputs.candidates.len()),
+    }));
+    rows.push(("branch outputs", match &r.branch_outputs.outputs {
+        None => format!("all ({})", r.branch_outputs.mode),
+        Some(v) => format!("{v:?} ({}; {} candidates)", r.branch_outputs.mode, r.branch_outputs.candidates.len()),
     }));
     match &r.verification {
         Some(v) => rows.push(("|U - U*| lifted", format!("rms {:.4e}, max {:.4e}, relative rms {:.4} ({} held-out obs, {} truth)", v.rms, v.max_abs, v.relative_rms, v.samples, v.truth))),
