@@ -179,6 +179,7 @@ def test_obs_dim_mismatch_with_mlp(tmp_path):
     (["--branch-inputs", "1", "--mlp-arch", "plain"], "--mlp-arch residual"),
     (["--branch-inputs", "3,99"], "0..8"),
     (["--branch-outputs", "0,0"], "distinct"),
+    (["--branch-margin=-1", "--branch-inputs", "auto"], "--branch-margin"),
     (["--branch-outputs", "auto", "--holdout", "0"], "--holdout"),
     (["--branch-outputs", "1", "--mlp-arch", "plain"], "--mlp-arch residual"),
     (["--branch-outputs", "3,99"], "0..8"),
@@ -191,6 +192,21 @@ def test_bad_branch_inputs_are_one_line_errors_before_any_sample(flags, needle):
     line = one_line_error(res)
     assert needle in line, line
     assert "target samples" not in line or "0 target samples" in line
+
+
+def chosen_by_margin(b: dict, margin: float):
+    """The set an `auto` record must have chosen: walking the candidates in order, one
+    replaces the incumbent when its paired held-out loss difference to it is below
+    -margin standard errors; the search stops after two candidates in a row that do not."""
+    assert len(b["paired"]) == len(b["candidates"]) - 1
+    chosen, worse = None, 0
+    for (keep, _), (mean, se) in zip(b["candidates"][1:], b["paired"]):
+        assert worse < 2, "the search went on after two candidates that did not improve"
+        if mean < -margin * se:
+            chosen, worse = keep, 0
+        else:
+            worse += 1
+    return chosen
 
 
 def test_branch_inputs_auto_picks_a_prefix_by_held_out_loss_and_masks_the_branch(tmp_path):
@@ -207,9 +223,7 @@ def test_branch_inputs_auto_picks_a_prefix_by_held_out_loss_and_masks_the_branch
     b = r["branch_inputs"]
     assert b["mode"] == "auto" and len(b["scores"]) == 17
     assert b["candidates"][0][0] is None and len(b["candidates"]) >= 3
-    losses = [c[1] for c in b["candidates"]]
-    best = min(range(len(losses)), key=lambda i: (losses[i], i))
-    assert b["inputs"] == b["candidates"][best][0]
+    assert b["inputs"] == chosen_by_margin(b, 1.0)
     # Candidate k holds the k highest-scoring components.
     order = sorted(range(17), key=lambda j: (-b["scores"][j], j))
     for k, (keep, _) in enumerate(b["candidates"][1:], start=1):
@@ -262,9 +276,7 @@ def test_branch_outputs_auto_and_list(tmp_path):
     b = r["branch_outputs"]
     assert b["mode"] == "auto" and len(b["scores"]) == 17
     assert b["candidates"][0][0] is None and len(b["candidates"]) >= 3
-    losses = [c[1] for c in b["candidates"]]
-    best = min(range(len(losses)), key=lambda i: (losses[i], i))
-    assert b["outputs"] == b["candidates"][best][0]
+    assert b["outputs"] == chosen_by_margin(b, 1.0)
     order = sorted(range(17), key=lambda j: (-b["scores"][j], j))
     for k, (keep, _) in enumerate(b["candidates"][1:], start=1):
         assert keep == sorted(order[:k])

@@ -452,10 +452,11 @@ def action_sequences(doc: Doc) -> None:
 
 
 def lumos_polar(doc: Doc) -> None:
-    doc.add("## 8. LUMOS on PolarHalfCheetah at the paper's budget: branch inputs and the debiased loss")
-    d = doc.results / "mlp" / "branch_s12"
-    # by run (the tag between the task and the seed), then seed
-    reports = sorted(glob.glob(str(d / "polar-halfcheetah_*_s[0-9].report.json")), key=lambda f: f.rsplit("_s", 1))
+    doc.add("## 8. LUMOS on PolarHalfCheetah at the paper's budget: the branch's inputs and outputs, debiased and weighted losses")
+    # by run (the tag between the task and the seed), then seed; session 12's runs, then session 13's
+    reports = [f for sub in ("branch_s12", "weights_s13")
+               for f in sorted(glob.glob(str(doc.results / "mlp" / sub / "polar-halfcheetah_*_s[0-9].report.json")),
+                               key=lambda f: f.rsplit("_s", 1))]
     if not reports:
         doc.missing("mlp/branch_s12/polar-halfcheetah_<TAG>_s<S>.report.json", "bash docs/results/mlp/branch_s12/run.sh TAG SEEDS FLAGS")
         return
@@ -476,12 +477,16 @@ def lumos_polar(doc: Doc) -> None:
         tag = Path(stem).name[len("polar-halfcheetah_"):].rsplit("_s", 1)[0]
         if f in before:
             tag = "session 5 (all inputs)"
-        flags = f"{r['sequences']} x {r['rollouts']}" + (", debiased" if r.get("debias") else "")
+        flags = (f"{r['sequences']} x {r['rollouts']}" + (", debiased" if r.get("debias") else "")
+                 + (", noise weights" if (r.get("loss_weights") or {}).get("mode") == "noise" else ""))
         inputs = (r.get("branch_inputs") or {}).get("inputs")
+        outputs = r.get("branch_outputs")  # a plain list in the first (out1112) reports, later {mode, outputs, ...}
+        outputs = outputs.get("outputs") if isinstance(outputs, dict) else outputs
         rows.append([tag, flags, str(r["seed"]), f"{r['target_samples']:,}", "all" if inputs is None else str(inputs),
+                     "all" if outputs is None else str(outputs),
                      fmt(r["verification"]["relative_rms"]), " / ".join(fmt(x) for x in ratios), fmt(sum(ratios) / 3), f"{low} / 30"])
         by_tag.setdefault(tag, []).append(sum(ratios) / 3)
-    doc.add(table(["run", "sequences x rollouts", "seed", "target samples", "branch inputs", "verification rel. RMS",
+    doc.add(table(["run", "sequences x rollouts", "seed", "target samples", "branch inputs", "branch outputs", "verification rel. RMS",
                    "(b)/(a) at deploy seeds 0 / 1 / 2", "mean", "episodes below half the source"], rows))
     doc.add("Per run, the mean over seeds of the per-seed means: "
             + "; ".join(f"{t} {fmt(sum(v) / len(v))} ({len(v)} seed{'s' * (len(v) > 1)}, lowest {fmt(min(v))})" for t, v in by_tag.items()) + ".")
@@ -493,6 +498,10 @@ def lumos_polar(doc: Doc) -> None:
             "--worlds 10 --seed D --wait polite` for D = 0, 1, 2 (the shipped 700k HalfCheetah policy). Machine: the project's "
             "2-core VM. The session-5 rows are `docs/results/mlp/ensemble_s5/polar-halfcheetah_ens5_s<S>.map.json` (5 members, all "
             "inputs), deploy seed 0 from section 6 (`.deploy700k.json`), seeds 1 and 2 redeployed with the same command (`.deploy_ds<D>.json`).")
+    doc.add("Session 13's runs are in `docs/results/mlp/weights_s13/`, from the same script with "
+            "`OUT_DIR=docs/results/mlp/weights_s13`: `auto_noise` with `--branch-inputs auto --loss-weights noise`, "
+            "`out1112` with `--branch-inputs 11,12 --branch-outputs 11,12` (a fixed list, an experiment that uses the "
+            "task's known polar pair) and `auto_out` with `--branch-inputs auto --branch-outputs auto` (chosen from the data).")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -899,6 +899,24 @@ impl Trainer {
     /// The loss of form `form` over the sequences `idx` of the map `f` (`[N, d_t]` to
     /// `[N, d_s]` on the training device).
     fn loss_by(&self, f: &dyn Fn(&Tensor) -> Tensor, idx: &[usize], form: LossForm) -> Result<Tensor, MlpError> {
+        Ok(self.loss_per_sequence(f, idx, form)?.mean(Kind::Float))
+    }
+
+    /// Per held-out sequence, the configured loss at the exported weights (in the order
+    /// of [`holdout_ready`](Self::holdout_ready)); their mean is the held-out loss. For
+    /// paired comparisons of networks trained on the same data.
+    pub fn holdout_losses(&self) -> Result<Vec<f64>, MlpError> {
+        let idx = self.holdout_ready();
+        if idx.is_empty() {
+            return Err(MlpError::NoData);
+        }
+        let params = self.export_params();
+        let l = tch::no_grad(|| self.loss_per_sequence(&|x| self.forward_with(params, x), &idx, self.cfg.loss))?;
+        Ok(Vec::<f64>::try_from(l.to_kind(Kind::Double).to_device(Device::Cpu))?)
+    }
+
+    /// The loss of form `form` of the map `f` for each of the sequences `idx` (`[len]`).
+    fn loss_per_sequence(&self, f: &dyn Fn(&Tensor) -> Tensor, idx: &[usize], form: LossForm) -> Result<Tensor, MlpError> {
         let (s, k, h, d_t, d_s) = (self.cfg.sequences as i64, self.buffer.quota_per_sequence() as i64, self.cfg.horizon as i64, self.cfg.d_t as i64, self.cfg.d_s as i64);
         let all = idx.len() == self.cfg.sequences;
         let obs = self.buffer.obs().view([s, k, h, d_t]);
@@ -942,7 +960,7 @@ impl Trainer {
             let two = n.ge(2.0).to_kind(Kind::Float);
             loss = loss - ss / ((&n - 1.0).clamp_min(1.0) * &n) * two;
         }
-        Ok(loss.mean(Kind::Float))
+        Ok(loss)
     }
 
     /// The configured loss over the training sequences (ready, not held out) at the

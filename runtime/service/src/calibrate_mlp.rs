@@ -106,6 +106,10 @@ pub struct MlpCalibrateConfig {
     /// (`TrainerConfig::branch_outputs`); `Auto` ranks them by
     /// [`Trainer::output_nonlinearity_scores`] and runs after the inputs are chosen.
     pub branch_outputs: BranchInputs,
+    /// `auto` choices: a larger set replaces the incumbent only if it lowers the held-out
+    /// loss by more than this many standard errors of the paired per-sequence difference
+    /// (0 = any decrease, the rule before this existed).
+    pub branch_margin: f64,
 }
 
 /// How the loss weighed its equations, in a report.
@@ -151,6 +155,10 @@ pub struct OutputSelection {
     /// all of them (the network the inputs' choice kept).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub candidates: Vec<(Option<Vec<usize>>, f64)>,
+    /// Auto: per candidate after the first, its paired held-out loss difference to the
+    /// incumbent of its turn and that difference's standard error.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub paired: Vec<(f64, f64)>,
 }
 
 /// How the branch inputs were chosen, for the report.
@@ -167,6 +175,10 @@ pub struct BranchSelection {
     /// all of them.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub candidates: Vec<(Option<Vec<usize>>, f64)>,
+    /// Auto: per candidate after the first, its paired held-out loss difference to the
+    /// incumbent of its turn and that difference's standard error.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub paired: Vec<(f64, f64)>,
 }
 
 impl MlpCalibrateConfig {
@@ -216,6 +228,9 @@ impl MlpCalibrateConfig {
         }
         if self.branch_outputs != BranchInputs::All && self.arch != Arch::Residual {
             return bad("--branch-outputs needs --mlp-arch residual (the plain network has no skip to carry the other components)".into());
+        }
+        if !(self.branch_margin >= 0.0 && self.branch_margin.is_finite()) {
+            return bad(format!("--branch-margin must be a finite number >= 0, got {}", self.branch_margin));
         }
         if self.branch_outputs == BranchInputs::Auto && self.holdout <= 0.0 {
             return bad("--branch-outputs auto needs held-out sequences (--holdout > 0) to compare the candidate sets".into());
@@ -678,42 +693,49 @@ fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usi
 
 /// `--branch-inputs auto` on a trained all-input network (see [`BranchInputs::Auto`]):
 /// the best candidate's trained network (`None` when all inputs stay best) and the record.
-fn select_branch_inputs(trainer: &Trainer, every_steps: u64, progress: &dyn Progress) -> Result<(Option<Trainer>, BranchSelection), CalibrateError> {
+fn select_branch_inputs(trainer: &Trainer, margin: f64, every_steps: u64, progress: &dyn Progress) -> Result<(Option<Trainer>, BranchSelection), CalibrateError> {
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
     let scores = trainer.nonlinearity_scores().map_err(fit_err)?;
     let all_loss = trainer.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-inputs auto: no held-out loss was recorded for the all-input network".into()))?;
-    let (best, candidates) = select_prefix(trainer, trainer.config(), &scores, all_loss, "inputs", |tc, keep| tc.branch_inputs = Some(keep), every_steps, progress)?;
+    let (best, candidates, paired) = select_prefix(trainer, trainer, &scores, all_loss, "inputs", |tc, keep| tc.branch_inputs = Some(keep), margin, every_steps, progress)?;
     let inputs = best.as_ref().map(|(k, _)| k.clone());
-    Ok((best.map(|(_, t)| t), BranchSelection { mode: "auto".into(), inputs, scores: Some(scores), candidates }))
+    Ok((best.map(|(_, t)| t), BranchSelection { mode: "auto".into(), inputs, scores: Some(scores), candidates, paired }))
 }
 
 /// `--branch-outputs auto`, after the inputs' choice: `head` is the network that choice
 /// kept (trained on `trainer`'s data), the scores come from the all-input `trainer`.
-fn select_branch_outputs(trainer: &Trainer, head: &Trainer, every_steps: u64, progress: &dyn Progress) -> Result<(Option<Trainer>, OutputSelection), CalibrateError> {
+fn select_branch_outputs(trainer: &Trainer, head: &Trainer, margin: f64, every_steps: u64, progress: &dyn Progress) -> Result<(Option<Trainer>, OutputSelection), CalibrateError> {
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
     let scores = trainer.output_nonlinearity_scores().map_err(fit_err)?;
     let head_loss = head.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-outputs auto: no held-out loss was recorded for the all-output network".into()))?;
-    let (best, candidates) = select_prefix(trainer, head.config(), &scores, head_loss, "outputs", |tc, keep| tc.branch_outputs = Some(keep), every_steps, progress)?;
+    let (best, candidates, paired) = select_prefix(trainer, head, &scores, head_loss, "outputs", |tc, keep| tc.branch_outputs = Some(keep), margin, every_steps, progress)?;
     let outputs = best.as_ref().map(|(k, _)| k.clone());
-    Ok((best.map(|(_, t)| t), OutputSelection { mode: "auto".into(), outputs, scores: Some(scores), candidates }))
+    Ok((best.map(|(_, t)| t), OutputSelection { mode: "auto".into(), outputs, scores: Some(scores), candidates, paired }))
 }
 
-/// The prefix search of [`BranchInputs::Auto`]: networks under `base` with `set(cfg,
-/// top-k components by score)` for k = 1, 2, ... on `trainer`'s data, against
-/// `start_loss` (the held-out loss of `base` as it is). Returns the best candidate that
-/// beat it, if any, and every candidate's loss (the first being `base`'s).
+/// The prefix search of [`BranchInputs::Auto`]: networks under `base`'s settings with
+/// `set(cfg, top-k components by score)` for k = 1, 2, ... on `trainer`'s data, against
+/// `base` as it is (held-out loss `start_loss`). A candidate replaces the incumbent when
+/// its held-out loss is lower by more than `margin` standard errors of the paired
+/// per-sequence difference (a one-standard-error rule: nested sets whose losses differ by
+/// sampling noise alone keep the smaller set); `margin` 0 keeps any decrease. Returns the
+/// last incumbent if a candidate, every candidate's loss (the first being `base`'s) and
+/// the paired differences.
 #[allow(clippy::type_complexity, clippy::too_many_arguments)]
 fn select_prefix(
     trainer: &Trainer,
-    base: &TrainerConfig,
+    base: &Trainer,
     scores: &[f64],
     start_loss: f64,
     what: &str,
     set: impl Fn(&mut TrainerConfig, Vec<usize>),
+    margin: f64,
     every_steps: u64,
     progress: &dyn Progress,
-) -> Result<(Option<(Vec<usize>, Trainer)>, Vec<(Option<Vec<usize>>, f64)>), CalibrateError> {
+) -> Result<(Option<(Vec<usize>, Trainer)>, Vec<(Option<Vec<usize>>, f64)>, Vec<(f64, f64)>), CalibrateError> {
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
+    let mut incumbent = base.holdout_losses().map_err(fit_err)?;
+    let mut paired = Vec::new();
     let d = scores.len();
     let mut order: Vec<usize> = (0..d).collect();
     order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
@@ -724,7 +746,7 @@ fn select_prefix(
     for k in 1..d.min(AUTO_BRANCH_MAX + 1) {
         let mut keep = order[..k].to_vec();
         keep.sort_unstable();
-        let mut tc = base.clone();
+        let mut tc = base.config().clone();
         set(&mut tc, keep.clone());
         let mut t = trainer.fork(tc).map_err(fit_err)?;
         t.finish_ingest();
@@ -738,7 +760,13 @@ fn select_prefix(
         .map_err(fit_err)?;
         let loss = t.state().best.as_ref().map_or(f64::INFINITY, |b| b.loss);
         candidates.push((Some(keep.clone()), loss));
-        if loss < best_loss {
+        let losses = t.holdout_losses().map_err(fit_err)?;
+        let (mean, se) = paired_difference(&losses, &incumbent);
+        paired.push((mean, se));
+        // margin 0: the plain comparison of the recorded losses, as before the margin.
+        let better = if margin > 0.0 { mean < -margin * se } else { loss < best_loss };
+        if better {
+            incumbent = losses;
             (best_loss, best, worse) = (loss, Some((keep, t)), 0);
         } else {
             worse += 1;
@@ -747,7 +775,19 @@ fn select_prefix(
             }
         }
     }
-    Ok((best, candidates))
+    Ok((best, candidates, paired))
+}
+
+/// Mean and standard error of `a[j] - b[j]`.
+fn paired_difference(a: &[f64], b: &[f64]) -> (f64, f64) {
+    let n = a.len().min(b.len());
+    if n == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let d: Vec<f64> = a.iter().zip(b).map(|(x, y)| x - y).collect();
+    let mean = d.iter().sum::<f64>() / n as f64;
+    let var = if n > 1 { d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { 0.0 };
+    (mean, (var / n as f64).sqrt())
 }
 
 /// Runs a LUMOS calibration end to end and writes the MLP map to `cfg.base.out`.
@@ -914,21 +954,21 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     // The branch's inputs: an automatic choice trains candidates on the same data; the
     // chosen one (`lead`) becomes member 0 of the map, `trainer` keeps the accounting.
     let (lead, branch) = match &cfg.branch_inputs {
-        BranchInputs::Auto => select_branch_inputs(&trainer, every_steps, progress)?,
+        BranchInputs::Auto => select_branch_inputs(&trainer, cfg.branch_margin, every_steps, progress)?,
         fixed => {
             let mode = if *fixed == BranchInputs::All { "all" } else { "list" };
-            (None, BranchSelection { mode: mode.into(), inputs: trainer.config().branch_inputs.clone(), scores: None, candidates: Vec::new() })
+            (None, BranchSelection { mode: mode.into(), inputs: trainer.config().branch_inputs.clone(), scores: None, candidates: Vec::new(), paired: Vec::new() })
         }
     };
     // Then its outputs, on top of that choice.
     let (lead, outputs) = match &cfg.branch_outputs {
         BranchInputs::Auto => {
-            let (picked, sel) = select_branch_outputs(&trainer, lead.as_ref().unwrap_or(&trainer), every_steps, progress)?;
+            let (picked, sel) = select_branch_outputs(&trainer, lead.as_ref().unwrap_or(&trainer), cfg.branch_margin, every_steps, progress)?;
             (picked.or(lead), sel)
         }
         fixed => {
             let mode = if *fixed == BranchInputs::All { "all" } else { "list" };
-            (lead, OutputSelection { mode: mode.into(), outputs: trainer.config().branch_outputs.clone(), scores: None, candidates: Vec::new() })
+            (lead, OutputSelection { mode: mode.into(), outputs: trainer.config().branch_outputs.clone(), scores: None, candidates: Vec::new(), paired: Vec::new() })
         }
     };
     let head = lead.as_ref().unwrap_or(&trainer);

@@ -116,6 +116,11 @@ pub struct MlpArgs {
     /// components. The others are the linear skip's and the bias's (an affine map).
     #[arg(long, default_value = "all")]
     pub branch_outputs: String,
+    /// [mlp] For `auto` branch choices: a larger set must lower the held-out loss by more
+    /// than this many standard errors of the paired per-sequence difference to be chosen
+    /// (0 = any decrease, as in session 12's runs).
+    #[arg(long, default_value_t = 1.0)]
+    pub branch_margin: f64,
 }
 
 /// `--branch-inputs` as typed; the error is the one line after "invalid --branch-inputs: ".
@@ -216,6 +221,7 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
         retrain: a.retrain,
         ensemble: a.ensemble,
         debias: a.debias,
+        branch_margin: a.branch_margin,
         branch_outputs: parse_branch_inputs(&a.branch_outputs).map_err(|e| anyhow::anyhow!("invalid configuration: --branch-outputs: {e}"))?,
         loss_weights: if a.loss_weights == "noise" { LossWeights::Noise } else { LossWeights::Uniform },
         branch_inputs: parse_branch_inputs(&a.branch_inputs).map_err(|e| anyhow::anyhow!("invalid configuration: --branch-inputs: {e}"))?,
