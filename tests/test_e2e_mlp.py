@@ -218,7 +218,7 @@ def test_branch_inputs_auto_picks_a_prefix_by_held_out_loss_and_masks_the_branch
     r = calibrate_json("--task", "polar-halfcheetah", "--method", "mlp", "--sequences", "40", "--rollouts", "6",
                        "--source-rollouts", "6", "--hidden", "32", "--epochs", "40", "--final-epochs", "40",
                        "--batch-sequences", "10", "--idle-ms", "0", "--device", "cpu", "--verify-rollouts", "16",
-                       "--branch-inputs", "auto", "--debias", "--out", str(out))
+                       "--branch-inputs", "auto", "--debias", "--branch-margin", "1", "--out", str(out))
     assert r["debias"] is True
     b = r["branch_inputs"]
     assert b["mode"] == "auto" and len(b["scores"]) == 17
@@ -272,7 +272,8 @@ def test_branch_outputs_auto_and_list(tmp_path):
     assert r["branch_outputs"] == {"mode": "list", "outputs": [11, 12]}
     assert written(out) == [11, 12]
     out = tmp_path / "auto.json"
-    r = calibrate_json(*common, "--branch-inputs", "11,12", "--branch-outputs", "auto", "--out", str(out))
+    r = calibrate_json(*common, "--branch-inputs", "11,12", "--branch-outputs", "auto", "--branch-margin", "1",
+                       "--out", str(out))
     b = r["branch_outputs"]
     assert b["mode"] == "auto" and len(b["scores"]) == 17
     assert b["candidates"][0][0] is None and len(b["candidates"]) >= 3

@@ -117,9 +117,10 @@ pub struct MlpArgs {
     #[arg(long, default_value = "all")]
     pub branch_outputs: String,
     /// [mlp] For `auto` branch choices: a larger set must lower the held-out loss by more
-    /// than this many standard errors of the paired per-sequence difference to be chosen
-    /// (0 = any decrease, as in session 12's runs).
-    #[arg(long, default_value_t = 1.0)]
+    /// than this many standard errors of the paired per-sequence difference to be chosen.
+    /// 0 (the default, so that every committed command reproduces its maps) takes any
+    /// decrease; 1 is the one-standard-error rule, recommended with --branch-outputs auto.
+    #[arg(long, default_value_t = 0.0)]
     pub branch_margin: f64,
 }
 
