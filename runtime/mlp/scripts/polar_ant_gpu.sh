@@ -1,6 +1,7 @@
 #!/bin/bash
-# Device run (not yet run: the device refused every start in session 12): PolarAnt LUMOS at the
-# paper budget on CUDA with 8 simulator processes, then lumos deploy of each map.
+# Device run (not yet run: the device refused every start in sessions 12 and 13): PolarAnt LUMOS at the
+# paper budget on CUDA with 8 simulator processes, then lumos deploy of each map. Flags as session 13's
+# best PolarHalfCheetah recipe: the branch's inputs and outputs chosen from the data (one-standard-error rule).
 # Payload, carried as the ignored folder .gpu/: .gpu/w/*.whl (mujoco 4.0.1, mujoco-core, iceoryx2 0.10.0,
 # gymnasium 1.4.0 and their pure deps, cp312 manylinux wheels) and .gpu/bin/lumos.gz (the stripped
 # release binary, gzip). The wheels: python3 -m pip download -q --no-deps --only-binary=:all:
@@ -20,7 +21,7 @@ gunzip -c .gpu/bin/lumos.gz > /tmp/bin/lumos && chmod +x /tmp/bin/lumos
 for s in $SEEDS; do
   echo "seed $s $(date +%T)"
   LD_PRELOAD=$TL/libtorch_cuda.so timeout 420 /tmp/bin/lumos calibrate --task polar-ant --method mlp --seed $s --sims 8 \
-    --device cuda --ensemble 5 --branch-inputs auto --debias --epochs $EP --final-epochs $EP --batch-sequences 25 --json \
+    --device cuda --ensemble 5 --branch-inputs auto --branch-outputs auto --branch-margin 1 --epochs $EP --final-epochs $EP --batch-sequences 25 --json \
     --out $OUT/polar-ant_auto_s$s.map.json > $OUT/polar-ant_auto_s$s.report.json 2> $OUT/polar-ant_auto_s$s.err
   echo "calibrate rc $? $(date +%T)"; tail -c 300 $OUT/polar-ant_auto_s$s.err
   timeout 150 /tmp/bin/lumos deploy --task polar-ant --undo $OUT/polar-ant_auto_s$s.map.json --episodes 10 --worlds 10 --wait polite --json \
