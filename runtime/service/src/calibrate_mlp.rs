@@ -141,18 +141,16 @@ pub enum BranchInputs {
 /// The most components `--branch-inputs auto` tries for the branch.
 pub const AUTO_BRANCH_MAX: usize = 16;
 
-/// How the branch outputs were chosen, for the report (as [`BranchSelection`]).
+/// How a branch set was chosen (shared by the inputs' and the outputs' records).
 #[derive(Debug, Clone, Serialize)]
-pub struct OutputSelection {
+pub struct BranchSearch {
     /// `all`, `auto` or `list`.
     pub mode: String,
-    /// The source components the exported map's branch writes (`None` = all).
-    pub outputs: Option<Vec<usize>>,
-    /// Auto: the all-input network's output non-linearity score per component.
+    /// Auto: the all-input network's non-linearity score per component.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub scores: Option<Vec<f64>>,
     /// Auto: the candidates tried, as (components, best held-out loss); the first is
-    /// all of them (the network the inputs' choice kept).
+    /// all of them (for the outputs: the network the inputs' choice kept).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub candidates: Vec<(Option<Vec<usize>>, f64)>,
     /// Auto: per candidate after the first, its paired held-out loss difference to the
@@ -161,24 +159,32 @@ pub struct OutputSelection {
     pub paired: Vec<(f64, f64)>,
 }
 
+impl BranchSearch {
+    /// A set given on the command line (`all` or a list): nothing was searched.
+    fn given(choice: &BranchInputs) -> Self {
+        let mode = if *choice == BranchInputs::All { "all" } else { "list" };
+        BranchSearch { mode: mode.into(), scores: None, candidates: Vec::new(), paired: Vec::new() }
+    }
+}
+
 /// How the branch inputs were chosen, for the report.
 #[derive(Debug, Clone, Serialize)]
 pub struct BranchSelection {
-    /// `all`, `auto` or `list`.
-    pub mode: String,
     /// The components the exported map's branch reads (`None` = all).
     pub inputs: Option<Vec<usize>>,
-    /// Auto: the all-input network's non-linearity score per component.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub scores: Option<Vec<f64>>,
-    /// Auto: the candidates tried, as (components, best held-out loss); the first is
-    /// all of them.
-    #[serde(skip_serializing_if = "Vec::is_empty")]
-    pub candidates: Vec<(Option<Vec<usize>>, f64)>,
-    /// Auto: per candidate after the first, its paired held-out loss difference to the
-    /// incumbent of its turn and that difference's standard error.
-    #[serde(skip_serializing_if = "Vec::is_empty")]
-    pub paired: Vec<(f64, f64)>,
+    /// How they were chosen.
+    #[serde(flatten)]
+    pub search: BranchSearch,
+}
+
+/// How the branch outputs were chosen, for the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct OutputSelection {
+    /// The source components the exported map's branch writes (`None` = all).
+    pub outputs: Option<Vec<usize>>,
+    /// How they were chosen.
+    #[serde(flatten)]
+    pub search: BranchSearch,
 }
 
 impl MlpCalibrateConfig {
@@ -699,7 +705,7 @@ fn select_branch_inputs(trainer: &Trainer, margin: f64, every_steps: u64, progre
     let all_loss = trainer.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-inputs auto: no held-out loss was recorded for the all-input network".into()))?;
     let (best, candidates, paired) = select_prefix(trainer, trainer, &scores, all_loss, "inputs", |tc, keep| tc.branch_inputs = Some(keep), margin, every_steps, progress)?;
     let inputs = best.as_ref().map(|(k, _)| k.clone());
-    Ok((best.map(|(_, t)| t), BranchSelection { mode: "auto".into(), inputs, scores: Some(scores), candidates, paired }))
+    Ok((best.map(|(_, t)| t), BranchSelection { inputs, search: BranchSearch { mode: "auto".into(), scores: Some(scores), candidates, paired } }))
 }
 
 /// `--branch-outputs auto`, after the inputs' choice: `head` is the network that choice
@@ -710,7 +716,7 @@ fn select_branch_outputs(trainer: &Trainer, head: &Trainer, margin: f64, every_s
     let head_loss = head.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-outputs auto: no held-out loss was recorded for the all-output network".into()))?;
     let (best, candidates, paired) = select_prefix(trainer, head, &scores, head_loss, "outputs", |tc, keep| tc.branch_outputs = Some(keep), margin, every_steps, progress)?;
     let outputs = best.as_ref().map(|(k, _)| k.clone());
-    Ok((best.map(|(_, t)| t), OutputSelection { mode: "auto".into(), outputs, scores: Some(scores), candidates, paired }))
+    Ok((best.map(|(_, t)| t), OutputSelection { outputs, search: BranchSearch { mode: "auto".into(), scores: Some(scores), candidates, paired } }))
 }
 
 /// The prefix search of [`BranchInputs::Auto`]: networks under `base`'s settings with
@@ -955,10 +961,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     // chosen one (`lead`) becomes member 0 of the map, `trainer` keeps the accounting.
     let (lead, branch) = match &cfg.branch_inputs {
         BranchInputs::Auto => select_branch_inputs(&trainer, cfg.branch_margin, every_steps, progress)?,
-        fixed => {
-            let mode = if *fixed == BranchInputs::All { "all" } else { "list" };
-            (None, BranchSelection { mode: mode.into(), inputs: trainer.config().branch_inputs.clone(), scores: None, candidates: Vec::new(), paired: Vec::new() })
-        }
+        given => (None, BranchSelection { inputs: trainer.config().branch_inputs.clone(), search: BranchSearch::given(given) }),
     };
     // Then its outputs, on top of that choice.
     let (lead, outputs) = match &cfg.branch_outputs {
@@ -966,10 +969,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
             let (picked, sel) = select_branch_outputs(&trainer, lead.as_ref().unwrap_or(&trainer), cfg.branch_margin, every_steps, progress)?;
             (picked.or(lead), sel)
         }
-        fixed => {
-            let mode = if *fixed == BranchInputs::All { "all" } else { "list" };
-            (lead, OutputSelection { mode: mode.into(), outputs: trainer.config().branch_outputs.clone(), scores: None, candidates: Vec::new(), paired: Vec::new() })
-        }
+        given => (lead, OutputSelection { outputs: trainer.config().branch_outputs.clone(), search: BranchSearch::given(given) }),
     };
     let head = lead.as_ref().unwrap_or(&trainer);
     // Further ensemble members: fresh networks on copies of the same data. Each is a

@@ -11,7 +11,7 @@ use anyhow::Context;
 use lumos_mlp::{Activation, Arch, DeviceChoice, LossForm, LossWeights};
 use lumos_service::actions::ActionPlan;
 use lumos_service::calibrate::{CalibrateConfig, Progress};
-use lumos_service::calibrate_mlp::{calibrate_mlp, BranchInputs, MlpCalibrateConfig, MlpCalibrationReport};
+use lumos_service::calibrate_mlp::{calibrate_mlp, BranchInputs, BranchSearch, MlpCalibrateConfig, MlpCalibrationReport};
 use lumos_service::project::Project;
 
 /// Flags of `--method mlp` (ignored by `--method lin`).
@@ -229,6 +229,15 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
     })
 }
 
+/// A branch set for the table: the components (or `all`), how they were chosen and how
+/// many candidates were tried.
+fn branch_row(set: &Option<Vec<usize>>, search: &BranchSearch) -> String {
+    match set {
+        None => format!("all ({})", search.mode),
+        Some(v) => format!("{v:?} ({}; {} candidates)", search.mode, search.candidates.len()),
+    }
+}
+
 fn print_table(r: &MlpCalibrationReport) {
     let mut rows: Vec<(&str, String)> = vec![
         ("task", format!("{} (source {})", r.task, r.source)),
@@ -246,14 +255,8 @@ fn print_table(r: &MlpCalibrationReport) {
         Some(b) => rows.push(("held out", format!("{} sequences; map {:.4e}; member 0 best {:.4e} at epoch {:.0}, last {:.4e}{}", r.holdout_sequences, r.holdout_loss.unwrap_or(f64::NAN), b.loss, b.epochs, r.holdout_loss_last.unwrap_or(f64::NAN), if r.stopped_early { ", stopped early" } else { "" }))),
         None => rows.push(("held out", "none (the last weights are exported)".into())),
     }
-    rows.push(("branch inputs", match &r.branch_inputs.inputs {
-        None => format!("all ({})", r.branch_inputs.mode),
-        Some(v) => format!("{v:?} ({}; {} candidates)", r.branch_inputs.mode, r.branch_inputs.candidates.len()),
-    }));
-    rows.push(("branch outputs", match &r.branch_outputs.outputs {
-        None => format!("all ({})", r.branch_outputs.mode),
-        Some(v) => format!("{v:?} ({}; {} candidates)", r.branch_outputs.mode, r.branch_outputs.candidates.len()),
-    }));
+    rows.push(("branch inputs", branch_row(&r.branch_inputs.inputs, &r.branch_inputs.search)));
+    rows.push(("branch outputs", branch_row(&r.branch_outputs.outputs, &r.branch_outputs.search)));
     match &r.verification {
         Some(v) => rows.push(("|U - U*| lifted", format!("rms {:.4e}, max {:.4e}, relative rms {:.4} ({} held-out obs, {} truth)", v.rms, v.max_abs, v.relative_rms, v.samples, v.truth))),
         None => rows.push(("|U - U*| lifted", "n/a (no closed-form ground truth)".into())),
