@@ -131,8 +131,9 @@ pub enum BranchInputs {
     /// [`Trainer::nonlinearity_scores`] (outputs: [`Trainer::output_nonlinearity_scores`]);
     /// networks whose branch reads (writes) the top 1, 2, ... are trained on the same
     /// data, and the set with the lowest held-out loss is kept (all components if none
-    /// beats it). Stops after two sets in a row that do not improve, and tries at most
-    /// [`AUTO_BRANCH_MAX`] components.
+    /// beats it; with `branch_margin` > 0 a set must beat the incumbent by that many
+    /// paired standard errors). Stops after two sets in a row that do not improve, and
+    /// tries at most [`AUTO_BRANCH_MAX`] components.
     Auto,
     /// These components (0-based, distinct).
     List(Vec<usize>),

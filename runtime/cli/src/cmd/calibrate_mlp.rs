@@ -112,7 +112,7 @@ pub struct MlpArgs {
     pub loss_weights: String,
     /// [mlp, residual] The source components the non-linear branch writes: `all`, `auto`
     /// (ranked by how non-linearly an all-input network computes them; after the inputs'
-    /// choice, the prefix with the lowest held-out loss wins) or a comma list of 0-based
+    /// choice, the prefix with the lowest held-out loss wins, see --branch-margin) or a comma list of 0-based
     /// components. The others are the linear skip's and the bias's (an affine map).
     #[arg(long, default_value = "all")]
     pub branch_outputs: String,
