@@ -501,7 +501,10 @@ def lumos_polar(doc: Doc) -> None:
     doc.add("Session 13's runs are in `docs/results/mlp/weights_s13/`, from the same script with "
             "`OUT_DIR=docs/results/mlp/weights_s13`: `auto_noise` with `--branch-inputs auto --loss-weights noise`, "
             "`out1112` with `--branch-inputs 11,12 --branch-outputs 11,12` (a fixed list, an experiment that uses the "
-            "task's known polar pair) and `auto_out` with `--branch-inputs auto --branch-outputs auto` (chosen from the data).")
+            "task's known polar pair), `auto_out` with `--branch-inputs auto --branch-outputs auto` (chosen from the data; "
+            "`auto_out_1000x5` adds `--sequences 1000 --rollouts 5`) and `auto_out_m1` with `--branch-inputs auto "
+            "--branch-outputs auto --branch-margin 1` (`auto_out_m1_1000x5` the same with 1000 x 5). Runs with fewer than "
+            "three seeds were stopped to free the cores (docs/MLP.md, session 13).")
 
 
 def main(argv: list[str] | None = None) -> None:
