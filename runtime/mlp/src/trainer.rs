@@ -260,6 +260,14 @@ fn branch_mask(d_t: usize, keep: &[usize], device: Device) -> Tensor {
     Tensor::from_slice(&m).to_device(device).view([1, d_t as i64])
 }
 
+/// The gradient masks of `cfg`'s branch: its inputs `[1, d_t]` and outputs `[d_s, 1]`.
+fn branch_masks(cfg: &TrainerConfig, device: Device) -> (Option<Tensor>, Option<Tensor>) {
+    (
+        cfg.branch_inputs.as_ref().map(|k| branch_mask(cfg.d_t, k, device)),
+        cfg.branch_outputs.as_ref().map(|k| branch_mask(cfg.d_s, k, device).view([cfg.d_s as i64, 1])),
+    )
+}
+
 /// Shapes of the parameter tensors: `[w0, b0, w1, b1, ...]`, then the skip matrix
 /// `[d_s, d_t]` in the residual architecture.
 pub(crate) fn param_shapes(cfg: &TrainerConfig) -> Vec<Vec<i64>> {
@@ -323,13 +331,14 @@ impl Trainer {
         let (s, h, ds) = (cfg.sequences, cfg.horizon, cfg.d_s);
         let psi = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
         let src_step = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
+        let (branch_mask, output_mask) = branch_masks(&cfg, device);
         Ok(Self {
             src_step,
             holdout: holdout_mask(&cfg),
             best_params: None,
             extrapolation: std::cell::RefCell::new(None),
-            branch_mask: cfg.branch_inputs.as_ref().map(|k| branch_mask(cfg.d_t, k, device)),
-            output_mask: cfg.branch_outputs.as_ref().map(|k| branch_mask(cfg.d_s, k, device).view([cfg.d_s as i64, 1])),
+            branch_mask,
+            output_mask,
             step_weights: std::cell::RefCell::new(None),
             src_sum: vec![0.0; s * h * ds],
             src_sumsq: vec![0.0; s * h * ds],
@@ -386,8 +395,7 @@ impl Trainer {
         let src_step = Tensor::f_zeros([s as i64, h as i64, ds as i64], (Kind::Float, device))?;
         let norm_t = norms.as_ref().map(|n| norm_tensors(n, device));
         let holdout = holdout_mask(&cfg);
-        let mask = cfg.branch_inputs.as_ref().map(|k| branch_mask(cfg.d_t, k, device));
-        let output_mask = cfg.branch_outputs.as_ref().map(|k| branch_mask(cfg.d_s, k, device).view([cfg.d_s as i64, 1]));
+        let (branch_mask, output_mask) = branch_masks(&cfg, device);
         let mut t = Self {
             cfg,
             device,
@@ -408,7 +416,7 @@ impl Trainer {
             holdout,
             best_params,
             extrapolation: std::cell::RefCell::new(None),
-            branch_mask: mask,
+            branch_mask,
             output_mask,
             step_weights: std::cell::RefCell::new(None),
         };
@@ -620,13 +628,8 @@ impl Trainer {
     /// The smallest and largest per-step loss weight (`None` for uniform weights or
     /// before the source statistics allow them).
     pub fn loss_weight_range(&self) -> Option<(f64, f64)> {
-        if self.cfg.loss_weights != LossWeights::Noise {
-            return None;
-        }
-        let w = self.noise_weight_values().ok()?;
-        let lo = w.iter().copied().fold(f32::INFINITY, f32::min);
-        let hi = w.iter().copied().fold(0.0f32, f32::max);
-        Some((f64::from(lo), f64::from(hi)))
+        let w = self.noise_weights().ok()??;
+        Some((w.min().double_value(&[]), w.max().double_value(&[])))
     }
 
     /// `psi^S` of `job`, row-major `horizon x d_s` (rows `h = 1..=H`).

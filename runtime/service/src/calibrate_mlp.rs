@@ -139,6 +139,21 @@ pub enum BranchInputs {
     List(Vec<usize>),
 }
 
+impl BranchInputs {
+    /// A given list, sorted (`None` for `All` and `Auto`: the trainer starts with every
+    /// component either way).
+    fn listed(&self) -> Option<Vec<usize>> {
+        match self {
+            BranchInputs::List(l) => {
+                let mut l = l.clone();
+                l.sort_unstable();
+                Some(l)
+            }
+            _ => None,
+        }
+    }
+}
+
 /// The most components `--branch-inputs auto` tries for the branch.
 pub const AUTO_BRANCH_MAX: usize = 16;
 
@@ -685,16 +700,8 @@ fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usi
     tc.extrapolate = cfg.extrapolate;
     tc.debias = cfg.debias;
     tc.loss_weights = cfg.loss_weights;
-    if let BranchInputs::List(l) = &cfg.branch_outputs {
-        let mut l = l.clone();
-        l.sort_unstable();
-        tc.branch_outputs = Some(l);
-    }
-    if let BranchInputs::List(l) = &cfg.branch_inputs {
-        let mut l = l.clone();
-        l.sort_unstable();
-        tc.branch_inputs = Some(l);
-    }
+    tc.branch_outputs = cfg.branch_outputs.listed();
+    tc.branch_inputs = cfg.branch_inputs.listed();
     tc
 }
 
