@@ -2,6 +2,9 @@
 that run_design_compare.sh wrote (docs/DESIGN_ACTIONS.md, session 11).
 
     python3 docs/results/design/design_table.py rotated-halfcheetah
+    python3 docs/results/design/design_table.py rotated-ant noise-ridgetwin   (session 14: the Ants' fit)
+
+The second argument is the fit's name suffix (default `noise`, i.e. `--weights noise`).
 """
 import glob
 import json
@@ -11,10 +14,11 @@ import sys
 from pathlib import Path
 
 task = sys.argv[1] if len(sys.argv) > 1 else "rotated-halfcheetah"
+suffix = sys.argv[2] if len(sys.argv) > 2 else "noise"
 here = Path(__file__).resolve().parent / task
 rows: dict = {}
-for f in sorted(glob.glob(str(here / "*-noise-r*-s*.calibrate.json"))):
-    m = re.match(r".*/(.+)-noise-r(\d+)-s(\d+)\.calibrate\.json", f)
+for f in sorted(glob.glob(str(here / f"*-{suffix}-r*-s*.calibrate.json"))):
+    m = re.match(rf".*/(.+)-{re.escape(suffix)}-r(\d+)-s(\d+)\.calibrate\.json", f)
     name, seed = m.group(1), int(m.group(3))
     dep = Path(f.replace(".calibrate.json", ".deploy.json"))
     if not dep.exists() or dep.stat().st_size == 0:

@@ -3,7 +3,8 @@
 # budgets, then deploy pi_S o U^ on the target (10 episodes, 10 worlds, seed 0).
 # Usage: bash docs/results/design/run_design_compare.sh TASK HORIZON SEQUENCES "R1 R2 ..." "SEEDS" [SOURCE_ROLLOUTS] [DESIGN_BUDGET]
 # Env: ACTIONS (default "design random source"), DESIGN_CRITERION (default min-eig),
-# WEIGHTS (default uniform; noise adds --weights noise and the suffix -noise to the name).
+# WEIGHTS (default uniform; noise adds --weights noise and the suffix -noise to the name),
+# RIDGE (default none; e.g. twin adds --ridge twin and the suffix -ridge<R>: the Ants' fit).
 # Writes docs/results/design/<task>/<name>-r<R>-s<seed>.{calibrate,deploy}.json, name =
 # random | source | design-<criterion>, then -noise with WEIGHTS=noise
 set -euo pipefail
@@ -17,12 +18,14 @@ for seed in $SEEDS; do
   for actions in ${ACTIONS:-design random source}; do
     name=$actions; [ "$actions" = design ] && name=design-$CRIT
     [ "$WEIGHTS" = uniform ] || name=$name-$WEIGHTS
+    [ -z "${RIDGE:-}" ] || name=$name-ridge$RIDGE
     for r in $BUDGETS; do
       base=$OUT/$name-r$r-s$seed
       [ -s "$base.deploy.json" ] && continue
       extra=()
       [ "$actions" = design ] && extra=(--design-budget "$DB" --design-criterion "$CRIT")
       extra+=(--weights "$WEIGHTS")
+      [ -z "${RIDGE:-}" ] || extra+=(--ridge "$RIDGE")
       map=/tmp/design-maps/$TASK-$name-r$r-s$seed.json
       nice -n 5 "$BIN" calibrate --task "$TASK" --actions "$actions" --rollouts "$r" \
         --source-rollouts "$SRC" --horizon "$H" --sequences "$SEQ" --seed "$seed" "${extra[@]}" \
