@@ -59,11 +59,28 @@ def test_design_beats_random_on_the_target_design_under_the_same_cap(tmp_path):
     (["--actions", "design", "--design-rollouts", "0"], "--design-rollouts must be in 1..=100000"),
     (["--actions", "design", "--design-secs", "0"], "--design-secs must be in (0, 86400]"),
     (["--design-budget", "100"], "--design-* settings need --actions design"),
+    (["--actions", "design", "--design-criterion", "snr-logdet", "--design-rollouts", "1"],
+     "--design-criterion snr-logdet estimates noise from the spread over rollouts"),
     (["--actions", "design", "--method", "mlp", "--rollouts", "2"], "--actions design is for --method lin"),
 ])
 def test_bad_design_flags(flags, needle):
     line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", *flags))
     assert needle in line, line
+
+
+@pytest.mark.parametrize("criterion", ["snr", "snr-logdet"])
+def test_noise_criteria_measure_the_rollout_spread_and_improve_on_random(tmp_path, criterion):
+    # snr scores the worst signal-to-noise direction, snr-logdet sums ln(1 + g) over all of
+    # them; both need the per-rollout spread of each candidate's source sums.
+    r = calibrate_json(*BUDGET, "--actions", "design", "--design-criterion", criterion,
+                       "--design-budget", "400", "--design-population", "8", "--design-rollouts", "4",
+                       "--weights", "noise", "--out", str(tmp_path / "n.json"))
+    d = r["design"]
+    assert d["criterion"] == criterion and d["target_samples"] == 0
+    assert d["designed"]["rank"] == d["random"]["rank"] == 9
+    assert d["designed"]["value"] >= d["random"]["value"] and d["designed"]["value"] > 0, d
+    assert r["target_samples"] == 200 * 40
+    assert_balanced(r)
 
 
 def test_bad_design_criterion_in_a_config_file(tmp_path):

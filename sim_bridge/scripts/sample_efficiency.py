@@ -333,7 +333,7 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--sims", type=int, default=1)
     r.add_argument("--actions", default="random", choices=["random", "extreme", "mixed", "source", "design"],
                    help="lumos calibrate --actions (give each plan its own --out)")
-    r.add_argument("--design-criterion", choices=["min-eig", "logdet", "snr", "policy"],
+    r.add_argument("--design-criterion", choices=["min-eig", "logdet", "snr", "snr-logdet", "policy"],
                    help="lumos calibrate --design-criterion (with --actions design)")
     r.add_argument("--design-budget", type=int, help="lumos calibrate --design-budget (source rollouts)")
     r.add_argument("--threads", type=int, default=0, help="MuJoCo threads per simulator (0: lumos default)")

@@ -19,6 +19,8 @@ here = Path(__file__).resolve().parent / task
 rows: dict = {}
 for f in sorted(glob.glob(str(here / f"*-{suffix}-r*-s*.calibrate.json"))):
     m = re.match(rf".*/(.+)-{re.escape(suffix)}-r(\d+)-s(\d+)\.calibrate\.json", f)
+    if m is None:  # another fit's file, e.g. `-noise-ridgetwin-` under the suffix `noise`
+        continue
     name, seed = m.group(1), int(m.group(3))
     dep = Path(f.replace(".calibrate.json", ".deploy.json"))
     if not dep.exists() or dep.stat().st_size == 0:

@@ -27,7 +27,7 @@
 use std::time::Instant;
 
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
-use lumos_stats::criterion::{moment_from_mean_var, policy_score, score, snr_score, Criterion, Score};
+use lumos_stats::criterion::{moment_from_mean_var, policy_score, score, snr_logdet_score, snr_score, Criterion, Score};
 use lumos_stats::fit::Equations;
 use lumos_wire::Role;
 use rand::{Rng, SeedableRng};
@@ -88,8 +88,8 @@ impl DesignConfig {
         if !(1..=100_000).contains(&self.rollouts_per_candidate) {
             return bad(format!("--design-rollouts must be in 1..=100000, got {}", self.rollouts_per_candidate));
         }
-        if self.criterion == Criterion::Snr && self.rollouts_per_candidate < 2 {
-            return bad("--design-criterion snr estimates noise from the spread over rollouts: --design-rollouts must be at least 2".into());
+        if self.criterion.needs_noise() && self.rollouts_per_candidate < 2 {
+            return bad(format!("--design-criterion {} estimates noise from the spread over rollouts: --design-rollouts must be at least 2", self.criterion.name()));
         }
         if let Some(s) = self.budget_secs {
             if !(s > 0.0 && s <= 86_400.0) {
@@ -266,13 +266,13 @@ impl ChunkSink for SourceSink {
 }
 
 /// What the search knows of one evaluated candidate: its mean source feature sums
-/// (`horizon x d_s`) and, for [`Criterion::Snr`], `sum_h Cov_h` of its per-rollout sums
+/// (`horizon x d_s`) and, for the noise criteria ([`Criterion::needs_noise`]), `sum_h Cov_h` of its per-rollout sums
 /// (`d_s x d_s`).
 #[derive(Clone)]
 pub struct Evaluated {
     /// Mean feature sums, row-major `horizon x d_s`.
     pub sums: Vec<f64>,
-    /// `sum_h Cov_h(psi)`, row-major `d_s x d_s` (Snr only).
+    /// `sum_h Cov_h(psi)`, row-major `d_s x d_s` (the noise criteria only).
     pub noise: Option<Vec<f64>>,
 }
 
@@ -301,10 +301,11 @@ pub fn stack_score(chosen: &[Evaluated], extra: Option<&Evaluated>, d_s: usize, 
         }
     }
     let rcond = lumos_stats::fit::LinFitOptions::default().rcond;
-    if criterion == Criterion::Snr {
+    if criterion.needs_noise() {
         let rows = eq.rows().max(1) as f64;
         omega.iter_mut().for_each(|v| *v /= rows);
-        return snr_score(&eq, &omega, rcond).map_err(fit_err);
+        let scored = if criterion == Criterion::Snr { snr_score(&eq, &omega, rcond) } else { snr_logdet_score(&eq, &omega, rcond) };
+        return scored.map_err(fit_err);
     }
     if criterion == Criterion::Policy {
         let Some(c) = moment else {
@@ -386,7 +387,7 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
     let act = low.len();
     let len = horizon * act;
     let crit = cfg.criterion;
-    let mut ev = Evaluator { session, progress: DesignProgress(progress), horizon, rollouts: cfg.rollouts_per_candidate, snr: cfg.criterion == Criterion::Snr, next_rollout: DESIGN_ROLLOUT_BASE, spent_rollouts: 0, spent_samples: 0, dead: Vec::new() };
+    let mut ev = Evaluator { session, progress: DesignProgress(progress), horizon, rollouts: cfg.rollouts_per_candidate, snr: cfg.criterion.needs_noise(), next_rollout: DESIGN_ROLLOUT_BASE, spent_rollouts: 0, spent_samples: 0, dead: Vec::new() };
 
     // The baseline: the very sequences `--actions random` would use with this seed.
     let random = random_sequences(seed, count, horizon, &low, &high);

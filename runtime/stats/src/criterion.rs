@@ -16,6 +16,13 @@
 //!   chaotic motion raises `Omega` with it and gains nothing. This ratio is also invariant
 //!   under any invertible linear change of state coordinates (both matrices transform by
 //!   the same `G`), so its value on the source is exactly its value on the target.
+//! * [`Criterion::SnrLogDet`] (noise-aware Bayesian D-optimal, [`snr_logdet_score`]):
+//!   `sum_i ln(1 + g_i)` over the same generalised eigenvalues `g_i`. `Snr` scores the
+//!   worst direction only; where a task has directions that no sequence lifts above the
+//!   noise (the Ant's contact forces), `Snr` spends the whole search on them, and a fit
+//!   with a ridge then discards them anyway. Here a direction below the noise adds
+//!   about `g_i` (nearly nothing) and one above it `ln g_i`, so the search improves the
+//!   directions the fit can use. Invariant under a change of coordinates like `Snr`.
 //! * [`Criterion::Policy`] (I-optimal at the policy's states, [`policy_score`]):
 //!   `1 / tr(C Sigma^+)`, with `C` the second moment of `(phi_S, 1)` over the states the
 //!   source policy visits. With noise of variance `sigma_i^2` on the fitted sums, row `i`
@@ -51,6 +58,9 @@ pub enum Criterion {
     /// `lambda_min(Omega^{-1/2} Sigma Omega^{-1/2})`: the worst direction's signal to
     /// per-rollout noise (needs the rows' noise covariance, see [`snr_score`]).
     Snr,
+    /// `sum_i ln(1 + g_i)` over the generalised eigenvalues `g_i` of `(Sigma, Omega)` on
+    /// the identified directions (needs the rows' noise, see [`snr_logdet_score`]).
+    SnrLogDet,
     /// `1 / tr(C Sigma^+)`: the inverse mean prediction variance at the source policy's
     /// states (needs their second moment `C`, see [`policy_score`]).
     Policy,
@@ -63,6 +73,7 @@ impl Criterion {
             Criterion::MinEig => "min-eig",
             Criterion::LogDet => "logdet",
             Criterion::Snr => "snr",
+            Criterion::SnrLogDet => "snr-logdet",
             Criterion::Policy => "policy",
         }
     }
@@ -73,9 +84,16 @@ impl Criterion {
             "min-eig" => Some(Criterion::MinEig),
             "logdet" => Some(Criterion::LogDet),
             "snr" => Some(Criterion::Snr),
+            "snr-logdet" => Some(Criterion::SnrLogDet),
             "policy" => Some(Criterion::Policy),
             _ => None,
         }
+    }
+
+    /// Whether the criterion weighs the rows' per-rollout noise (the search then measures
+    /// it from the spread of each candidate's rollouts).
+    pub fn needs_noise(self) -> bool {
+        matches!(self, Criterion::Snr | Criterion::SnrLogDet)
     }
 }
 
@@ -117,13 +135,14 @@ impl Score {
 
 /// Scores the stacked equations' design matrix with `criterion`, counting singular values
 /// `<= rcond * s_max` as zero (use the fit's `rcond`, default `1e-10`).
-/// [`Criterion::Snr`] needs the rows' noise: use [`snr_score`]; [`Criterion::Policy`]
-/// needs the policy's second moment: use [`policy_score`].
+/// [`Criterion::Snr`] and [`Criterion::SnrLogDet`] need the rows' noise: use
+/// [`snr_score`] / [`snr_logdet_score`]; [`Criterion::Policy`] needs the policy's second
+/// moment: use [`policy_score`].
 pub fn score(eq: &Equations, criterion: Criterion, rcond: f64) -> Result<Score, FitError> {
     let x = design(eq, rcond)?;
     let p = x.ncols();
-    if criterion == Criterion::Snr {
-        return Err(FitError::Length { what: "noise covariance (snr needs snr_score)", expected: p * p, got: 0 });
+    if criterion.needs_noise() {
+        return Err(FitError::Length { what: "noise covariance (snr and snr-logdet need snr_score / snr_logdet_score)", expected: p * p, got: 0 });
     }
     if criterion == Criterion::Policy {
         return Err(FitError::Length { what: "policy second moment (policy needs policy_score)", expected: p * p, got: 0 });
@@ -163,6 +182,8 @@ pub fn score_singular_values(s: &[f64], n: usize, p: usize, criterion: Criterion
         match criterion {
             // Snr without noise: the noise-free limit, which is lambda_min.
             Criterion::MinEig | Criterion::Snr => lambda(s[rank - 1]),
+            // SnrLogDet without noise (Omega = I): ln det(I + Sigma) on the identified directions.
+            Criterion::SnrLogDet => s[..rank].iter().map(|&v| lambda(v).ln_1p()).sum(),
             Criterion::LogDet => s[..rank].iter().map(|&v| lambda(v).ln()).sum(),
             // Policy without its moment: C = I, the A-optimal 1 / tr(Sigma^+).
             Criterion::Policy => 1.0 / s[..rank].iter().map(|&v| 1.0 / lambda(v)).sum::<f64>(),
@@ -193,6 +214,28 @@ fn check_square(what: &'static str, m: &[f64], p: usize) -> Result<(), FitError>
 /// singular: they count as well identified, not infinitely so. `rank` and `lambda_min` /
 /// `lambda_max` are those of `Sigma`, as in [`score`], so scores stay comparable by rank.
 pub fn snr_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, FitError> {
+    let (base, ev) = generalised_eigenvalues(eq, noise, rcond)?;
+    let value = ev.first().copied().unwrap_or(f64::NEG_INFINITY);
+    Ok(Score { value, ..base })
+}
+
+/// [`Criterion::SnrLogDet`]: `sum_i ln(1 + g_i)` over the generalised eigenvalues `g_i` of
+/// `(Sigma, Omega)` that [`snr_score`] takes the smallest of, with the same `Omega` floor
+/// and the same identified directions (`-inf` when none is identified).
+///
+/// It is the Bayesian D-optimal criterion in noise-whitened coordinates: `ln det(I +
+/// Omega^{-1/2} Sigma Omega^{-1/2})`. A direction whose signal is far below one rollout's
+/// noise adds about `g_i`, one far above it `ln g_i`, so, unlike the worst-direction
+/// [`snr_score`], no single unliftable direction decides the score.
+pub fn snr_logdet_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, FitError> {
+    let (base, ev) = generalised_eigenvalues(eq, noise, rcond)?;
+    let value = if ev.is_empty() { f64::NEG_INFINITY } else { ev.iter().map(|g| g.max(0.0).ln_1p()).sum() };
+    Ok(Score { value, ..base })
+}
+
+/// The base score of `Sigma` and the generalised eigenvalues of `(Sigma, Omega)` on its
+/// identified directions, ascending.
+fn generalised_eigenvalues(eq: &Equations, noise: &[f64], rcond: f64) -> Result<(Score, Vec<f64>), FitError> {
     let x = design(eq, rcond)?;
     let (n, p) = (x.nrows(), x.ncols());
     check_square("noise", noise, p)?;
@@ -209,10 +252,9 @@ pub fn snr_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, Fit
     let c = w.transpose() * sigma.as_ref() * w.as_ref();
     let c = Mat::<f64>::from_fn(p, p, |i, j| 0.5 * (c[(i, j)] + c[(j, i)]));
     let ev = c.self_adjoint_eigenvalues(faer::Side::Lower).map_err(|_| FitError::SvdNoConvergence { rows: p, cols: p })?;
-    // Sorted ascending; a rank-deficient Sigma scores its first identified direction.
+    // Sorted ascending; a rank-deficient Sigma's first p - rank are its unidentified directions.
     let skip = p - base.rank.min(p);
-    let value = ev.get(skip).copied().unwrap_or(f64::NEG_INFINITY);
-    Ok(Score { value, ..base })
+    Ok((base, ev.get(skip..).map(<[f64]>::to_vec).unwrap_or_default()))
 }
 
 /// [`Criterion::Policy`]: `1 / tr(C Sigma^+)` with `Sigma = X^T X / N` of `eq` and `moment`

@@ -62,10 +62,11 @@ pub struct Args {
     #[arg(long, value_parser = ActionPlan::ALL.map(ActionPlan::name))]
     actions: Option<String>,
     /// [design] What the search maximises: `min-eig` (λ_min of Σ), `logdet` (ln det Σ),
-    /// `snr` (λ_min of Σ against the per-rollout noise of the feature sums) or `policy`
-    /// (1 / tr(C Σ⁺), C the second moment of the source policy's states from its
-    /// models/<source>/obs_norm.json) [default: min-eig].
-    #[arg(long, value_parser = ["min-eig", "logdet", "snr", "policy"])]
+    /// `snr` (λ_min of Σ against the per-rollout noise of the feature sums), `snr-logdet`
+    /// (Σ ln(1 + g) over those signal-to-noise eigenvalues g: no one direction below the
+    /// noise decides) or `policy` (1 / tr(C Σ⁺), C the second moment of the source policy's
+    /// states from its models/<source>/obs_norm.json) [default: min-eig].
+    #[arg(long, value_parser = ["min-eig", "logdet", "snr", "snr-logdet", "policy"])]
     design_criterion: Option<String>,
     /// [design] Source rollouts the search may spend [default: 4096]; no target sample is spent.
     #[arg(long)]
@@ -381,7 +382,7 @@ fn design_config(args: &Args, file: &DesignFile, actions: ActionPlan) -> anyhow:
     let d = DesignConfig::default();
     let criterion = match args.design_criterion.clone().or(file.design_criterion.clone()) {
         None => d.criterion,
-        Some(c) => Criterion::parse(&c).ok_or_else(|| anyhow::anyhow!("config: field `design_criterion` must be \"min-eig\", \"logdet\", \"snr\" or \"policy\", got \"{c}\""))?,
+        Some(c) => Criterion::parse(&c).ok_or_else(|| anyhow::anyhow!("config: field `design_criterion` must be \"min-eig\", \"logdet\", \"snr\", \"snr-logdet\" or \"policy\", got \"{c}\""))?,
     };
     Ok(DesignConfig {
         criterion,

@@ -1,5 +1,5 @@
 use super::util::Rng;
-use crate::criterion::{score, snr_score, Criterion};
+use crate::criterion::{score, snr_logdet_score, snr_score, Criterion};
 use crate::fit::{fit_lin, Equations, FitError, LinFitOptions};
 
 /// Equations whose design matrix is exactly `x` (rows of `d_t`), one job, no bias column.
@@ -184,4 +184,47 @@ fn policy_score_by_hand_and_invariant_under_a_change_of_coordinates() {
     assert!((before.value - after.value).abs() < 1e-9 * before.value, "{before:?} vs {after:?}");
     assert!(moment_from_mean_var(&mean, &[0.5, -1.0], false).is_err());
     assert!(moment_from_mean_var(&mean, &[0.5], false).is_err());
+}
+
+#[test]
+fn snr_logdet_sums_ln_1p_of_the_generalised_eigenvalues_and_ignores_a_direction_below_the_noise() {
+    // Sigma = diag(0.5, 4.5), Omega = diag(0.25, 9): generalised eigenvalues 2 and 0.5.
+    let eq = equations_of(&[1.0, 0.0, 0.0, 3.0], 2);
+    let s = snr_logdet_score(&eq, &[0.25, 0.0, 0.0, 9.0], 1e-10).unwrap();
+    assert!((s.value - (3.0f64.ln() + 1.5f64.ln())).abs() < 1e-12, "{s:?}");
+    assert_eq!(s.rank, 2);
+    assert!((snr_score(&eq, &[0.25, 0.0, 0.0, 9.0], 1e-10).unwrap().value - 0.5).abs() < 1e-12);
+
+    // Two designs that differ only in a direction far below its noise (g = 1e-6 vs 4e-6):
+    // snr (the worst direction) prefers the second by 4x, snr-logdet sees ~3e-6 of
+    // difference, while a 2x gain in the well-excited direction dominates it.
+    let omega = [1.0, 0.0, 0.0, 1.0];
+    let a = equations_of(&[4.0, 0.0, 0.0, 1e-3 * 2f64.sqrt()], 2); // g = (8, 1e-6)
+    let b = equations_of(&[4.0, 0.0, 0.0, 2e-3 * 2f64.sqrt()], 2); // g = (8, 4e-6)
+    let c = equations_of(&[4.0 * 2f64.sqrt(), 0.0, 0.0, 1e-3 * 2f64.sqrt()], 2); // g = (16, 1e-6)
+    let (sa, sb, sc) = (snr_score(&a, &omega, 1e-10).unwrap(), snr_score(&b, &omega, 1e-10).unwrap(), snr_score(&c, &omega, 1e-10).unwrap());
+    assert!((sb.value / sa.value - 4.0).abs() < 1e-6 && (sc.value / sa.value - 1.0).abs() < 1e-6, "{sa:?} {sb:?} {sc:?}");
+    let (la, lb, lc) = (snr_logdet_score(&a, &omega, 1e-10).unwrap(), snr_logdet_score(&b, &omega, 1e-10).unwrap(), snr_logdet_score(&c, &omega, 1e-10).unwrap());
+    assert!((lb.value - la.value - 3e-6).abs() < 1e-9, "{la:?} {lb:?}");
+    assert!((lc.value - la.value - (17.0f64 / 9.0).ln()).abs() < 1e-9, "{la:?} {lc:?}");
+
+    // Invariant under X -> X G^T, Omega -> G Omega G^T, like snr.
+    let mut rng = Rng::new(11);
+    let x = rng.sym_vec(12 * 3);
+    let l = rng.sym_vec(9);
+    let mut om = [0.0; 9];
+    for i in 0..3 {
+        for j in 0..3 {
+            om[i * 3 + j] = (0..3).map(|k| l[i * 3 + k] * l[j * 3 + k]).sum::<f64>() + if i == j { 0.1 } else { 0.0 };
+        }
+    }
+    let g = rng.sym_vec(9);
+    let before = snr_logdet_score(&equations_of(&x, 3), &om, 1e-10).unwrap();
+    let after = snr_logdet_score(&equations_of(&rows_times_gt(&x, &g), 3), &congruence(&g, &om), 1e-10).unwrap();
+    assert!((before.value - after.value).abs() < 1e-9 * before.value.abs().max(1.0), "{before:?} vs {after:?}");
+    // Without noise it is refused by `score`, as snr is.
+    assert!(score(&equations_of(&x, 3), Criterion::SnrLogDet, 1e-10).is_err());
+    assert_eq!(Criterion::parse("snr-logdet"), Some(Criterion::SnrLogDet));
+    assert_eq!(Criterion::SnrLogDet.name(), "snr-logdet");
+    assert!(Criterion::SnrLogDet.needs_noise() && Criterion::Snr.needs_noise() && !Criterion::Policy.needs_noise());
 }
