@@ -120,6 +120,18 @@ fn congruence(g: &[f64], m: &[f64]) -> Vec<f64> {
     (0..9).map(|ij| (ij / 3, ij % 3)).map(|(i, j)| (0..9).map(|ab| g[i * 3 + ab / 3] * m[ab] * g[j * 3 + ab % 3]).sum()).collect()
 }
 
+/// A seeded positive definite 3 x 3 noise covariance, `L L^T + 0.1 I`, row-major.
+fn seeded_covariance(rng: &mut Rng) -> [f64; 9] {
+    let l = rng.sym_vec(9);
+    let mut omega = [0.0; 9];
+    for i in 0..3 {
+        for j in 0..3 {
+            omega[i * 3 + j] = (0..3).map(|k| l[i * 3 + k] * l[j * 3 + k]).sum::<f64>() + if i == j { 0.1 } else { 0.0 };
+        }
+    }
+    omega
+}
+
 #[test]
 fn snr_is_the_generalised_eigenvalue_and_invariant_under_a_change_of_coordinates() {
     // Sigma = diag(0.5, 4.5) (as above), Omega = diag(0.25, 9): ratios 2 and 0.5.
@@ -131,13 +143,7 @@ fn snr_is_the_generalised_eigenvalue_and_invariant_under_a_change_of_coordinates
     // Seeded: X -> X G^T and Omega -> G Omega G^T leave the value unchanged.
     let mut rng = Rng::new(7);
     let x = rng.sym_vec(12 * 3);
-    let l = rng.sym_vec(9);
-    let mut omega = [0.0; 9];
-    for i in 0..3 {
-        for j in 0..3 {
-            omega[i * 3 + j] = (0..3).map(|k| l[i * 3 + k] * l[j * 3 + k]).sum::<f64>() + if i == j { 0.1 } else { 0.0 };
-        }
-    }
+    let omega = seeded_covariance(&mut rng);
     let g = rng.sym_vec(9);
     let (xg, og) = (rows_times_gt(&x, &g), congruence(&g, &omega));
     let before = snr_score(&equations_of(&x, 3), &omega, 1e-10).unwrap();
@@ -211,13 +217,7 @@ fn snr_logdet_sums_ln_1p_of_the_generalised_eigenvalues_and_ignores_a_direction_
     // Invariant under X -> X G^T, Omega -> G Omega G^T, like snr.
     let mut rng = Rng::new(11);
     let x = rng.sym_vec(12 * 3);
-    let l = rng.sym_vec(9);
-    let mut om = [0.0; 9];
-    for i in 0..3 {
-        for j in 0..3 {
-            om[i * 3 + j] = (0..3).map(|k| l[i * 3 + k] * l[j * 3 + k]).sum::<f64>() + if i == j { 0.1 } else { 0.0 };
-        }
-    }
+    let om = seeded_covariance(&mut rng);
     let g = rng.sym_vec(9);
     let before = snr_logdet_score(&equations_of(&x, 3), &om, 1e-10).unwrap();
     let after = snr_logdet_score(&equations_of(&rows_times_gt(&x, &g), 3), &congruence(&g, &om), 1e-10).unwrap();
