@@ -23,6 +23,7 @@
 //!   with a ridge then discards them anyway. Here a direction below the noise adds
 //!   about `g_i` (nearly nothing) and one above it `ln g_i`, so the search improves the
 //!   directions the fit can use. Invariant under a change of coordinates like `Snr`.
+//!   Measured on RotatedAnt it deploys no better than `Snr` (docs/DESIGN_ACTIONS.md).
 //! * [`Criterion::Policy`] (I-optimal at the policy's states, [`policy_score`]):
 //!   `1 / tr(C Sigma^+)`, with `C` the second moment of `(phi_S, 1)` over the states the
 //!   source policy visits. With noise of variance `sigma_i^2` on the fitted sums, row `i`
