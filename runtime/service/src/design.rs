@@ -27,7 +27,7 @@
 use std::time::Instant;
 
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
-use lumos_stats::criterion::{moment_from_mean_var, policy_score, score, snr_logdet_score, snr_score, Criterion, Score};
+use lumos_stats::criterion::{moment_from_mean_var, noise_score, policy_score, score, Criterion, Score};
 use lumos_stats::fit::Equations;
 use lumos_wire::Role;
 use rand::{Rng, SeedableRng};
@@ -202,7 +202,7 @@ impl Noise {
 }
 
 /// Per-candidate source statistics of one evaluation round; with `noise`, also the
-/// spread of the per-rollout feature sums that [`Criterion::Snr`] weighs against.
+/// spread of the per-rollout feature sums that the noise criteria ([`Criterion::needs_noise`]) weigh against.
 struct SourceSink {
     acc: Vec<StepAccumulator>,
     noise: Option<Vec<Noise>>,
@@ -304,8 +304,7 @@ pub fn stack_score(chosen: &[Evaluated], extra: Option<&Evaluated>, d_s: usize, 
     if criterion.needs_noise() {
         let rows = eq.rows().max(1) as f64;
         omega.iter_mut().for_each(|v| *v /= rows);
-        let scored = if criterion == Criterion::Snr { snr_score(&eq, &omega, rcond) } else { snr_logdet_score(&eq, &omega, rcond) };
-        return scored.map_err(fit_err);
+        return noise_score(&eq, criterion, &omega, rcond).map_err(fit_err);
     }
     if criterion == Criterion::Policy {
         let Some(c) = moment else {
@@ -321,7 +320,7 @@ struct Evaluator<'s, 'p> {
     progress: DesignProgress<'p>,
     horizon: usize,
     rollouts: u64,
-    snr: bool,
+    noise: bool,
     next_rollout: u64,
     spent_rollouts: u64,
     spent_samples: u64,
@@ -344,7 +343,7 @@ impl Evaluator<'_, '_> {
         // Fresh initial states every round: a candidate is not scored on the draws that
         // happened to favour an earlier one.
         self.next_rollout += self.rollouts;
-        let noise = self.snr.then(|| vec![Noise { scatter: vec![0.0; d_s * d_s], dof: 0 }; candidates.len()]);
+        let noise = self.noise.then(|| vec![Noise { scatter: vec![0.0; d_s * d_s], dof: 0 }; candidates.len()]);
         let mut sink = SourceSink { acc: (0..candidates.len()).map(|_| StepAccumulator::new(self.horizon, d_s)).collect(), noise };
         let out = self.session.sample(&plan, &mut sink, &self.progress)?;
         self.spent_rollouts += out.source.rollouts;
@@ -358,7 +357,7 @@ impl Evaluator<'_, '_> {
             .map(|(i, a)| {
                 let sums = a.feature_sums().ok()?;
                 match &noise {
-                    // Snr without a noise estimate (every chunk diverged somewhere) is no
+                    // A noise criterion without a noise estimate (every chunk diverged somewhere) is no
                     // candidate at all.
                     Some(n) => Some(Evaluated { sums, noise: Some(n[i].covariance_sum()?) }),
                     None => Some(Evaluated { sums, noise: None }),
@@ -387,7 +386,7 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
     let act = low.len();
     let len = horizon * act;
     let crit = cfg.criterion;
-    let mut ev = Evaluator { session, progress: DesignProgress(progress), horizon, rollouts: cfg.rollouts_per_candidate, snr: cfg.criterion.needs_noise(), next_rollout: DESIGN_ROLLOUT_BASE, spent_rollouts: 0, spent_samples: 0, dead: Vec::new() };
+    let mut ev = Evaluator { session, progress: DesignProgress(progress), horizon, rollouts: cfg.rollouts_per_candidate, noise: cfg.criterion.needs_noise(), next_rollout: DESIGN_ROLLOUT_BASE, spent_rollouts: 0, spent_samples: 0, dead: Vec::new() };
 
     // The baseline: the very sequences `--actions random` would use with this seed.
     let random = random_sequences(seed, count, horizon, &low, &high);

@@ -215,9 +215,7 @@ fn check_square(what: &'static str, m: &[f64], p: usize) -> Result<(), FitError>
 /// singular: they count as well identified, not infinitely so. `rank` and `lambda_min` /
 /// `lambda_max` are those of `Sigma`, as in [`score`], so scores stay comparable by rank.
 pub fn snr_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, FitError> {
-    let (base, ev) = generalised_eigenvalues(eq, noise, rcond)?;
-    let value = ev.first().copied().unwrap_or(f64::NEG_INFINITY);
-    Ok(Score { value, ..base })
+    noise_score(eq, Criterion::Snr, noise, rcond)
 }
 
 /// [`Criterion::SnrLogDet`]: `sum_i ln(1 + g_i)` over the generalised eigenvalues `g_i` of
@@ -229,8 +227,22 @@ pub fn snr_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, Fit
 /// noise adds about `g_i`, one far above it `ln g_i`, so, unlike the worst-direction
 /// [`snr_score`], no single unliftable direction decides the score.
 pub fn snr_logdet_score(eq: &Equations, noise: &[f64], rcond: f64) -> Result<Score, FitError> {
+    noise_score(eq, Criterion::SnrLogDet, noise, rcond)
+}
+
+/// The score of a criterion that [`needs_noise`](Criterion::needs_noise) from the
+/// generalised eigenvalues of `(Sigma, Omega)`: [`snr_score`] or [`snr_logdet_score`] by
+/// `criterion`. Any other criterion is an error (use [`score`] or [`policy_score`]).
+pub fn noise_score(eq: &Equations, criterion: Criterion, noise: &[f64], rcond: f64) -> Result<Score, FitError> {
+    if !criterion.needs_noise() {
+        return Err(FitError::Length { what: "criterion without noise (use score / policy_score)", expected: 0, got: noise.len() });
+    }
     let (base, ev) = generalised_eigenvalues(eq, noise, rcond)?;
-    let value = if ev.is_empty() { f64::NEG_INFINITY } else { ev.iter().map(|g| g.max(0.0).ln_1p()).sum() };
+    let value = match (criterion, ev.first()) {
+        (_, None) => f64::NEG_INFINITY,
+        (Criterion::Snr, Some(&worst)) => worst,
+        _ => ev.iter().map(|g| g.max(0.0).ln_1p()).sum(),
+    };
     Ok(Score { value, ..base })
 }
 

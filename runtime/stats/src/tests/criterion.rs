@@ -1,5 +1,5 @@
 use super::util::Rng;
-use crate::criterion::{score, snr_logdet_score, snr_score, Criterion};
+use crate::criterion::{noise_score, score, snr_logdet_score, snr_score, Criterion};
 use crate::fit::{fit_lin, Equations, FitError, LinFitOptions};
 
 /// Equations whose design matrix is exactly `x` (rows of `d_t`), one job, no bias column.
@@ -224,6 +224,10 @@ fn snr_logdet_sums_ln_1p_of_the_generalised_eigenvalues_and_ignores_a_direction_
     assert!((before.value - after.value).abs() < 1e-9 * before.value.abs().max(1.0), "{before:?} vs {after:?}");
     // Without noise it is refused by `score`, as snr is.
     assert!(score(&equations_of(&x, 3), Criterion::SnrLogDet, 1e-10).is_err());
+    // noise_score dispatches to the same values, and refuses a criterion without noise.
+    assert_eq!(noise_score(&equations_of(&x, 3), Criterion::SnrLogDet, &om, 1e-10).unwrap(), before);
+    assert_eq!(noise_score(&equations_of(&x, 3), Criterion::Snr, &om, 1e-10).unwrap(), snr_score(&equations_of(&x, 3), &om, 1e-10).unwrap());
+    assert!(noise_score(&equations_of(&x, 3), Criterion::LogDet, &om, 1e-10).is_err());
     assert_eq!(Criterion::parse("snr-logdet"), Some(Criterion::SnrLogDet));
     assert_eq!(Criterion::SnrLogDet.name(), "snr-logdet");
     assert!(Criterion::SnrLogDet.needs_noise() && Criterion::Snr.needs_noise() && !Criterion::Policy.needs_noise());
