@@ -53,8 +53,35 @@ def test_design_beats_random_on_the_target_design_under_the_same_cap(tmp_path):
     assert des["design"]["designed"]["value"] > des["design"]["random"]["value"]
 
 
+def test_design_from_the_source_policy_searches_around_its_sequences(tmp_path):
+    # --design-start source: the policy's sequence is the incumbent and the centre of the
+    # search; its evaluation is part of the design's cost, beside the random baseline's.
+    r = calibrate_json(*BUDGET, "--actions", "design", "--design-start", "source",
+                       "--design-budget", "400", "--design-population", "8", "--design-rollouts", "4",
+                       "--out", str(tmp_path / "s.json"))
+    d = r["design"]
+    assert d["start"] == "source" and d["spread"] == 0.1 and d["target_samples"] == 0
+    # 4 random + 4 anchor baseline rollouts, then (400 - 8) // 32 = 12 generations
+    assert d["source_rollouts"] == 8 + 12 * 8 * 4 and d["generations"] == 12
+    assert d["candidates"] == 2 + 12 * 8
+    assert d["designed"]["rank"] == d["source"]["rank"] == d["random"]["rank"] == 9
+    # never below its incumbent, the policy's sequence, on the search's own evaluations
+    assert d["designed"]["value"] >= d["source"]["value"] > 0, d
+    assert r["target_samples"] == 200 * 40
+    assert_balanced(r)
+    # a random start reports its own (wide) spread and no anchor score
+    m = calibrate_json(*BUDGET, "--actions", "design", "--design-budget", "200", "--design-population", "4",
+                       "--design-rollouts", "4", "--design-spread", "0.25", "--out", str(tmp_path / "m.json"))
+    assert m["design"]["start"] == "random" and m["design"]["spread"] == 0.25 and "source" not in m["design"]
+
+
 @pytest.mark.parametrize("flags,needle", [
     (["--actions", "design", "--design-budget", "10"], "--design-budget 10 source rollouts is below one generation"),
+    (["--actions", "design", "--design-start", "source", "--design-budget", "36", "--design-population", "8",
+      "--design-rollouts", "4"], "x (8 baseline + 8 population x 4 rollouts) = 40"),
+    (["--actions", "design", "--design-spread", "0"], "--design-spread must be in (0, 1]"),
+    (["--actions", "design", "--design-spread", "1.5"], "--design-spread must be in (0, 1]"),
+    (["--design-start", "source"], "--design-* settings need --actions design"),
     (["--actions", "design", "--design-population", "1"], "--design-population must be in 2..=4096"),
     (["--actions", "design", "--design-rollouts", "0"], "--design-rollouts must be in 1..=100000"),
     (["--actions", "design", "--design-secs", "0"], "--design-secs must be in (0, 86400]"),
@@ -83,11 +110,15 @@ def test_noise_criteria_measure_the_rollout_spread_and_improve_on_random(tmp_pat
     assert_balanced(r)
 
 
-def test_bad_design_criterion_in_a_config_file(tmp_path):
+@pytest.mark.parametrize("field,value,needle", [
+    ("design_criterion", '"det"', "min-eig"),
+    ("design_start", '"policy"', '"random" or "source"'),
+])
+def test_bad_design_setting_in_a_config_file(tmp_path, field, value, needle):
     cfg = tmp_path / "c.json"
-    cfg.write_text('{"task": "rotated-swimmer", "actions": "design", "design_criterion": "det"}')
+    cfg.write_text(f'{{"task": "rotated-swimmer", "actions": "design", "{field}": {value}}}')
     line = one_line_error(lumos("calibrate", "--config", str(cfg)))
-    assert "design_criterion" in line and "min-eig" in line
+    assert field in line and needle in line, line
 
 
 def test_policy_criterion_weighs_with_the_source_policys_state_statistics(tmp_path):

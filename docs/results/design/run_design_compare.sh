@@ -4,7 +4,9 @@
 # Usage: bash docs/results/design/run_design_compare.sh TASK HORIZON SEQUENCES "R1 R2 ..." "SEEDS" [SOURCE_ROLLOUTS] [DESIGN_BUDGET]
 # Env: ACTIONS (default "design random source"), DESIGN_CRITERION (default min-eig),
 # WEIGHTS (default uniform; noise adds --weights noise and the suffix -noise to the name),
-# RIDGE (default none; e.g. twin adds --ridge twin and the suffix -ridge<R>: the Ants' fit).
+# RIDGE (default none; e.g. twin adds --ridge twin and the suffix -ridge<R>: the Ants' fit),
+# DESIGN_START (default random; source adds --design-start source and the suffix -from-source
+# to the design's name), DESIGN_SPREAD (adds --design-spread and the suffix -spread<F>).
 # Writes docs/results/design/<task>/<name>-r<R>-s<seed>.{calibrate,deploy}.json, name =
 # random | source | design-<criterion>, then -noise with WEIGHTS=noise
 set -euo pipefail
@@ -16,14 +18,22 @@ CRIT=${DESIGN_CRITERION:-min-eig}
 WEIGHTS=${WEIGHTS:-uniform}
 for seed in $SEEDS; do
   for actions in ${ACTIONS:-design random source}; do
-    name=$actions; [ "$actions" = design ] && name=design-$CRIT
+    name=$actions
+    if [ "$actions" = design ]; then
+      name=design-$CRIT
+      [ "${DESIGN_START:-random}" = random ] || name=$name-from-$DESIGN_START
+      [ -z "${DESIGN_SPREAD:-}" ] || name=$name-spread$DESIGN_SPREAD
+    fi
     [ "$WEIGHTS" = uniform ] || name=$name-$WEIGHTS
     [ -z "${RIDGE:-}" ] || name=$name-ridge$RIDGE
     for r in $BUDGETS; do
       base=$OUT/$name-r$r-s$seed
       [ -s "$base.deploy.json" ] && continue
       extra=()
-      [ "$actions" = design ] && extra=(--design-budget "$DB" --design-criterion "$CRIT")
+      if [ "$actions" = design ]; then
+        extra=(--design-budget "$DB" --design-criterion "$CRIT" --design-start "${DESIGN_START:-random}")
+        [ -z "${DESIGN_SPREAD:-}" ] || extra+=(--design-spread "$DESIGN_SPREAD")
+      fi
       extra+=(--weights "$WEIGHTS")
       [ -z "${RIDGE:-}" ] || extra+=(--ridge "$RIDGE")
       map=/tmp/design-maps/$TASK-$name-r$r-s$seed.json

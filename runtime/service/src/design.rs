@@ -20,7 +20,15 @@
 //! candidates from a per-entry Gaussian clipped to the action bounds, scores each stacked
 //! with the chosen ones, and moves the Gaussian towards the elite. The seeded random
 //! sequence of `--actions random` is the first incumbent of every slot, so the result
-//! never scores below it on the search's own evaluations. Every candidate rollout runs on
+//! never scores below it on the search's own evaluations.
+//!
+//! With [`DesignStart::Source`] (`--design-start source`) the search is anchored at the
+//! source policy's own sequences instead: they are the incumbents, and each slot's
+//! Gaussian starts at its anchor with a small spread (`--design-spread`). Why: on the Ant
+//! the designs that win on the source criterion from a random start lose to the paper's
+//! source-anchored sequences in the closed loop (docs/DESIGN_ACTIONS.md), since those visit
+//! the states the policy will visit; a local search keeps that and improves the
+//! criterion. Every candidate rollout runs on
 //! the real simulators through [`Session::sample_chunks`], with rollout indices far above
 //! the calibration's, so the design never sees the initial states it is calibrated on.
 
@@ -51,6 +59,41 @@ const SMOOTHING: f64 = 0.7;
 /// exploring instead of collapsing on a noisy early winner.
 const MIN_STD_FRACTION: f64 = 0.05;
 
+/// Where the search starts (`--design-start`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DesignStart {
+    /// From the seeded random sequences of `--actions random`, with a wide spread.
+    Random,
+    /// From one rollout of the source policy per sequence (`--actions source`'s
+    /// sequences), with a small spread; needs a shipped source policy.
+    Source,
+}
+
+impl DesignStart {
+    /// The name used on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            DesignStart::Random => "random",
+            DesignStart::Source => "source",
+        }
+    }
+
+    /// The start of a command-line or config name.
+    pub fn parse(name: &str) -> Option<DesignStart> {
+        [DesignStart::Random, DesignStart::Source].into_iter().find(|s| s.name() == name)
+    }
+
+    /// The initial spread per entry, as a fraction of the action range, when
+    /// `--design-spread` is not given: half the range from a random start (the whole box
+    /// is in play), a tenth from the policy's sequences (a local search around them).
+    pub fn default_spread(self) -> f64 {
+        match self {
+            DesignStart::Random => 0.5,
+            DesignStart::Source => 0.1,
+        }
+    }
+}
+
 /// How the design search runs (the `--design-*` flags).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DesignConfig {
@@ -64,11 +107,16 @@ pub struct DesignConfig {
     pub population: usize,
     /// Source rollouts per candidate (the feature sums are their means).
     pub rollouts_per_candidate: u64,
+    /// Where each sequence's search starts.
+    pub start: DesignStart,
+    /// Initial spread per entry as a fraction of the action range (`None`: the start's
+    /// [`DesignStart::default_spread`]).
+    pub spread: Option<f64>,
 }
 
 impl Default for DesignConfig {
     fn default() -> Self {
-        DesignConfig { criterion: Criterion::MinEig, budget_rollouts: 4096, budget_secs: None, population: 16, rollouts_per_candidate: 8 }
+        DesignConfig { criterion: Criterion::MinEig, budget_rollouts: 4096, budget_secs: None, population: 16, rollouts_per_candidate: 8, start: DesignStart::Random, spread: None }
     }
 }
 
@@ -76,6 +124,17 @@ impl DesignConfig {
     /// Source rollouts of one generation of one sequence.
     pub fn generation_cost(&self) -> u64 {
         self.population as u64 * self.rollouts_per_candidate
+    }
+
+    /// Source rollouts of the baseline evaluation of one sequence: the random sequence,
+    /// and the policy's anchor too from a source start.
+    pub fn baseline_cost(&self) -> u64 {
+        self.rollouts_per_candidate * if self.start == DesignStart::Source { 2 } else { 1 }
+    }
+
+    /// The initial spread in effect.
+    pub fn spread(&self) -> f64 {
+        self.spread.unwrap_or(self.start.default_spread())
     }
 
     /// Checks ranges, and that the budget buys the baseline evaluation plus at least one
@@ -96,11 +155,19 @@ impl DesignConfig {
                 return bad(format!("--design-secs must be in (0, 86400], got {s}"));
             }
         }
-        let need = sequences as u64 * (self.rollouts_per_candidate + self.generation_cost());
+        if let Some(f) = self.spread {
+            if !(f > 0.0 && f <= 1.0) {
+                return bad(format!("--design-spread must be in (0, 1] (a fraction of the action range), got {f}"));
+            }
+        }
+        let need = sequences as u64 * (self.baseline_cost() + self.generation_cost());
         if self.budget_rollouts < need {
             return bad(format!(
                 "--design-budget {} source rollouts is below one generation: {sequences} sequence(s) x ({} baseline + {} population x {} rollouts) = {need}",
-                self.budget_rollouts, self.rollouts_per_candidate, self.population, self.rollouts_per_candidate
+                self.budget_rollouts,
+                self.baseline_cost(),
+                self.population,
+                self.rollouts_per_candidate
             ));
         }
         Ok(())
@@ -135,8 +202,16 @@ pub struct DesignReport {
     pub stopped_by: String,
     /// Seconds the search took.
     pub seconds: f64,
+    /// Where the search started: `random` or `source` (the policy's sequences).
+    pub start: String,
+    /// The initial spread per entry, as a fraction of the action range.
+    pub spread: f64,
     /// The seeded random sequences (`--actions random`, same seed) on the source design.
     pub random: Score,
+    /// The source policy's sequences (the anchors) on the source design; only from a
+    /// source start.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source: Option<Score>,
     /// The designed sequences on the source design (their search evaluations).
     pub designed: Score,
     /// Simulators that died during the search (their work was re-issued).
@@ -370,10 +445,29 @@ impl Evaluator<'_, '_> {
 /// Designs `count` sequences of `horizon` observations on the source task of `session`
 /// (row-major `horizon x act_dim` each, as [`random_sequences`] makes them).
 /// `policy` is the second moment of [`policy_moment`] and the file it came from; it is
-/// required for [`Criterion::Policy`] and ignored otherwise.
+/// required for [`Criterion::Policy`] and ignored otherwise. `anchors` are the source
+/// policy's `count` sequences, required for [`DesignStart::Source`] and ignored otherwise.
 #[allow(clippy::too_many_arguments)]
-pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, count: usize, horizon: usize, affine: bool, policy: Option<(Vec<f64>, String)>, progress: &dyn Progress) -> Result<(Vec<Vec<f32>>, DesignReport), CalibrateError> {
+pub fn design_sequences(
+    session: &mut Session,
+    cfg: &DesignConfig,
+    seed: u64,
+    count: usize,
+    horizon: usize,
+    affine: bool,
+    policy: Option<(Vec<f64>, String)>,
+    anchors: Option<Vec<Vec<f32>>>,
+    progress: &dyn Progress,
+) -> Result<(Vec<Vec<f32>>, DesignReport), CalibrateError> {
     cfg.validate(count)?;
+    let anchors = match (cfg.start, anchors) {
+        (DesignStart::Source, Some(a)) if a.len() == count && a.iter().all(|s| s.len() == horizon * session.act_low().len()) => Some(a),
+        (DesignStart::Source, Some(a)) => {
+            return Err(CalibrateError::Actions(format!("design: --design-start source needs {count} policy sequences of {horizon} x {} actions, got {}", session.act_low().len(), a.len())))
+        }
+        (DesignStart::Source, None) => return Err(CalibrateError::Actions("design: --design-start source needs the source policy's sequences".into())),
+        (DesignStart::Random, _) => None,
+    };
     let (moment, policy_statistics) = match (cfg.criterion, policy) {
         (Criterion::Policy, Some((c, from))) => (Some(c), Some(from)),
         (Criterion::Policy, None) => return Err(missing_policy_statistics()),
@@ -391,28 +485,47 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
     // The baseline: the very sequences `--actions random` would use with this seed.
     let random = random_sequences(seed, count, horizon, &low, &high);
     let random_sums = ev.eval(&random)?;
-    let random_score = match random_sums.iter().cloned().collect::<Option<Vec<_>>>() {
-        Some(all) => stack_score(&all, None, d_s, affine, crit, moment)?,
-        None => Score::worst(d_s + usize::from(affine)),
+    let stacked = |sums: &[Option<Evaluated>]| -> Result<Score, CalibrateError> {
+        match sums.iter().cloned().collect::<Option<Vec<_>>>() {
+            Some(all) => stack_score(&all, None, d_s, affine, crit, moment),
+            None => Ok(Score::worst(d_s + usize::from(affine))),
+        }
     };
+    let random_score = stacked(&random_sums)?;
+    // The incumbents: the random sequences, or the policy's from a source start.
+    let (starts, start_sums, source_score) = match anchors {
+        Some(a) => {
+            let sums = ev.eval(&a)?;
+            let sc = stacked(&sums)?;
+            (a, sums, Some(sc))
+        }
+        None => (random, random_sums, None),
+    };
+    let spread = cfg.spread();
+    let min_std = MIN_STD_FRACTION.min(spread);
 
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xDE51_6000_0000_0000);
     let slot_budget = (cfg.budget_rollouts - ev.spent_rollouts) / count as u64;
     let mut chosen: Vec<Vec<f32>> = Vec::with_capacity(count);
     let mut chosen_sums: Vec<Evaluated> = Vec::with_capacity(count);
-    let (mut generations, mut candidates) = (0usize, count);
+    let (mut generations, mut candidates) = (0usize, count * if source_score.is_some() { 2 } else { 1 });
     let mut stopped_by = "budget";
     let mut best_score = Score::worst(d_s + usize::from(affine));
     for slot in 0..count {
-        // Incumbent: the random sequence of this slot, already evaluated.
-        let (mut best, mut best_sums) = (random[slot].clone(), random_sums[slot].clone());
+        // Incumbent: this slot's start sequence, already evaluated.
+        let (mut best, mut best_sums) = (starts[slot].clone(), start_sums[slot].clone());
         best_score = match &best_sums {
             Some(s) => stack_score(&chosen_sums, Some(s), d_s, affine, crit, moment)?,
             None => Score::worst(d_s + usize::from(affine)),
         };
-        let mut mean: Vec<f64> = (0..len).map(|k| 0.5 * f64::from(low[k % act] + high[k % act])).collect();
+        // From a random start the Gaussian is centred in the box (the random incumbent is
+        // one draw of the uniform law, not a centre); from a source start, on the anchor.
+        let mut mean: Vec<f64> = match cfg.start {
+            DesignStart::Random => (0..len).map(|k| 0.5 * f64::from(low[k % act] + high[k % act])).collect(),
+            DesignStart::Source => starts[slot].iter().map(|&a| f64::from(a)).collect(),
+        };
         let range: Vec<f64> = (0..len).map(|k| f64::from(high[k % act] - low[k % act])).collect();
-        let mut std: Vec<f64> = range.iter().map(|r| 0.5 * r).collect();
+        let mut std: Vec<f64> = range.iter().map(|r| spread * r).collect();
         let mut spent = 0u64;
         while spent + cfg.generation_cost() <= slot_budget {
             // Later slots get their generation even when time runs out mid-way, so that
@@ -455,7 +568,7 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
                 let m = vals.iter().sum::<f64>() / elite as f64;
                 let v = vals.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / elite as f64;
                 mean[k] = SMOOTHING * m + (1.0 - SMOOTHING) * mean[k];
-                std[k] = (SMOOTHING * v.sqrt() + (1.0 - SMOOTHING) * std[k]).max(MIN_STD_FRACTION * range[k]);
+                std[k] = (SMOOTHING * v.sqrt() + (1.0 - SMOOTHING) * std[k]).max(min_std * range[k]);
             }
         }
         let Some(sums) = best_sums else {
@@ -477,7 +590,10 @@ pub fn design_sequences(session: &mut Session, cfg: &DesignConfig, seed: u64, co
         rollouts_per_candidate: cfg.rollouts_per_candidate,
         stopped_by: stopped_by.into(),
         seconds: t0.elapsed().as_secs_f64(),
+        start: cfg.start.name().into(),
+        spread,
         random: random_score,
+        source: source_score,
         designed: best_score,
         dead_simulators: ev.dead,
         policy_statistics,
@@ -503,11 +619,23 @@ mod tests {
         assert!(cfg.validate(2).is_ok());
         let e = cfg.validate(3).unwrap_err().to_string();
         assert!(e.contains("--design-budget 100") && e.contains("= 120"), "{e}");
+        // From the source policy the baseline evaluates the anchor too: 2 x (16 + 32) = 96.
+        let src = DesignConfig { start: DesignStart::Source, ..cfg.clone() };
+        assert!(src.validate(2).is_ok());
+        assert_eq!((src.baseline_cost(), src.spread()), (16, 0.1));
+        let e = DesignConfig { budget_rollouts: 95, ..src }.validate(2).unwrap_err().to_string();
+        assert!(e.contains("(16 baseline + 4 population x 8 rollouts) = 96"), "{e}");
+        assert_eq!(DesignConfig { spread: Some(0.3), ..cfg }.spread(), 0.3);
+        assert_eq!(DesignStart::parse("source"), Some(DesignStart::Source));
+        assert_eq!(DesignStart::parse("policy"), None);
         for (bad, flag) in [
             (DesignConfig { population: 1, ..DesignConfig::default() }, "--design-population"),
             (DesignConfig { rollouts_per_candidate: 0, ..DesignConfig::default() }, "--design-rollouts"),
             (DesignConfig { budget_secs: Some(0.0), ..DesignConfig::default() }, "--design-secs"),
             (DesignConfig { budget_secs: Some(f64::NAN), ..DesignConfig::default() }, "--design-secs"),
+            (DesignConfig { spread: Some(0.0), ..DesignConfig::default() }, "--design-spread"),
+            (DesignConfig { spread: Some(1.01), ..DesignConfig::default() }, "--design-spread"),
+            (DesignConfig { spread: Some(f64::NAN), ..DesignConfig::default() }, "--design-spread"),
         ] {
             let e = bad.validate(1).unwrap_err().to_string();
             assert!(e.contains(flag), "{e}");

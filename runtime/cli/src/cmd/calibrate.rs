@@ -6,7 +6,7 @@ use std::time::Duration;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use lumos_service::actions::ActionPlan;
-use lumos_service::design::DesignConfig;
+use lumos_service::design::{DesignConfig, DesignStart};
 use lumos_stats::criterion::Criterion;
 use lumos_stats::fit::{Regress, Weights};
 use lumos_service::anytime::PruneConfig;
@@ -80,6 +80,15 @@ pub struct Args {
     /// [design] Source rollouts per candidate [default: 8].
     #[arg(long)]
     design_rollouts: Option<u64>,
+    /// [design] Where each sequence's search starts: `random` (the seeded random
+    /// sequences, wide spread) or `source` (one rollout of the source policy, the
+    /// sequences of --actions source, searched locally around it) [default: random].
+    #[arg(long, value_parser = ["random", "source"])]
+    design_start: Option<String>,
+    /// [design] Initial spread of the search per action entry, as a fraction of the
+    /// action range, in (0, 1] [default: 0.5 from random, 0.1 from source].
+    #[arg(long)]
+    design_spread: Option<f64>,
     /// Fit φ_S = A φ_T (no bias column) instead of the default affine φ_S = A φ_T + b.
     #[arg(long)]
     no_affine: bool,
@@ -191,6 +200,8 @@ struct FileConfig {
     design_secs: Option<f64>,
     design_population: Option<usize>,
     design_rollouts: Option<u64>,
+    design_start: Option<String>,
+    design_spread: Option<f64>,
     affine: Option<bool>,
     ridge: Option<serde_json::Value>,
     free_bias: Option<bool>,
@@ -277,6 +288,8 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         design_secs: file.design_secs.take(),
         design_population: file.design_population.take(),
         design_rollouts: file.design_rollouts.take(),
+        design_start: file.design_start.take(),
+        design_spread: file.design_spread.take(),
     };
     let (ridge, twin) = ridge_setting(args, &mut file)?;
     let task = args.task.clone().or(file.task).unwrap_or_else(|| "rotated-halfcheetah".to_string());
@@ -371,11 +384,25 @@ struct DesignFile {
     design_secs: Option<f64>,
     design_population: Option<usize>,
     design_rollouts: Option<u64>,
+    design_start: Option<String>,
+    design_spread: Option<f64>,
 }
 
 fn design_config(args: &Args, file: &DesignFile, actions: ActionPlan) -> anyhow::Result<DesignConfig> {
-    let given = args.design_criterion.is_some() || args.design_budget.is_some() || args.design_secs.is_some() || args.design_population.is_some() || args.design_rollouts.is_some();
-    let in_file = file.design_criterion.is_some() || file.design_budget.is_some() || file.design_secs.is_some() || file.design_population.is_some() || file.design_rollouts.is_some();
+    let given = args.design_criterion.is_some()
+        || args.design_budget.is_some()
+        || args.design_secs.is_some()
+        || args.design_population.is_some()
+        || args.design_rollouts.is_some()
+        || args.design_start.is_some()
+        || args.design_spread.is_some();
+    let in_file = file.design_criterion.is_some()
+        || file.design_budget.is_some()
+        || file.design_secs.is_some()
+        || file.design_population.is_some()
+        || file.design_rollouts.is_some()
+        || file.design_start.is_some()
+        || file.design_spread.is_some();
     if (given || in_file) && actions != ActionPlan::Design {
         anyhow::bail!("invalid configuration: --design-* settings need --actions design (actions is {})", actions.name());
     }
@@ -384,7 +411,13 @@ fn design_config(args: &Args, file: &DesignFile, actions: ActionPlan) -> anyhow:
         None => d.criterion,
         Some(c) => Criterion::parse(&c).ok_or_else(|| anyhow::anyhow!("config: field `design_criterion` must be \"min-eig\", \"logdet\", \"snr\", \"snr-logdet\" or \"policy\", got \"{c}\""))?,
     };
+    let start = match args.design_start.clone().or(file.design_start.clone()) {
+        None => d.start,
+        Some(s) => DesignStart::parse(&s).ok_or_else(|| anyhow::anyhow!("config: field `design_start` must be \"random\" or \"source\", got \"{s}\""))?,
+    };
     Ok(DesignConfig {
+        start,
+        spread: args.design_spread.or(file.design_spread),
         criterion,
         budget_rollouts: args.design_budget.or(file.design_budget).unwrap_or(d.budget_rollouts),
         budget_secs: args.design_secs.or(file.design_secs).or(d.budget_secs),
@@ -417,7 +450,14 @@ fn print_table(r: &CalibrationReport) {
     let mut rows = rows;
     if let Some(d) = &r.design {
         rows.insert(5, ("design cost", format!("{} source rollouts ({} samples), 0 target, {:.1} s, {} generations, stopped by {}", d.source_rollouts, d.source_samples, d.seconds, d.generations, d.stopped_by)));
-        rows.insert(6, ("design criterion", format!("{} on the source: designed {:.4e} (rank {}), random {:.4e} (rank {})", d.criterion, d.designed.value, d.designed.rank, d.random.value, d.random.rank)));
+        let anchors = d.source.map(|s| format!(", source policy {:.4e} (rank {})", s.value, s.rank)).unwrap_or_default();
+        rows.insert(
+            6,
+            (
+                "design criterion",
+                format!("{} on the source, from {} (spread {}): designed {:.4e} (rank {}), random {:.4e} (rank {}){anchors}", d.criterion, d.start, d.spread, d.designed.value, d.designed.rank, d.random.value, d.random.rank),
+            ),
+        );
     }
     if let (Some(from), Some(c)) = (&r.resumed_from, &r.carried_over) {
         rows.push(("resumed from", format!("{from} ({} chunks, {} target samples carried over)", c.chunks, c.target_samples)));
