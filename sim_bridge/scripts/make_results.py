@@ -289,7 +289,8 @@ def fit_time(doc: Doc) -> None:
 # <dir>/summary.json against the same scratch curves.
 SE_PLANS = [("sample_efficiency", ""), ("sample_efficiency_twin", ", ridge twin"),
             ("sample_efficiency_noise", ", weights noise"),
-            ("sample_efficiency_design_snr", ", weights noise, design snr")]
+            ("sample_efficiency_design_snr", ", weights noise, design snr"),
+            ("sample_efficiency_branch", ", branch in/out auto")]
 
 
 def sample_efficiency(doc: Doc) -> None:
@@ -311,7 +312,10 @@ def sample_efficiency(doc: Doc) -> None:
             "`--ridge twin` (the ridge chosen on the source calibrated against itself, docs/CALIBRATION.md); "
             "'lin, weights noise' is `--weights noise` (each per-step equation weighted by its noise variance); "
             "'lin, weights noise, design snr' adds `--actions design --design-criterion snr --design-budget 2048` "
-            "(sequences searched on the source only, docs/DESIGN_ACTIONS.md).")
+            "(sequences searched on the source only, docs/DESIGN_ACTIONS.md); "
+            "'mlp, branch in/out auto' is session 13's LUMOS recipe, `--branch-inputs auto --branch-outputs auto "
+            "--branch-margin 1` (the non-linear branch reads and writes only the components chosen from the data, "
+            "docs/MLP.md).")
     rows = []
     for _, label, d in plans:
         for task, r in d["tasks"].items():
