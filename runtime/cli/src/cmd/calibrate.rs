@@ -308,7 +308,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         // Checked here, before the design budget (sized for LIN's few sequences) is.
         anyhow::bail!("invalid configuration: --actions design is for --method lin (its criterion is LUMOS-LIN's design matrix)");
     }
-    let design = design_config(args, &design_file, actions)?;
+    let design = design_config(args, design_file, actions)?;
     if mlp.is_some() && (args.regress.is_some() || file.regress.is_some()) {
         anyhow::bail!("invalid configuration: --regress is for --method lin (the MLP is trained on eq. 9's loss)");
     }
@@ -375,8 +375,8 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
     })
 }
 
-/// The `--design-*` settings; given without `--actions design` they are an error, since
-/// they would silently do nothing.
+/// The `--design-*` settings, from the command line or the config file; given without
+/// `--actions design` they are an error, since they would silently do nothing.
 #[derive(Default)]
 struct DesignFile {
     design_criterion: Option<String>,
@@ -388,41 +388,62 @@ struct DesignFile {
     design_spread: Option<f64>,
 }
 
-fn design_config(args: &Args, file: &DesignFile, actions: ActionPlan) -> anyhow::Result<DesignConfig> {
-    let given = args.design_criterion.is_some()
-        || args.design_budget.is_some()
-        || args.design_secs.is_some()
-        || args.design_population.is_some()
-        || args.design_rollouts.is_some()
-        || args.design_start.is_some()
-        || args.design_spread.is_some();
-    let in_file = file.design_criterion.is_some()
-        || file.design_budget.is_some()
-        || file.design_secs.is_some()
-        || file.design_population.is_some()
-        || file.design_rollouts.is_some()
-        || file.design_start.is_some()
-        || file.design_spread.is_some();
-    if (given || in_file) && actions != ActionPlan::Design {
+impl DesignFile {
+    fn from_args(a: &Args) -> Self {
+        DesignFile {
+            design_criterion: a.design_criterion.clone(),
+            design_budget: a.design_budget,
+            design_secs: a.design_secs,
+            design_population: a.design_population,
+            design_rollouts: a.design_rollouts,
+            design_start: a.design_start.clone(),
+            design_spread: a.design_spread,
+        }
+    }
+
+    /// Each setting from `self`, else from `other` (flags over the file).
+    fn or(self, other: DesignFile) -> Self {
+        DesignFile {
+            design_criterion: self.design_criterion.or(other.design_criterion),
+            design_budget: self.design_budget.or(other.design_budget),
+            design_secs: self.design_secs.or(other.design_secs),
+            design_population: self.design_population.or(other.design_population),
+            design_rollouts: self.design_rollouts.or(other.design_rollouts),
+            design_start: self.design_start.or(other.design_start),
+            design_spread: self.design_spread.or(other.design_spread),
+        }
+    }
+}
+
+fn design_config(args: &Args, file: DesignFile, actions: ActionPlan) -> anyhow::Result<DesignConfig> {
+    let s = DesignFile::from_args(args).or(file);
+    let given = s.design_criterion.is_some()
+        || s.design_budget.is_some()
+        || s.design_secs.is_some()
+        || s.design_population.is_some()
+        || s.design_rollouts.is_some()
+        || s.design_start.is_some()
+        || s.design_spread.is_some();
+    if given && actions != ActionPlan::Design {
         anyhow::bail!("invalid configuration: --design-* settings need --actions design (actions is {})", actions.name());
     }
     let d = DesignConfig::default();
-    let criterion = match args.design_criterion.clone().or(file.design_criterion.clone()) {
+    let criterion = match s.design_criterion {
         None => d.criterion,
         Some(c) => Criterion::parse(&c).ok_or_else(|| anyhow::anyhow!("config: field `design_criterion` must be \"min-eig\", \"logdet\", \"snr\", \"snr-logdet\" or \"policy\", got \"{c}\""))?,
     };
-    let start = match args.design_start.clone().or(file.design_start.clone()) {
+    let start = match s.design_start {
         None => d.start,
-        Some(s) => DesignStart::parse(&s).ok_or_else(|| anyhow::anyhow!("config: field `design_start` must be \"random\" or \"source\", got \"{s}\""))?,
+        Some(x) => DesignStart::parse(&x).ok_or_else(|| anyhow::anyhow!("config: field `design_start` must be \"random\" or \"source\", got \"{x}\""))?,
     };
     Ok(DesignConfig {
         start,
-        spread: args.design_spread.or(file.design_spread),
+        spread: s.design_spread,
         criterion,
-        budget_rollouts: args.design_budget.or(file.design_budget).unwrap_or(d.budget_rollouts),
-        budget_secs: args.design_secs.or(file.design_secs).or(d.budget_secs),
-        population: args.design_population.or(file.design_population).unwrap_or(d.population),
-        rollouts_per_candidate: args.design_rollouts.or(file.design_rollouts).unwrap_or(d.rollouts_per_candidate),
+        budget_rollouts: s.design_budget.unwrap_or(d.budget_rollouts),
+        budget_secs: s.design_secs.or(d.budget_secs),
+        population: s.design_population.unwrap_or(d.population),
+        rollouts_per_candidate: s.design_rollouts.unwrap_or(d.rollouts_per_candidate),
     })
 }
 
