@@ -353,6 +353,14 @@ def sample_efficiency(doc: Doc) -> None:
                 cmd = recs[0]["commands"]["calibrate"]
                 flag = f" --ridge {recs[0]['ridge_flag']}" if recs[0].get("ridge_flag", "0") != "0" else ""
                 flag += f" --weights {recs[0]['weights']}" if recs[0].get("weights", "uniform") != "uniform" else ""
+                if recs[0].get("actions", "random") != "random":
+                    flag += f" --actions {recs[0]['actions']}"
+                if recs[0].get("design"):
+                    flag += f" --design-criterion {recs[0]['design']['criterion']} --design-budget {recs[0]['design']['budget_rollouts']}"
+                # A sweep over other budgets than the preset's names them, so its command reproduces them.
+                ran = sorted({q["rollouts"] for q in recs if "rollouts" in q})
+                if ran and ran != sorted(se.PRESETS.get(task, {}).get("rollouts", ran)):
+                    flag += " --rollouts " + " ".join(map(str, ran))
                 if recs[0]["method"] == "mlp":
                     # The sweep's MLP flags, read back from the recorded calibrate command.
                     t = shlex.split(cmd)

@@ -65,3 +65,24 @@ def test_a_twin_sweep_gets_its_own_row_and_shares_the_plot(tmp_path: Path):
     assert "| rotated-swimmer | lin, ridge twin | 360 | 342 | 200 |" in text
     assert "sample_efficiency.py run --task rotated-swimmer --ridge twin --out docs/results/sample_efficiency_twin" in text
     assert text.count("### rotated-swimmer") == 1
+
+
+def test_a_sweeps_command_names_its_budgets_and_actions_when_they_are_not_the_presets(tmp_path: Path):
+    # rotated-swimmer's preset sweeps rollouts [1, 2, 5, 10, 50, 250]; this one ran 2 and 5
+    # with designed sequences, so the printed command must say so to reproduce it.
+    res = tmp_path / "results"
+    d = res / "sample_efficiency" / "rotated-swimmer"
+    d.mkdir(parents=True)
+    for r in (2, 5):
+        (d / f"{r * 20}-s0.json").write_text(json.dumps({
+            "task": "rotated-swimmer", "method": "lin", "seed": 0, "target_samples": r * 20, "rollouts": r,
+            "actions": "design", "design": {"criterion": "snr", "budget_rollouts": 512},
+            "source_returns": [360.0], "lifted_return": 350.0, "lifted_returns": [350.0],
+            "ratio": 350.0 / 360.0, "calibrate": {"undo_error_max": 0.1},
+            "commands": {"calibrate": "lumos calibrate --x", "deploy": "lumos deploy --y"},
+            "machine": {"cpu": "TestCPU", "cores": 2, "load_avg_1m": 1.0}}))
+    se.main(["summarize", "--lumos", str(res / "sample_efficiency"), "--out", str(res / "sample_efficiency" / "summary.json")])
+    out = tmp_path / "RESULTS.md"
+    make_results.main(["--results", str(res), "--out", str(out)])
+    assert ("sample_efficiency.py run --task rotated-swimmer --actions design --design-criterion snr "
+            "--design-budget 512 --rollouts 2 5 --out docs/results/sample_efficiency") in out.read_text()
