@@ -31,6 +31,7 @@ for f in sorted(glob.glob(str(here / f"*-{suffix}-r*-s*.calibrate.json"))):
         continue
     c = json.loads(Path(f).read_text())
     deps = [dep] + (sorted(Path(f).parent.glob(Path(f).name.replace(".calibrate.json", ".deploy_ds*.json"))) if every_deploy else [])
+    deps = [p for p in deps if p.stat().st_size > 0]  # one being written is left out
     if every_deploy and len(deps) < 2:
         continue
     ratios = []
