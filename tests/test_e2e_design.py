@@ -60,7 +60,7 @@ def test_design_from_the_source_policy_searches_around_its_sequences(tmp_path):
                        "--design-budget", "400", "--design-population", "8", "--design-rollouts", "4",
                        "--out", str(tmp_path / "s.json"))
     d = r["design"]
-    assert d["start"] == "source" and d["spread"] == 0.1 and d["target_samples"] == 0
+    assert d["start"] == "source" and d["spread"] == 0.02 and d["target_samples"] == 0
     # 4 random + 4 anchor baseline rollouts, then (400 - 8) // 32 = 12 generations
     assert d["source_rollouts"] == 8 + 12 * 8 * 4 and d["generations"] == 12
     assert d["candidates"] == 2 + 12 * 8

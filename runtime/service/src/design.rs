@@ -85,11 +85,14 @@ impl DesignStart {
 
     /// The initial spread per entry, as a fraction of the action range, when
     /// `--design-spread` is not given: half the range from a random start (the whole box
-    /// is in play), a tenth from the policy's sequences (a local search around them).
+    /// is in play), 2 % from the policy's sequences. Why so small: on RotatedAnt a spread
+    /// of 0.1 already lifts the design to the open-loop maximum rank and loses the
+    /// policy's directions (it deploys below the anchor), 0.02 keeps them and deploys above
+    /// it (docs/DESIGN_ACTIONS.md, session 15).
     pub fn default_spread(self) -> f64 {
         match self {
             DesignStart::Random => 0.5,
-            DesignStart::Source => 0.1,
+            DesignStart::Source => 0.02,
         }
     }
 }
@@ -622,7 +625,7 @@ mod tests {
         // From the source policy the baseline evaluates the anchor too: 2 x (16 + 32) = 96.
         let src = DesignConfig { start: DesignStart::Source, ..cfg.clone() };
         assert!(src.validate(2).is_ok());
-        assert_eq!((src.baseline_cost(), src.spread()), (16, 0.1));
+        assert_eq!((src.baseline_cost(), src.spread()), (16, 0.02));
         let e = DesignConfig { budget_rollouts: 95, ..src }.validate(2).unwrap_err().to_string();
         assert!(e.contains("(16 baseline + 4 population x 8 rollouts) = 96"), "{e}");
         assert_eq!(DesignConfig { spread: Some(0.3), ..cfg }.spread(), 0.3);

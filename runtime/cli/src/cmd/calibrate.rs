@@ -86,7 +86,7 @@ pub struct Args {
     #[arg(long, value_parser = ["random", "source"])]
     design_start: Option<String>,
     /// [design] Initial spread of the search per action entry, as a fraction of the
-    /// action range, in (0, 1] [default: 0.5 from random, 0.1 from source].
+    /// action range, in (0, 1] [default: 0.5 from random, 0.02 from source].
     #[arg(long)]
     design_spread: Option<f64>,
     /// Fit φ_S = A φ_T (no bias column) instead of the default affine φ_S = A φ_T + b.
