@@ -814,14 +814,7 @@ pub(crate) fn fresh_sequences(project: &Project, session: &mut Session, cfg: &Ca
                 lumos_stats::criterion::Criterion::Policy => Some(crate::design::policy_moment(&project.models().join(&session.task().source), session.d_s(), cfg.affine)?),
                 _ => None,
             };
-            let anchors = match cfg.design.start {
-                crate::design::DesignStart::Source => {
-                    progress.phase("source policy rollouts");
-                    Some(session.policy_sequences(cfg.sequences, horizon)?)
-                }
-                crate::design::DesignStart::Random => None,
-            };
-            let (seqs, report) = crate::design::design_sequences(session, &cfg.design, cfg.seed, cfg.sequences, horizon, cfg.affine, policy, anchors, progress)?;
+            let (seqs, report) = crate::design::design_sequences(session, &cfg.design, cfg.seed, cfg.sequences, horizon, cfg.affine, policy, progress)?;
             (seqs, Some(report))
         }
     })

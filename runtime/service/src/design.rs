@@ -129,10 +129,15 @@ impl DesignConfig {
         self.population as u64 * self.rollouts_per_candidate
     }
 
-    /// Source rollouts of the baseline evaluation of one sequence: the random sequence,
-    /// and the policy's anchor too from a source start.
+    /// Candidates of the baseline evaluation of one sequence: the random sequence, and
+    /// the policy's anchor too from a source start.
+    pub fn baseline_candidates(&self) -> u64 {
+        if self.start == DesignStart::Source { 2 } else { 1 }
+    }
+
+    /// Source rollouts of the baseline evaluation of one sequence.
     pub fn baseline_cost(&self) -> u64 {
-        self.rollouts_per_candidate * if self.start == DesignStart::Source { 2 } else { 1 }
+        self.rollouts_per_candidate * self.baseline_candidates()
     }
 
     /// The initial spread in effect.
@@ -448,8 +453,8 @@ impl Evaluator<'_, '_> {
 /// Designs `count` sequences of `horizon` observations on the source task of `session`
 /// (row-major `horizon x act_dim` each, as [`random_sequences`] makes them).
 /// `policy` is the second moment of [`policy_moment`] and the file it came from; it is
-/// required for [`Criterion::Policy`] and ignored otherwise. `anchors` are the source
-/// policy's `count` sequences, required for [`DesignStart::Source`] and ignored otherwise.
+/// required for [`Criterion::Policy`] and ignored otherwise. From [`DesignStart::Source`]
+/// the anchors are [`Session::policy_sequences`] of this session.
 #[allow(clippy::too_many_arguments)]
 pub fn design_sequences(
     session: &mut Session,
@@ -459,18 +464,9 @@ pub fn design_sequences(
     horizon: usize,
     affine: bool,
     policy: Option<(Vec<f64>, String)>,
-    anchors: Option<Vec<Vec<f32>>>,
     progress: &dyn Progress,
 ) -> Result<(Vec<Vec<f32>>, DesignReport), CalibrateError> {
     cfg.validate(count)?;
-    let anchors = match (cfg.start, anchors) {
-        (DesignStart::Source, Some(a)) if a.len() == count && a.iter().all(|s| s.len() == horizon * session.act_low().len()) => Some(a),
-        (DesignStart::Source, Some(a)) => {
-            return Err(CalibrateError::Actions(format!("design: --design-start source needs {count} policy sequences of {horizon} x {} actions, got {}", session.act_low().len(), a.len())))
-        }
-        (DesignStart::Source, None) => return Err(CalibrateError::Actions("design: --design-start source needs the source policy's sequences".into())),
-        (DesignStart::Random, _) => None,
-    };
     let (moment, policy_statistics) = match (cfg.criterion, policy) {
         (Criterion::Policy, Some((c, from))) => (Some(c), Some(from)),
         (Criterion::Policy, None) => return Err(missing_policy_statistics()),
@@ -496,13 +492,15 @@ pub fn design_sequences(
     };
     let random_score = stacked(&random_sums)?;
     // The incumbents: the random sequences, or the policy's from a source start.
-    let (starts, start_sums, source_score) = match anchors {
-        Some(a) => {
+    let (starts, start_sums, source_score) = match cfg.start {
+        DesignStart::Source => {
+            progress.phase("source policy rollouts");
+            let a = ev.session.policy_sequences(count, horizon)?;
             let sums = ev.eval(&a)?;
             let sc = stacked(&sums)?;
             (a, sums, Some(sc))
         }
-        None => (random, random_sums, None),
+        DesignStart::Random => (random, random_sums, None),
     };
     let spread = cfg.spread();
     let min_std = MIN_STD_FRACTION.min(spread);
@@ -511,7 +509,7 @@ pub fn design_sequences(
     let slot_budget = (cfg.budget_rollouts - ev.spent_rollouts) / count as u64;
     let mut chosen: Vec<Vec<f32>> = Vec::with_capacity(count);
     let mut chosen_sums: Vec<Evaluated> = Vec::with_capacity(count);
-    let (mut generations, mut candidates) = (0usize, count * if source_score.is_some() { 2 } else { 1 });
+    let (mut generations, mut candidates) = (0usize, count * cfg.baseline_candidates() as usize);
     let mut stopped_by = "budget";
     let mut best_score = Score::worst(d_s + usize::from(affine));
     for slot in 0..count {
