@@ -88,7 +88,15 @@ def test_design_from_the_source_policy_searches_around_its_sequences(tmp_path):
     (["--design-budget", "100"], "--design-* settings need --actions design"),
     (["--actions", "design", "--design-criterion", "snr-logdet", "--design-rollouts", "1"],
      "--design-criterion snr-logdet estimates noise from the spread over rollouts"),
-    (["--actions", "design", "--method", "mlp", "--rollouts", "2"], "--actions design is for --method lin"),
+    (["--actions", "design", "--method", "mlp", "--rollouts", "2", "--design-search", "cem"],
+     "--actions design with --method mlp needs --design-search pool"),
+    (["--actions", "design", "--design-search", "pool", "--design-start", "source"],
+     "--design-start source is for --design-search cem"),
+    (["--actions", "design", "--design-search", "pool", "--design-spread", "0.1"],
+     "--design-spread is for --design-search cem"),
+    (["--actions", "design", "--design-search", "pool", "--sequences", "3", "--design-budget", "24",
+      "--design-rollouts", "8"], "a pool of 3 candidates, which leaves nothing to choose for 3 sequence(s)"),
+    (["--design-search", "pool"], "--design-* settings need --actions design"),
 ])
 def test_bad_design_flags(flags, needle):
     line = one_line_error(lumos("calibrate", "--task", "rotated-swimmer", *flags))
@@ -113,6 +121,7 @@ def test_noise_criteria_measure_the_rollout_spread_and_improve_on_random(tmp_pat
 @pytest.mark.parametrize("field,value,needle", [
     ("design_criterion", '"det"', "min-eig"),
     ("design_start", '"policy"', '"random" or "source"'),
+    ("design_search", '"greedy"', '"cem" or "pool"'),
 ])
 def test_bad_design_setting_in_a_config_file(tmp_path, field, value, needle):
     cfg = tmp_path / "c.json"
@@ -165,3 +174,41 @@ def test_policy_criterion_with_bad_statistics_fails_before_any_target_sample(tmp
     line = one_line_error(res)
     assert "--design-criterion policy" in line and str(stats) in line and needle in line, line
     assert not (tmp_path / "p.json").exists()
+
+
+def test_pool_search_picks_lin_sequences_from_seeded_random_candidates(tmp_path):
+    # --design-search pool: 80 / 4 = 20 candidates evaluated once, 4 picked greedily; the
+    # pool's first 4 are --actions random's sequences, so the random plan is the baseline.
+    common = [*BUDGET, "--sequences", "4"]
+    r = calibrate_json(*common, "--actions", "design", "--design-search", "pool", "--design-criterion", "logdet",
+                       "--design-budget", "80", "--design-rollouts", "4", "--out", str(tmp_path / "p.json"))
+    d = r["design"]
+    assert d["search"] == "pool" and d["generations"] == 0 and d["candidates"] == 20
+    assert d["source_rollouts"] == 80 and d["source_samples"] == 80 * 40 and d["target_samples"] == 0
+    assert 0 <= d["kept_random"] <= 4
+    assert d["designed"]["rank"] == d["random"]["rank"] == 9
+    assert d["designed"]["value"] > d["random"]["value"], d
+    assert r["target_samples"] == 4 * 200 * 40 and r["target"]["rollouts"] == 4 * 200
+    assert_balanced(r)
+    # The better source design shows on the target fit, as for the CEM.
+    rnd = calibrate_json(*common, "--actions", "random", "--out", str(tmp_path / "r.json"))
+    assert r["lambda_min"] > rnd["lambda_min"], (r["lambda_min"], rnd["lambda_min"])
+
+
+def test_pool_design_for_lumos_counts_its_source_rollouts_apart(tmp_path):
+    # LUMOS (--method mlp) with --actions design: a pool search by default, its budget
+    # 4 candidates per sequence unless given; the criterion scores the skip's equations.
+    r = calibrate_json("--task", "polar-halfcheetah", "--method", "mlp", "--actions", "design",
+                       "--design-criterion", "snr", "--design-rollouts", "4", "--sequences", "20",
+                       "--rollouts", "2", "--source-rollouts", "2", "--epochs", "3", "--final-epochs", "3",
+                       "--verify-rollouts", "0", "--seed", "1", "--out", str(tmp_path / "m.json"))
+    d = r["design"]
+    assert r["actions"] == "design" and d["search"] == "pool" and d["criterion"] == "snr"
+    assert d["budget_rollouts"] == 4 * 20 * 4 and d["candidates"] == 80
+    assert d["source_rollouts"] == 320 and d["source_samples"] == 320 * 17 and d["target_samples"] == 0
+    assert d["designed"]["rank"] == d["random"]["rank"] == 18
+    assert d["designed"]["value"] > d["random"]["value"] > 0, d
+    # The calibration's own counts are the plan's: 20 sequences x 2 rollouts x H = 17.
+    assert r["target_samples"] == 20 * 2 * 17 and r["target_rollouts"] == 40
+    assert r["source_samples"] == 20 * 2 * 17
+    assert (tmp_path / "m.json").exists()

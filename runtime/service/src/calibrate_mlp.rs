@@ -26,7 +26,7 @@ use lumos_stats::map_file::Undo;
 use lumos_wire::Role;
 use serde::Serialize;
 
-use crate::actions::{random_sequences, seeded_sequences, ActionPlan};
+use crate::actions::{random_sequences, ActionPlan};
 use crate::calibrate::{Accounting, CalibrateConfig, CalibrateError, Progress};
 use crate::project::Project;
 use crate::sampler::{default_chunk_worlds, AddOutcome, ChunkMeta, ChunkSink, ChunkSpec, SamplingPlan, Session, SinkError};
@@ -313,8 +313,12 @@ pub struct MlpCalibrationReport {
     pub horizon: usize,
     /// Action sequences.
     pub sequences: usize,
-    /// `random` or `source`.
+    /// `random`, `extreme`, `mixed`, `source` or `design`.
     pub actions: String,
+    /// The design search of `--actions design` (its source rollouts are counted there,
+    /// not in `source_samples`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub design: Option<crate::design::DesignReport>,
     /// Target rollouts planned per sequence.
     pub rollouts: u64,
     /// Source rollouts planned per sequence.
@@ -817,8 +821,8 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         Some(p) => Some(checkpoint::load(p, device).map_err(|e| CalibrateError::Config(e.to_string()))?),
         None => None,
     };
-    if base.actions == ActionPlan::Design {
-        return Err(CalibrateError::Config("--actions design is for --method lin (its criterion is LUMOS-LIN's design matrix)".into()));
+    if base.actions == ActionPlan::Design && base.design.search != crate::design::DesignSearch::Pool {
+        return Err(CalibrateError::Config("--actions design with --method mlp needs --design-search pool (a CEM per sequence does not scale to LUMOS's hundreds of sequences)".into()));
     }
     if base.actions == ActionPlan::Source {
         let source = match (&base.target_env, &base.source) {
@@ -838,16 +842,9 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     let task = session.task().clone();
     // The paper: horizon d_T for the Polar tasks, 5 for the pixel task.
     let horizon = base.horizon.unwrap_or(if task.spec.as_ref().is_some_and(|s| s.family == "pixel") { 5 } else { d_t });
-    let sequences = match base.actions {
-        plan @ (ActionPlan::Random | ActionPlan::Extreme | ActionPlan::Mixed) => {
-            seeded_sequences(plan, base.seed, base.sequences, horizon, session.act_low(), session.act_high()).expect("a seeded plan")
-        }
-        ActionPlan::Source => {
-            progress.phase("source policy rollouts");
-            session.policy_sequences(base.sequences, horizon)?
-        }
-        ActionPlan::Design => unreachable!("refused before the simulators start"),
-    };
+    // A design scores the feature-sum equations of the network's affine skip (LUMOS-LIN's
+    // design matrix of the source), the part of the map every component goes through.
+    let (sequences, design) = crate::calibrate::fresh_sequences(project, &mut session, base, horizon, progress)?;
     let per_sim = (base.rollouts.max(base.source_rollouts) as usize).div_ceil(base.sims);
     let plan = SamplingPlan {
         sequences,
@@ -1051,6 +1048,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         horizon,
         sequences: base.sequences,
         actions: base.actions.name().into(),
+        design,
         rollouts: base.rollouts,
         source_rollouts: base.source_rollouts,
         target_samples: trainer.target_samples(),

@@ -22,6 +22,14 @@
 //! sequence of `--actions random` is the first incumbent of every slot, so the result
 //! never scores below it on the search's own evaluations.
 //!
+//! [`DesignSearch::Pool`] (`--design-search pool`, the default for LUMOS) is for the
+//! hundreds of short sequences of the MLP method: a pool of seeded random sequences is
+//! evaluated once, and sequences are added greedily, each the candidate that scores best
+//! stacked with those already chosen. The stack is a `p x p` QR factor
+//! ([`CompressedDesign`]), so every score is one small SVD. For LUMOS the criterion scores
+//! LUMOS-LIN's design matrix: the equations of the residual network's affine skip, which
+//! every component of the map goes through.
+//!
 //! With [`DesignStart::Source`] (`--design-start source`) the search is anchored at the
 //! source policy's own sequences instead: they are the incumbents, and each slot's
 //! Gaussian starts at its anchor with a small spread (`--design-spread`). Why: on the Ant
@@ -35,7 +43,7 @@
 use std::time::Instant;
 
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
-use lumos_stats::criterion::{moment_from_mean_var, noise_score, policy_score, score, Criterion, Score};
+use lumos_stats::criterion::{moment_from_mean_var, noise_score, policy_score, score, CompressedDesign, Criterion, Score};
 use lumos_stats::fit::Equations;
 use lumos_wire::Role;
 use rand::{Rng, SeedableRng};
@@ -97,6 +105,36 @@ impl DesignStart {
     }
 }
 
+/// How the search picks the sequences (`--design-search`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DesignSearch {
+    /// Greedy over sequences, a cross-entropy search within each: for LUMOS-LIN's few
+    /// long sequences, where each slot is worth many candidate evaluations.
+    Cem,
+    /// Greedy selection from a pool of seeded random sequences: the pool is evaluated
+    /// once (`--design-budget / --design-rollouts` candidates, the first `--sequences` of
+    /// them the very sequences of `--actions random`), then sequences are added one at a
+    /// time, each the candidate that scores best stacked with those already chosen. For
+    /// the hundreds of short sequences of LUMOS (`--method mlp`), where a CEM per slot
+    /// would cost hundreds of generations.
+    Pool,
+}
+
+impl DesignSearch {
+    /// The name used on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            DesignSearch::Cem => "cem",
+            DesignSearch::Pool => "pool",
+        }
+    }
+
+    /// The search of a command-line or config name.
+    pub fn parse(name: &str) -> Option<DesignSearch> {
+        [DesignSearch::Cem, DesignSearch::Pool].into_iter().find(|s| s.name() == name)
+    }
+}
+
 /// How the design search runs (the `--design-*` flags).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DesignConfig {
@@ -115,11 +153,13 @@ pub struct DesignConfig {
     /// Initial spread per entry as a fraction of the action range (`None`: the start's
     /// [`DesignStart::default_spread`]).
     pub spread: Option<f64>,
+    /// How the sequences are searched.
+    pub search: DesignSearch,
 }
 
 impl Default for DesignConfig {
     fn default() -> Self {
-        DesignConfig { criterion: Criterion::MinEig, budget_rollouts: 4096, budget_secs: None, population: 16, rollouts_per_candidate: 8, start: DesignStart::Random, spread: None }
+        DesignConfig { criterion: Criterion::MinEig, budget_rollouts: 4096, budget_secs: None, population: 16, rollouts_per_candidate: 8, start: DesignStart::Random, spread: None, search: DesignSearch::Cem }
     }
 }
 
@@ -138,6 +178,11 @@ impl DesignConfig {
     /// Source rollouts of the baseline evaluation of one sequence.
     pub fn baseline_cost(&self) -> u64 {
         self.rollouts_per_candidate * self.baseline_candidates()
+    }
+
+    /// Candidates of a pool search: as many as the budget evaluates.
+    pub fn pool_size(&self) -> u64 {
+        self.budget_rollouts / self.rollouts_per_candidate.max(1)
     }
 
     /// The initial spread in effect.
@@ -168,6 +213,24 @@ impl DesignConfig {
                 return bad(format!("--design-spread must be in (0, 1] (a fraction of the action range), got {f}"));
             }
         }
+        if self.search == DesignSearch::Pool {
+            if self.start != DesignStart::Random {
+                return bad(format!("--design-search pool draws its pool from the seeded random sequences: --design-start {} is for --design-search cem", self.start.name()));
+            }
+            if self.spread.is_some() {
+                return bad("--design-spread is for --design-search cem (a pool search draws uniform random sequences)".into());
+            }
+            let pool = self.pool_size();
+            if pool <= sequences as u64 {
+                return bad(format!(
+                    "--design-budget {} source rollouts at {} per candidate is a pool of {pool} candidates, which leaves nothing to choose for {sequences} sequence(s): give a budget above {}",
+                    self.budget_rollouts,
+                    self.rollouts_per_candidate,
+                    (sequences as u64 + 1) * self.rollouts_per_candidate - 1
+                ));
+            }
+            return Ok(());
+        }
         let need = sequences as u64 * (self.baseline_cost() + self.generation_cost());
         if self.budget_rollouts < need {
             return bad(format!(
@@ -188,6 +251,8 @@ impl DesignConfig {
 pub struct DesignReport {
     /// `min-eig`, `logdet`, `snr` or `policy`.
     pub criterion: String,
+    /// `cem` or `pool`.
+    pub search: String,
     /// The source-rollout budget given.
     pub budget_rollouts: u64,
     /// The wall-clock cap given.
@@ -198,10 +263,14 @@ pub struct DesignReport {
     pub source_samples: u64,
     /// Target samples spent by the search: always 0, the design runs on the source only.
     pub target_samples: u64,
-    /// CEM generations run, over all sequences.
+    /// CEM generations run, over all sequences (0 for a pool search).
     pub generations: usize,
-    /// Candidate sequences scored, baseline included.
+    /// Candidate sequences scored, baseline included (a pool search: the pool's size).
     pub candidates: usize,
+    /// A pool search: how many of the chosen sequences are among the first `--sequences`
+    /// of the pool, i.e. also in `--actions random`'s plan.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kept_random: Option<usize>,
     /// Candidates per generation.
     pub population: usize,
     /// Source rollouts per candidate.
@@ -480,6 +549,9 @@ pub fn design_sequences(
     let len = horizon * act;
     let crit = cfg.criterion;
     let mut ev = Evaluator { session, progress: DesignProgress(progress), horizon, rollouts: cfg.rollouts_per_candidate, noise: cfg.criterion.needs_noise(), next_rollout: DESIGN_ROLLOUT_BASE, spent_rollouts: 0, spent_samples: 0, dead: Vec::new() };
+    if cfg.search == DesignSearch::Pool {
+        return pool_design(&mut ev, cfg, seed, count, affine, moment, policy_statistics, t0);
+    }
 
     // The baseline: the very sequences `--actions random` would use with this seed.
     let random = random_sequences(seed, count, horizon, &low, &high);
@@ -580,6 +652,8 @@ pub fn design_sequences(
     }
     let report = DesignReport {
         criterion: crit.name().into(),
+        search: cfg.search.name().into(),
+        kept_random: None,
         budget_rollouts: cfg.budget_rollouts,
         budget_secs: cfg.budget_secs,
         source_rollouts: ev.spent_rollouts,
@@ -600,6 +674,143 @@ pub fn design_sequences(
         policy_statistics,
     };
     Ok((chosen, report))
+}
+
+/// [`DesignSearch::Pool`]: evaluates a pool of seeded random sequences once on the source,
+/// then greedily stacks the candidate that scores best with those chosen so far. The
+/// stack is kept as a [`CompressedDesign`] (a `p x p` QR factor), so each of the
+/// `count x pool` scores is one small SVD whatever the number of rows chosen. If the
+/// greedy set scores below the random plan (the pool's first `count`) on these same
+/// evaluations, the random plan is returned: never worse on the search's own criterion.
+#[allow(clippy::too_many_arguments)]
+fn pool_design(
+    ev: &mut Evaluator<'_, '_>,
+    cfg: &DesignConfig,
+    seed: u64,
+    count: usize,
+    affine: bool,
+    moment: Option<&[f64]>,
+    policy_statistics: Option<String>,
+    t0: Instant,
+) -> Result<(Vec<Vec<f32>>, DesignReport), CalibrateError> {
+    let (low, high) = (ev.session.act_low().to_vec(), ev.session.act_high().to_vec());
+    let d_s = ev.session.d_s();
+    let p = d_s + usize::from(affine);
+    let crit = cfg.criterion;
+    let fit_err = |e: lumos_stats::fit::FitError| CalibrateError::Fit(format!("design: {e}"));
+    let rcond = lumos_stats::fit::LinFitOptions::default().rcond;
+    // Sequence j of the pool depends on (seed, j) only: its first `count` are the plan of
+    // `--actions random` with this seed.
+    let pool = random_sequences(seed, cfg.pool_size() as usize, ev.horizon, &low, &high);
+    let sums = ev.eval(&pool)?;
+    let stacked = |idx: &[usize]| -> Result<Score, CalibrateError> {
+        match idx.iter().map(|&i| sums[i].clone()).collect::<Option<Vec<_>>>() {
+            Some(all) => stack_score(&all, None, d_s, affine, crit, moment),
+            None => Ok(Score::worst(p)),
+        }
+    };
+    let random_idx: Vec<usize> = (0..count).collect();
+    let random_score = stacked(&random_idx)?;
+    // Each candidate's design rows and its noise, embedded in the p x p of a design row
+    // (the affine column h is the same in every rollout: no noise there).
+    let mut rows: Vec<Option<(CompressedDesign, Vec<f64>)>> = Vec::with_capacity(pool.len());
+    for s in &sums {
+        rows.push(match s {
+            None => None,
+            Some(e) => {
+                let mut eq = Equations::new(d_s, d_s, affine);
+                eq.push_job(&e.sums, &e.sums).map_err(fit_err)?;
+                let mut omega = vec![0.0; p * p];
+                if let Some(n) = &e.noise {
+                    for i in 0..d_s {
+                        omega[i * p..i * p + d_s].copy_from_slice(&n[i * d_s..(i + 1) * d_s]);
+                    }
+                }
+                Some((CompressedDesign::from_rows(eq.design_matrix(), p).map_err(fit_err)?, omega))
+            }
+        });
+    }
+    let usable = rows.iter().filter(|r| r.is_some()).count();
+    if usable < count {
+        return Err(CalibrateError::Actions(format!(
+            "design: only {usable} of the pool's {} candidates stayed finite on the source, fewer than the {count} sequences asked for",
+            pool.len()
+        )));
+    }
+    let mut taken = vec![false; pool.len()];
+    let mut chosen: Vec<usize> = Vec::with_capacity(count);
+    let mut stack = CompressedDesign::empty(p);
+    let mut omega_sum = vec![0.0; p * p];
+    let mut stopped_by = "budget";
+    while chosen.len() < count {
+        if cfg.budget_secs.is_some_and(|s| t0.elapsed().as_secs_f64() > s) {
+            stopped_by = "time";
+            break;
+        }
+        let mut best: Option<(usize, Score)> = None;
+        for (i, r) in rows.iter().enumerate() {
+            let Some((x, om)) = r else { continue };
+            if taken[i] {
+                continue;
+            }
+            let cand = stack.stacked(x).map_err(fit_err)?;
+            let n = cand.equations() as f64;
+            let noise: Option<Vec<f64>> = crit.needs_noise().then(|| omega_sum.iter().zip(om).map(|(a, b)| (a + b) / n).collect());
+            let sc = cand.score(crit, noise.as_deref(), moment, rcond).map_err(fit_err)?;
+            if best.as_ref().is_none_or(|(_, b)| sc.cmp_better(b).is_gt()) {
+                best = Some((i, sc));
+            }
+        }
+        let Some((i, _)) = best else { break };
+        let (x, om) = rows[i].as_ref().expect("a usable candidate");
+        stack = stack.stacked(x).map_err(fit_err)?;
+        stack.compress();
+        omega_sum.iter_mut().zip(om).for_each(|(a, b)| *a += b);
+        taken[i] = true;
+        chosen.push(i);
+    }
+    // Out of time: the rest in pool order, so the plan still has `count` sequences.
+    for (i, r) in rows.iter().enumerate() {
+        if chosen.len() == count {
+            break;
+        }
+        if r.is_some() && !taken[i] {
+            taken[i] = true;
+            chosen.push(i);
+        }
+    }
+    // Pool order, not pick order: a hold-out split by position then sees no ranking.
+    chosen.sort_unstable();
+    let mut designed = stacked(&chosen)?;
+    if random_score.cmp_better(&designed).is_gt() {
+        chosen = random_idx;
+        designed = random_score;
+    }
+    let kept_random = chosen.iter().filter(|&&i| i < count).count();
+    let report = DesignReport {
+        criterion: crit.name().into(),
+        search: cfg.search.name().into(),
+        kept_random: Some(kept_random),
+        budget_rollouts: cfg.budget_rollouts,
+        budget_secs: cfg.budget_secs,
+        source_rollouts: ev.spent_rollouts,
+        source_samples: ev.spent_samples,
+        target_samples: 0,
+        generations: 0,
+        candidates: pool.len(),
+        population: 0,
+        rollouts_per_candidate: cfg.rollouts_per_candidate,
+        stopped_by: stopped_by.into(),
+        seconds: t0.elapsed().as_secs_f64(),
+        start: cfg.start.name().into(),
+        spread: 1.0,
+        random: random_score,
+        source: None,
+        designed,
+        dead_simulators: std::mem::take(&mut ev.dead),
+        policy_statistics,
+    };
+    Ok((chosen.into_iter().map(|i| pool[i].clone()).collect(), report))
 }
 
 /// Standard normal draw (Box-Muller), from the seeded stream only.
@@ -641,6 +852,24 @@ mod tests {
             let e = bad.validate(1).unwrap_err().to_string();
             assert!(e.contains(flag), "{e}");
         }
+    }
+
+    #[test]
+    fn a_pool_needs_more_candidates_than_sequences_and_a_random_start() {
+        let pool = DesignConfig { search: DesignSearch::Pool, budget_rollouts: 2000, rollouts_per_candidate: 4, ..DesignConfig::default() };
+        assert_eq!(pool.pool_size(), 500);
+        assert!(pool.validate(499).is_ok());
+        // A CEM's per-slot generation is not needed: 499 sequences of LUMOS fit a pool of 500.
+        assert!(DesignConfig { search: DesignSearch::Cem, ..pool.clone() }.validate(499).is_err());
+        let e = pool.validate(500).unwrap_err().to_string();
+        assert!(e.contains("a pool of 500 candidates") && e.contains("give a budget above 2003"), "{e}");
+        let e = DesignConfig { start: DesignStart::Source, ..pool.clone() }.validate(10).unwrap_err().to_string();
+        assert!(e.contains("--design-start source is for --design-search cem"), "{e}");
+        let e = DesignConfig { spread: Some(0.1), ..pool.clone() }.validate(10).unwrap_err().to_string();
+        assert!(e.contains("--design-spread is for --design-search cem"), "{e}");
+        assert_eq!(DesignSearch::parse("pool"), Some(DesignSearch::Pool));
+        assert_eq!(DesignSearch::parse(DesignSearch::Cem.name()), Some(DesignSearch::Cem));
+        assert_eq!(DesignSearch::parse("greedy"), None);
     }
 
     #[test]

@@ -141,14 +141,14 @@ impl Score {
 /// moment: use [`policy_score`].
 pub fn score(eq: &Equations, criterion: Criterion, rcond: f64) -> Result<Score, FitError> {
     let x = design(eq, rcond)?;
-    let p = x.ncols();
+    let (n, p) = (x.nrows(), x.ncols());
     if criterion.needs_noise() {
         return Err(FitError::Length { what: "noise covariance (snr and snr-logdet need snr_score / snr_logdet_score)", expected: p * p, got: 0 });
     }
     if criterion == Criterion::Policy {
         return Err(FitError::Length { what: "policy second moment (policy needs policy_score)", expected: p * p, got: 0 });
     }
-    singular_score(&x, criterion, rcond)
+    singular_score(&x, n, criterion, rcond)
 }
 
 /// The checked design matrix `X` of `eq` (`rows x unknowns_per_row`), built once per score.
@@ -164,10 +164,11 @@ fn design(eq: &Equations, rcond: f64) -> Result<Mat<f64>, FitError> {
     Ok(Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]))
 }
 
-/// [`score_singular_values`] of `x` itself.
-fn singular_score(x: &Mat<f64>, criterion: Criterion, rcond: f64) -> Result<Score, FitError> {
-    let (n, p) = (x.nrows(), x.ncols());
-    let s = x.singular_values().map_err(|_| FitError::SvdNoConvergence { rows: n, cols: p })?;
+/// [`score_singular_values`] of `x` itself, as the design matrix of `n` equations (`x` may
+/// be a compressed stand-in with the same `x^T x`, see [`Compressed`]).
+fn singular_score(x: &Mat<f64>, n: usize, criterion: Criterion, rcond: f64) -> Result<Score, FitError> {
+    let p = x.ncols();
+    let s = x.singular_values().map_err(|_| FitError::SvdNoConvergence { rows: x.nrows(), cols: p })?;
     Ok(score_singular_values(&s, n, p, criterion, rcond))
 }
 
@@ -192,6 +193,7 @@ pub fn score_singular_values(s: &[f64], n: usize, p: usize, criterion: Criterion
     };
     // The fit's convention: lambda_min is 0 for an underdetermined design.
     let lambda_min = if n < p || s.len() < p { 0.0 } else { lambda(s[p - 1]) };
+    // (A compressed matrix has at least p rows whenever the n equations do.)
     Score { rank, unknowns: p, value, lambda_min, lambda_max: lambda(s_max) }
 }
 
@@ -237,7 +239,14 @@ pub fn noise_score(eq: &Equations, criterion: Criterion, noise: &[f64], rcond: f
     if !criterion.needs_noise() {
         return Err(FitError::Length { what: "criterion without noise (use score / policy_score)", expected: 0, got: noise.len() });
     }
-    let (base, ev) = generalised_eigenvalues(eq, noise, rcond)?;
+    let x = design(eq, rcond)?;
+    let n = x.nrows();
+    noise_value(&x, n, criterion, noise, rcond)
+}
+
+/// [`noise_score`] of the design matrix `x` of `n` equations.
+fn noise_value(x: &Mat<f64>, n: usize, criterion: Criterion, noise: &[f64], rcond: f64) -> Result<Score, FitError> {
+    let (base, ev) = generalised_eigenvalues(x, n, noise, rcond)?;
     let value = match (criterion, ev.first()) {
         (_, None) => f64::NEG_INFINITY,
         (Criterion::Snr, Some(&worst)) => worst,
@@ -248,11 +257,10 @@ pub fn noise_score(eq: &Equations, criterion: Criterion, noise: &[f64], rcond: f
 
 /// The base score of `Sigma` and the generalised eigenvalues of `(Sigma, Omega)` on its
 /// identified directions, ascending.
-fn generalised_eigenvalues(eq: &Equations, noise: &[f64], rcond: f64) -> Result<(Score, Vec<f64>), FitError> {
-    let x = design(eq, rcond)?;
-    let (n, p) = (x.nrows(), x.ncols());
+fn generalised_eigenvalues(x: &Mat<f64>, n: usize, noise: &[f64], rcond: f64) -> Result<(Score, Vec<f64>), FitError> {
+    let p = x.ncols();
     check_square("noise", noise, p)?;
-    let base = singular_score(&x, Criterion::MinEig, rcond)?;
+    let base = singular_score(x, n, Criterion::MinEig, rcond)?;
     let sigma = x.transpose() * x.as_ref() * (1.0 / n as f64);
     let omega = Mat::<f64>::from_fn(p, p, |i, j| 0.5 * (noise[i * p + j] + noise[j * p + i]));
     let evd = omega.self_adjoint_eigen(faer::Side::Lower).map_err(|_| FitError::SvdNoConvergence { rows: p, cols: p })?;
@@ -281,10 +289,16 @@ fn generalised_eigenvalues(eq: &Equations, noise: &[f64], rcond: f64) -> Result<
 /// `rank` and `lambda_min` / `lambda_max` are those of `Sigma`, as in [`score`].
 pub fn policy_score(eq: &Equations, moment: &[f64], rcond: f64) -> Result<Score, FitError> {
     let x = design(eq, rcond)?;
-    let (n, p) = (x.nrows(), x.ncols());
+    let n = x.nrows();
+    policy_value(&x, n, moment, rcond)
+}
+
+/// [`policy_score`] of the design matrix `x` of `n` equations.
+fn policy_value(x: &Mat<f64>, n: usize, moment: &[f64], rcond: f64) -> Result<Score, FitError> {
+    let p = x.ncols();
     check_square("policy second moment", moment, p)?;
     // One SVD gives both the base score (its singular values) and the directions v_k.
-    let svd = x.thin_svd().map_err(|_| FitError::SvdNoConvergence { rows: n, cols: p })?;
+    let svd = x.thin_svd().map_err(|_| FitError::SvdNoConvergence { rows: x.nrows(), cols: p })?;
     let s: Vec<f64> = svd.S().column_vector().iter().copied().collect();
     let base = score_singular_values(&s, n, p, Criterion::MinEig, rcond);
     if base.rank == 0 {
@@ -310,6 +324,97 @@ pub fn policy_score(eq: &Equations, moment: &[f64], rcond: f64) -> Result<Score,
     // A moment with no weight on any identified direction cannot tell designs apart.
     let value = if trace > 0.0 { 1.0 / trace } else { f64::INFINITY };
     Ok(Score { value, ..base })
+}
+
+/// A stack of equations kept as a compressed design matrix: any row-major `Xc` with
+/// `Xc^T Xc = X^T X` for the design matrix `X` of `equations` rows. Every criterion here
+/// depends on `X` only through `X^T X` and the row count, so a greedy search over hundreds
+/// of sequences can score "the chosen ones plus this candidate" from a `p x p` QR factor
+/// with the candidate's rows stacked under it, at the cost of one small SVD instead of one
+/// over every row chosen so far. Unlike forming `X^T X`, the factor keeps the singular
+/// values to the precision of the SVD of `X` itself, so the rank cut is the fit's.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CompressedDesign {
+    x: Vec<f64>,
+    p: usize,
+    equations: usize,
+}
+
+impl CompressedDesign {
+    /// No equations yet, `p` unknowns per row.
+    pub fn empty(p: usize) -> Self {
+        CompressedDesign { x: Vec::new(), p, equations: 0 }
+    }
+
+    /// The row-major design rows themselves (`rows.len() / p` equations), e.g.
+    /// [`Equations::design_matrix`].
+    pub fn from_rows(rows: &[f64], p: usize) -> Result<Self, FitError> {
+        if p == 0 || !rows.len().is_multiple_of(p) {
+            return Err(FitError::Length { what: "compressed design rows", expected: p.max(1) * (rows.len() / p.max(1)), got: rows.len() });
+        }
+        if let Some(index) = rows.iter().position(|v| !v.is_finite()) {
+            return Err(FitError::NonFinite { what: "compressed design rows", index });
+        }
+        Ok(CompressedDesign { x: rows.to_vec(), p, equations: rows.len() / p })
+    }
+
+    /// Equations of the design this stands for.
+    pub fn equations(&self) -> usize {
+        self.equations
+    }
+
+    /// Unknowns per row.
+    pub fn unknowns(&self) -> usize {
+        self.p
+    }
+
+    /// This design with `other`'s equations stacked under it (uncompressed: the rows of
+    /// both, so scoring it is exact).
+    pub fn stacked(&self, other: &CompressedDesign) -> Result<Self, FitError> {
+        if other.p != self.p {
+            return Err(FitError::Length { what: "stacked design unknowns", expected: self.p, got: other.p });
+        }
+        let mut x = Vec::with_capacity(self.x.len() + other.x.len());
+        x.extend_from_slice(&self.x);
+        x.extend_from_slice(&other.x);
+        Ok(CompressedDesign { x, p: self.p, equations: self.equations + other.equations })
+    }
+
+    /// Replaces the rows by the `p x p` factor `R` of their QR decomposition when there
+    /// are more than `p` of them (`R^T R = X^T X`); the scores do not change.
+    pub fn compress(&mut self) {
+        let p = self.p;
+        let rows = self.x.len() / p;
+        if rows <= p {
+            return;
+        }
+        let m = Mat::<f64>::from_fn(rows, p, |i, j| self.x[i * p + j]);
+        let r = m.qr().thin_R().to_owned();
+        self.x = (0..p).flat_map(|i| (0..p).map(move |j| (i, j))).map(|(i, j)| r[(i, j)]).collect();
+    }
+
+    /// The design's score under `criterion`: `noise` (the `p x p` per-row noise
+    /// covariance `Omega`, as [`noise_score`] takes it) for the noise criteria, `moment`
+    /// (as [`policy_score`] takes it) for [`Criterion::Policy`]; the same value as scoring
+    /// the full equations, to rounding.
+    pub fn score(&self, criterion: Criterion, noise: Option<&[f64]>, moment: Option<&[f64]>, rcond: f64) -> Result<Score, FitError> {
+        if !(0.0..1.0).contains(&rcond) {
+            return Err(FitError::InvalidRcond { rcond });
+        }
+        if self.equations == 0 {
+            return Err(FitError::NoEquations);
+        }
+        let p = self.p;
+        let x = Mat::<f64>::from_fn(self.x.len() / p, p, |i, j| self.x[i * p + j]);
+        let n = self.equations;
+        match (criterion, noise, moment) {
+            (c, Some(noise), _) if c.needs_noise() => noise_value(&x, n, c, noise, rcond),
+            (c, None, _) if c.needs_noise() => Err(FitError::Length { what: "noise covariance (snr and snr-logdet)", expected: p * p, got: 0 }),
+            (Criterion::Policy, _, Some(m)) => policy_value(&x, n, m, rcond),
+            (Criterion::Policy, _, None) => Err(FitError::Length { what: "policy second moment", expected: p * p, got: 0 }),
+            (c, _, _) => singular_score(&x, n, c, rcond),
+        }
+    }
 }
 
 /// The second moment `C` that [`policy_score`] weighs with, from per-component means and

@@ -6,7 +6,7 @@ use std::time::Duration;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use lumos_service::actions::ActionPlan;
-use lumos_service::design::{DesignConfig, DesignStart};
+use lumos_service::design::{DesignConfig, DesignSearch, DesignStart};
 use lumos_stats::criterion::Criterion;
 use lumos_stats::fit::{Regress, Weights};
 use lumos_service::anytime::PruneConfig;
@@ -58,7 +58,8 @@ pub struct Args {
     /// Action sequences: `random` (seeded uniform), `extreme` (seeded corners of the
     /// action box, bang-bang: reaches the speeds a trained policy does), `mixed` (random
     /// and extreme alternating), `source` (a rollout of the source policy) or `design`
-    /// (searched on the source task for a well-conditioned design; lin).
+    /// (searched on the source task for a well-conditioned design; with --method mlp
+    /// only by --design-search pool).
     #[arg(long, value_parser = ActionPlan::ALL.map(ActionPlan::name))]
     actions: Option<String>,
     /// [design] What the search maximises: `min-eig` (λ_min of Σ), `logdet` (ln det Σ),
@@ -68,7 +69,8 @@ pub struct Args {
     /// states from its models/<source>/obs_norm.json) [default: min-eig].
     #[arg(long, value_parser = ["min-eig", "logdet", "snr", "snr-logdet", "policy"])]
     design_criterion: Option<String>,
-    /// [design] Source rollouts the search may spend [default: 4096]; no target sample is spent.
+    /// [design] Source rollouts the search may spend [default: 4096 for cem; for pool,
+    /// 4 candidates per sequence: 4 x --sequences x --design-rollouts]; no target sample is spent.
     #[arg(long)]
     design_budget: Option<u64>,
     /// [design] Wall-clock cap of the search in seconds [default: none].
@@ -89,6 +91,13 @@ pub struct Args {
     /// action range, in (0, 1] [default: 0.5 from random, 0.02 from source].
     #[arg(long)]
     design_spread: Option<f64>,
+    /// [design] How sequences are searched: `cem` (greedy over sequences, a cross-entropy
+    /// search within each; for LUMOS-LIN's few long sequences) or `pool` (greedy selection
+    /// from --design-budget / --design-rollouts seeded random candidates, the first
+    /// --sequences of them those of --actions random; for LUMOS's hundreds of short ones)
+    /// [default: cem, pool with --method mlp].
+    #[arg(long, value_parser = ["cem", "pool"])]
+    design_search: Option<String>,
     /// Fit φ_S = A φ_T (no bias column) instead of the default affine φ_S = A φ_T + b.
     #[arg(long)]
     no_affine: bool,
@@ -202,6 +211,7 @@ struct FileConfig {
     design_rollouts: Option<u64>,
     design_start: Option<String>,
     design_spread: Option<f64>,
+    design_search: Option<String>,
     affine: Option<bool>,
     ridge: Option<serde_json::Value>,
     free_bias: Option<bool>,
@@ -290,6 +300,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         design_rollouts: file.design_rollouts.take(),
         design_start: file.design_start.take(),
         design_spread: file.design_spread.take(),
+        design_search: file.design_search.take(),
     };
     let (ridge, twin) = ridge_setting(args, &mut file)?;
     let task = args.task.clone().or(file.task).unwrap_or_else(|| "rotated-halfcheetah".to_string());
@@ -304,11 +315,12 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
             anyhow::anyhow!("config: field `actions` must be one of {}, got \"{name}\"", known.join(", "))
         })?,
     };
-    if mlp.is_some() && actions == ActionPlan::Design {
+    let sequences = args.sequences.or(file.sequences).unwrap_or(mlp.map_or(1, |p| p.sequences));
+    let design = design_config(args, design_file, actions, mlp.is_some(), sequences)?;
+    if mlp.is_some() && design.search != DesignSearch::Pool && actions == ActionPlan::Design {
         // Checked here, before the design budget (sized for LIN's few sequences) is.
-        anyhow::bail!("invalid configuration: --actions design is for --method lin (its criterion is LUMOS-LIN's design matrix)");
+        anyhow::bail!("invalid configuration: --actions design with --method mlp needs --design-search pool (a CEM per sequence does not scale to LUMOS's hundreds of sequences)");
     }
-    let design = design_config(args, design_file, actions)?;
     if mlp.is_some() && (args.regress.is_some() || file.regress.is_some()) {
         anyhow::bail!("invalid configuration: --regress is for --method lin (the MLP is trained on eq. 9's loss)");
     }
@@ -348,7 +360,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         source: args.source.clone().or(file.source),
         rollouts,
         source_rollouts: args.source_rollouts.or(file.source_rollouts).unwrap_or(mlp.map_or(rollouts, |p| p.source_rollouts)),
-        sequences: args.sequences.or(file.sequences).unwrap_or(mlp.map_or(1, |p| p.sequences)),
+        sequences,
         horizon: args.horizon.or(file.horizon),
         sims,
         threads_per_sim: args.threads.or(file.threads).unwrap_or((cores / sims.max(1)).max(1)),
@@ -386,6 +398,7 @@ struct DesignFile {
     design_rollouts: Option<u64>,
     design_start: Option<String>,
     design_spread: Option<f64>,
+    design_search: Option<String>,
 }
 
 impl DesignFile {
@@ -398,6 +411,7 @@ impl DesignFile {
             design_rollouts: a.design_rollouts,
             design_start: a.design_start.clone(),
             design_spread: a.design_spread,
+            design_search: a.design_search.clone(),
         }
     }
 
@@ -411,11 +425,12 @@ impl DesignFile {
             design_rollouts: self.design_rollouts.or(other.design_rollouts),
             design_start: self.design_start.or(other.design_start),
             design_spread: self.design_spread.or(other.design_spread),
+            design_search: self.design_search.or(other.design_search),
         }
     }
 }
 
-fn design_config(args: &Args, file: DesignFile, actions: ActionPlan) -> anyhow::Result<DesignConfig> {
+fn design_config(args: &Args, file: DesignFile, actions: ActionPlan, mlp: bool, sequences: usize) -> anyhow::Result<DesignConfig> {
     let s = DesignFile::from_args(args).or(file);
     let given = s.design_criterion.is_some()
         || s.design_budget.is_some()
@@ -423,7 +438,8 @@ fn design_config(args: &Args, file: DesignFile, actions: ActionPlan) -> anyhow::
         || s.design_population.is_some()
         || s.design_rollouts.is_some()
         || s.design_start.is_some()
-        || s.design_spread.is_some();
+        || s.design_spread.is_some()
+        || s.design_search.is_some();
     if given && actions != ActionPlan::Design {
         anyhow::bail!("invalid configuration: --design-* settings need --actions design (actions is {})", actions.name());
     }
@@ -436,15 +452,45 @@ fn design_config(args: &Args, file: DesignFile, actions: ActionPlan) -> anyhow::
         None => d.start,
         Some(x) => DesignStart::parse(&x).ok_or_else(|| anyhow::anyhow!("config: field `design_start` must be \"random\" or \"source\", got \"{x}\""))?,
     };
+    let search = match s.design_search {
+        None if mlp => DesignSearch::Pool,
+        None => d.search,
+        Some(x) => DesignSearch::parse(&x).ok_or_else(|| anyhow::anyhow!("config: field `design_search` must be \"cem\" or \"pool\", got \"{x}\""))?,
+    };
+    let rollouts_per_candidate = s.design_rollouts.unwrap_or(d.rollouts_per_candidate);
+    // A pool's default is four candidates per sequence: the CEM's default budget would
+    // leave LUMOS's 500 sequences a pool of 512, next to no choice.
+    let budget_rollouts = match (s.design_budget, search) {
+        (Some(b), _) => b,
+        (None, DesignSearch::Pool) => POOL_CANDIDATES_PER_SEQUENCE * sequences as u64 * rollouts_per_candidate,
+        (None, DesignSearch::Cem) => d.budget_rollouts,
+    };
     Ok(DesignConfig {
+        search,
         start,
         spread: s.design_spread,
         criterion,
-        budget_rollouts: s.design_budget.unwrap_or(d.budget_rollouts),
+        budget_rollouts,
         budget_secs: s.design_secs.or(d.budget_secs),
         population: s.design_population.unwrap_or(d.population),
-        rollouts_per_candidate: s.design_rollouts.unwrap_or(d.rollouts_per_candidate),
+        rollouts_per_candidate,
     })
+}
+
+/// Candidates per sequence in a pool search's default budget.
+const POOL_CANDIDATES_PER_SEQUENCE: u64 = 4;
+
+/// The two table rows of a design search: what it cost and what it found.
+pub(crate) fn design_rows(d: &lumos_service::design::DesignReport) -> [(&'static str, String); 2] {
+    let how = match d.kept_random {
+        Some(k) => format!("greedy from a pool of {} ({k} of the random plan kept)", d.candidates),
+        None => format!("{} generations", d.generations),
+    };
+    let cost = format!("{} source rollouts ({} samples), 0 target, {:.1} s, {how}, stopped by {}", d.source_rollouts, d.source_samples, d.seconds, d.stopped_by);
+    let anchors = d.source.map(|s| format!(", source policy {:.4e} (rank {})", s.value, s.rank)).unwrap_or_default();
+    let from = if d.search == "pool" { "pool search".to_string() } else { format!("from {} (spread {})", d.start, d.spread) };
+    let crit = format!("{} on the source, {from}: designed {:.4e} (rank {}), random {:.4e} (rank {}){anchors}", d.criterion, d.designed.value, d.designed.rank, d.random.value, d.random.rank);
+    [("design cost", cost), ("design criterion", crit)]
 }
 
 fn fmt_opt(v: Option<f64>) -> String {
@@ -470,15 +516,9 @@ fn print_table(r: &CalibrationReport) {
     ];
     let mut rows = rows;
     if let Some(d) = &r.design {
-        rows.insert(5, ("design cost", format!("{} source rollouts ({} samples), 0 target, {:.1} s, {} generations, stopped by {}", d.source_rollouts, d.source_samples, d.seconds, d.generations, d.stopped_by)));
-        let anchors = d.source.map(|s| format!(", source policy {:.4e} (rank {})", s.value, s.rank)).unwrap_or_default();
-        rows.insert(
-            6,
-            (
-                "design criterion",
-                format!("{} on the source, from {} (spread {}): designed {:.4e} (rank {}), random {:.4e} (rank {}){anchors}", d.criterion, d.start, d.spread, d.designed.value, d.designed.rank, d.random.value, d.random.rank),
-            ),
-        );
+        let [cost, crit] = design_rows(d);
+        rows.insert(5, cost);
+        rows.insert(6, crit);
     }
     if let (Some(from), Some(c)) = (&r.resumed_from, &r.carried_over) {
         rows.push(("resumed from", format!("{from} ({} chunks, {} target samples carried over)", c.chunks, c.target_samples)));

@@ -251,6 +251,11 @@ fn print_table(r: &MlpCalibrationReport) {
         ("throughput", format!("{:.3e} rollouts/s, {:.2} epochs/s in training; ingest {:.0} target rollouts/s", r.train_rollouts_per_s, r.epochs_per_s, r.ingest_rollouts_per_s)),
         ("time", format!("sampling {:.2} s, training after sampling {:.2} s (compute {:.2} s)", r.sampling_s, r.training_after_sampling_s, r.train_compute_s)),
     ];
+    if let Some(d) = &r.design {
+        let [cost, crit] = super::calibrate::design_rows(d);
+        rows.insert(5, cost);
+        rows.insert(6, crit);
+    }
     match &r.best {
         Some(b) => rows.push(("held out", format!("{} sequences; map {:.4e}; member 0 best {:.4e} at epoch {:.0}, last {:.4e}{}", r.holdout_sequences, r.holdout_loss.unwrap_or(f64::NAN), b.loss, b.epochs, r.holdout_loss_last.unwrap_or(f64::NAN), if r.stopped_early { ", stopped early" } else { "" }))),
         None => rows.push(("held out", "none (the last weights are exported)".into())),

@@ -232,3 +232,55 @@ fn snr_logdet_sums_ln_1p_of_the_generalised_eigenvalues_and_ignores_a_direction_
     assert_eq!(Criterion::SnrLogDet.name(), "snr-logdet");
     assert!(Criterion::SnrLogDet.needs_noise() && Criterion::Snr.needs_noise() && !Criterion::Policy.needs_noise());
 }
+
+#[test]
+fn a_compressed_stack_scores_as_the_full_equations_for_every_criterion() {
+    use crate::criterion::{policy_score, CompressedDesign};
+    let mut rng = Rng::new(20261221);
+    let d_t = 3;
+    // Five jobs of 4 rows; the last column of the first two jobs is zero, so the first
+    // stacks are rank-deficient and the rank must come out as the full equations' rank.
+    let jobs: Vec<Vec<f64>> = (0..5)
+        .map(|j| (0..4 * d_t).map(|k| if j < 2 && k % d_t == d_t - 1 { 0.0 } else { rng.sym() }).collect())
+        .collect();
+    let noise = seeded_covariance(&mut rng);
+    let moment = seeded_covariance(&mut rng);
+    let mut stack = CompressedDesign::empty(d_t);
+    let mut all: Vec<f64> = Vec::new();
+    for (j, x) in jobs.iter().enumerate() {
+        let rows = CompressedDesign::from_rows(x, d_t).unwrap();
+        stack = stack.stacked(&rows).unwrap();
+        all.extend_from_slice(x);
+        let eq = equations_of(&all, d_t);
+        assert_eq!(stack.equations(), eq.rows());
+        for c in [Criterion::MinEig, Criterion::LogDet, Criterion::Snr, Criterion::SnrLogDet, Criterion::Policy] {
+            let full = match c {
+                Criterion::Snr | Criterion::SnrLogDet => noise_score(&eq, c, &noise, 1e-10).unwrap(),
+                Criterion::Policy => policy_score(&eq, &moment, 1e-10).unwrap(),
+                _ => score(&eq, c, 1e-10).unwrap(),
+            };
+            let got = stack.score(c, Some(&noise), Some(&moment), 1e-10).unwrap();
+            assert_eq!((got.rank, got.unknowns), (full.rank, full.unknowns), "job {j} {c:?}");
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-10 * (1.0 + b.abs());
+            assert!(close(got.value, full.value) && close(got.lambda_max, full.lambda_max), "job {j} {c:?}: {got:?} vs {full:?}");
+            assert!(close(got.lambda_min, full.lambda_min) || full.rank < d_t, "job {j} {c:?}: {got:?} vs {full:?}");
+        }
+        // Compressing changes the rows kept, not the design.
+        let before = stack.score(Criterion::LogDet, None, None, 1e-10).unwrap();
+        stack.compress();
+        let after = stack.score(Criterion::LogDet, None, None, 1e-10).unwrap();
+        assert_eq!(before.rank, after.rank, "job {j}");
+        assert!((before.value - after.value).abs() <= 1e-10 * (1.0 + before.value.abs()), "job {j}: {before:?} vs {after:?}");
+    }
+    assert_eq!(stack.equations(), 20);
+    // The ranks seen: 2 after the first two jobs, 3 after the third.
+    assert_eq!(CompressedDesign::from_rows(&all[..8 * d_t], d_t).unwrap().score(Criterion::MinEig, None, None, 1e-10).unwrap().rank, 2);
+    assert_eq!(stack.score(Criterion::MinEig, None, None, 1e-10).unwrap().rank, 3);
+    // Misuse is an error, not a score.
+    assert!(stack.score(Criterion::Snr, None, None, 1e-10).is_err());
+    assert!(stack.score(Criterion::Policy, None, None, 1e-10).is_err());
+    assert!(CompressedDesign::empty(3).score(Criterion::MinEig, None, None, 1e-10).is_err());
+    assert!(CompressedDesign::from_rows(&[1.0, 2.0], 3).is_err());
+    assert!(CompressedDesign::from_rows(&[1.0, f64::NAN, 0.0], 3).is_err());
+    assert!(stack.stacked(&CompressedDesign::empty(2)).is_err());
+}
