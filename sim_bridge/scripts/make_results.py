@@ -290,7 +290,8 @@ def fit_time(doc: Doc) -> None:
 SE_PLANS = [("sample_efficiency", ""), ("sample_efficiency_twin", ", ridge twin"),
             ("sample_efficiency_noise", ", weights noise"),
             ("sample_efficiency_design_snr", ", weights noise, design snr"),
-            ("sample_efficiency_branch", ", branch in/out auto")]
+            ("sample_efficiency_branch", ", branch in/out auto"),
+            ("sample_efficiency_design_pool", ", branch in/out auto, design pool snr")]
 
 
 def sample_efficiency(doc: Doc) -> None:
@@ -315,7 +316,9 @@ def sample_efficiency(doc: Doc) -> None:
             "(sequences searched on the source only, docs/DESIGN_ACTIONS.md); "
             "'mlp, branch in/out auto' is session 13's LUMOS recipe, `--branch-inputs auto --branch-outputs auto "
             "--branch-margin 1` (the non-linear branch reads and writes only the components chosen from the data, "
-            "docs/MLP.md).")
+            "docs/MLP.md); 'mlp, branch in/out auto, design pool snr' adds `--actions design --design-criterion snr "
+            "--design-budget 16000` (`--design-search pool`: 500 of 2,000 seeded random sequences chosen greedily on the "
+            "source, docs/DESIGN_ACTIONS.md session 16).")
     rows = []
     for _, label, d in plans:
         for task, r in d["tasks"].items():

@@ -318,7 +318,7 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
     let sequences = args.sequences.or(file.sequences).unwrap_or(mlp.map_or(1, |p| p.sequences));
     let design = design_config(args, design_file, actions, mlp.is_some(), sequences)?;
     if mlp.is_some() && design.search != DesignSearch::Pool && actions == ActionPlan::Design {
-        // Checked here, before the design budget (sized for LIN's few sequences) is.
+        // Before the budget is validated: a CEM's budget error would hide the real problem.
         anyhow::bail!("invalid configuration: --actions design with --method mlp needs --design-search pool (a CEM per sequence does not scale to LUMOS's hundreds of sequences)");
     }
     if mlp.is_some() && (args.regress.is_some() || file.regress.is_some()) {
