@@ -67,6 +67,10 @@ const SMOOTHING: f64 = 0.7;
 /// exploring instead of collapsing on a noisy early winner.
 const MIN_STD_FRACTION: f64 = 0.05;
 
+/// Most candidates a pool search holds: every one is kept with its feature sums and scored
+/// at every pick, so a budget far beyond this is a mistake, not a bigger search.
+const MAX_POOL: u64 = 100_000;
+
 /// Where the search starts (`--design-start`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DesignStart {
@@ -221,6 +225,12 @@ impl DesignConfig {
                 return bad("--design-spread is for --design-search cem (a pool search draws uniform random sequences)".into());
             }
             let pool = self.pool_size();
+            if pool > MAX_POOL {
+                return bad(format!(
+                    "--design-budget {} source rollouts at {} per candidate is a pool of {pool} candidates; at most {MAX_POOL} are held and scored",
+                    self.budget_rollouts, self.rollouts_per_candidate
+                ));
+            }
             if pool <= sequences as u64 {
                 return bad(format!(
                     "--design-budget {} source rollouts at {} per candidate is a pool of {pool} candidates, which leaves nothing to choose for {sequences} sequence(s): give a budget above {}",
@@ -870,6 +880,8 @@ mod tests {
         assert_eq!(DesignSearch::parse("pool"), Some(DesignSearch::Pool));
         assert_eq!(DesignSearch::parse(DesignSearch::Cem.name()), Some(DesignSearch::Cem));
         assert_eq!(DesignSearch::parse("greedy"), None);
+        let e = DesignConfig { budget_rollouts: 1 << 30, ..pool }.validate(10).unwrap_err().to_string();
+        assert!(e.contains("at most 100000 are held"), "{e}");
     }
 
     #[test]
