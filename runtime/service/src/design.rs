@@ -43,7 +43,7 @@
 use std::time::Instant;
 
 use lumos_stats::accumulate::{BatchOutcome, StepAccumulator};
-use lumos_stats::criterion::{moment_from_mean_var, noise_score, policy_score, score, CompressedDesign, Criterion, Score};
+use lumos_stats::criterion::{moment_from_mean_var, CompressedDesign, Criterion, Score};
 use lumos_stats::fit::Equations;
 use lumos_wire::Role;
 use rand::{Rng, SeedableRng};
@@ -438,6 +438,26 @@ pub struct Evaluated {
     pub noise: Option<Vec<f64>>,
 }
 
+impl Evaluated {
+    /// This candidate's design rows (`horizon` rows of `(psi_h, h)`, `h` in affine mode)
+    /// and its noise embedded in the `p x p` of a design row. The source sums stand on
+    /// both sides of the equations; only the design matrix is scored, so the left side is
+    /// a placeholder of the right shape.
+    fn design(&self, d_s: usize, affine: bool) -> Result<(CompressedDesign, Vec<f64>), CalibrateError> {
+        let p = d_s + usize::from(affine);
+        let mut eq = Equations::new(d_s, d_s, affine);
+        eq.push_job(&self.sums, &self.sums).map_err(design_err)?;
+        let mut omega = vec![0.0; p * p];
+        if let Some(n) = &self.noise {
+            // The affine column h is the same in every rollout: no noise there.
+            for i in 0..d_s {
+                omega[i * p..i * p + d_s].copy_from_slice(&n[i * d_s..(i + 1) * d_s]);
+            }
+        }
+        Ok((CompressedDesign::from_rows(eq.design_matrix(), p).map_err(design_err)?, omega))
+    }
+}
+
 /// One candidate's evaluation; `None` when every rollout of some step diverged (a
 /// candidate the search must not pick).
 type Sums = Option<Evaluated>;
@@ -445,36 +465,31 @@ type Sums = Option<Evaluated>;
 /// Scores the stack of `chosen` plus `extra` as a source design; a diverged member makes
 /// the stack the worst score.
 pub fn stack_score(chosen: &[Evaluated], extra: Option<&Evaluated>, d_s: usize, affine: bool, criterion: Criterion, moment: Option<&[f64]>) -> Result<Score, CalibrateError> {
-    let fit_err = |e: lumos_stats::fit::FitError| CalibrateError::Fit(format!("design: {e}"));
-    let mut eq = Equations::new(d_s, d_s, affine);
     let p = d_s + usize::from(affine);
+    let mut stack = CompressedDesign::empty(p);
     let mut omega = vec![0.0; p * p];
     for ev in chosen.iter().chain(extra) {
-        // The source sums stand on both sides; only the design matrix (the right side's
-        // rows) is scored, so the left side is a placeholder of the right shape.
-        eq.push_job(&ev.sums, &ev.sums).map_err(fit_err)?;
-        if let Some(n) = &ev.noise {
-            // The affine column h is the same in every rollout: no noise there.
-            for i in 0..d_s {
-                for j in 0..d_s {
-                    omega[i * p + j] += n[i * d_s + j];
-                }
-            }
-        }
+        let (rows, om) = ev.design(d_s, affine)?;
+        stack = stack.stacked(&rows).map_err(design_err)?;
+        omega.iter_mut().zip(&om).for_each(|(a, b)| *a += b);
+    }
+    score_stack(&stack, &omega, criterion, moment)
+}
+
+/// `stack` under `criterion`, with `omega_sum` the summed noise of its candidates (used by
+/// the noise criteria, averaged over the stack's equations).
+fn score_stack(stack: &CompressedDesign, omega_sum: &[f64], criterion: Criterion, moment: Option<&[f64]>) -> Result<Score, CalibrateError> {
+    if criterion == Criterion::Policy && moment.is_none() {
+        return Err(missing_policy_statistics());
     }
     let rcond = lumos_stats::fit::LinFitOptions::default().rcond;
-    if criterion.needs_noise() {
-        let rows = eq.rows().max(1) as f64;
-        omega.iter_mut().for_each(|v| *v /= rows);
-        return noise_score(&eq, criterion, &omega, rcond).map_err(fit_err);
-    }
-    if criterion == Criterion::Policy {
-        let Some(c) = moment else {
-            return Err(missing_policy_statistics());
-        };
-        return policy_score(&eq, c, rcond).map_err(fit_err);
-    }
-    score(&eq, criterion, rcond).map_err(fit_err)
+    let rows = stack.equations().max(1) as f64;
+    let noise: Option<Vec<f64>> = criterion.needs_noise().then(|| omega_sum.iter().map(|v| v / rows).collect());
+    stack.score(criterion, noise.as_deref(), moment, rcond).map_err(design_err)
+}
+
+fn design_err(e: lumos_stats::fit::FitError) -> CalibrateError {
+    CalibrateError::Fit(format!("design: {e}"))
 }
 
 struct Evaluator<'s, 'p> {
@@ -707,8 +722,6 @@ fn pool_design(
     let d_s = ev.session.d_s();
     let p = d_s + usize::from(affine);
     let crit = cfg.criterion;
-    let fit_err = |e: lumos_stats::fit::FitError| CalibrateError::Fit(format!("design: {e}"));
-    let rcond = lumos_stats::fit::LinFitOptions::default().rcond;
     // Sequence j of the pool depends on (seed, j) only: its first `count` are the plan of
     // `--actions random` with this seed.
     let pool = random_sequences(seed, cfg.pool_size() as usize, ev.horizon, &low, &high);
@@ -721,25 +734,7 @@ fn pool_design(
     };
     let random_idx: Vec<usize> = (0..count).collect();
     let random_score = stacked(&random_idx)?;
-    // Each candidate's design rows and its noise, embedded in the p x p of a design row
-    // (the affine column h is the same in every rollout: no noise there).
-    let mut rows: Vec<Option<(CompressedDesign, Vec<f64>)>> = Vec::with_capacity(pool.len());
-    for s in &sums {
-        rows.push(match s {
-            None => None,
-            Some(e) => {
-                let mut eq = Equations::new(d_s, d_s, affine);
-                eq.push_job(&e.sums, &e.sums).map_err(fit_err)?;
-                let mut omega = vec![0.0; p * p];
-                if let Some(n) = &e.noise {
-                    for i in 0..d_s {
-                        omega[i * p..i * p + d_s].copy_from_slice(&n[i * d_s..(i + 1) * d_s]);
-                    }
-                }
-                Some((CompressedDesign::from_rows(eq.design_matrix(), p).map_err(fit_err)?, omega))
-            }
-        });
-    }
+    let rows: Vec<Option<(CompressedDesign, Vec<f64>)>> = sums.iter().map(|s| s.as_ref().map(|e| e.design(d_s, affine)).transpose()).collect::<Result<_, _>>()?;
     let usable = rows.iter().filter(|r| r.is_some()).count();
     if usable < count {
         return Err(CalibrateError::Actions(format!(
@@ -763,17 +758,16 @@ fn pool_design(
             if taken[i] {
                 continue;
             }
-            let cand = stack.stacked(x).map_err(fit_err)?;
-            let n = cand.equations() as f64;
-            let noise: Option<Vec<f64>> = crit.needs_noise().then(|| omega_sum.iter().zip(om).map(|(a, b)| (a + b) / n).collect());
-            let sc = cand.score(crit, noise.as_deref(), moment, rcond).map_err(fit_err)?;
+            let cand = stack.stacked(x).map_err(design_err)?;
+            let omega: Vec<f64> = omega_sum.iter().zip(om).map(|(a, b)| a + b).collect();
+            let sc = score_stack(&cand, &omega, crit, moment)?;
             if best.as_ref().is_none_or(|(_, b)| sc.cmp_better(b).is_gt()) {
                 best = Some((i, sc));
             }
         }
         let Some((i, _)) = best else { break };
         let (x, om) = rows[i].as_ref().expect("a usable candidate");
-        stack = stack.stacked(x).map_err(fit_err)?;
+        stack = stack.stacked(x).map_err(design_err)?;
         stack.compress();
         omega_sum.iter_mut().zip(om).for_each(|(a, b)| *a += b);
         taken[i] = true;

@@ -153,19 +153,23 @@ pub fn score(eq: &Equations, criterion: Criterion, rcond: f64) -> Result<Score, 
 
 /// The checked design matrix `X` of `eq` (`rows x unknowns_per_row`), built once per score.
 fn design(eq: &Equations, rcond: f64) -> Result<Mat<f64>, FitError> {
+    checked_matrix(eq.design_matrix(), eq.unknowns_per_row(), eq.rows(), rcond)
+}
+
+/// The row-major `xs` (`p` columns) as a matrix, standing for a design of `equations`
+/// rows, after the checks every score makes: `rcond` in [0, 1), at least one equation.
+fn checked_matrix(xs: &[f64], p: usize, equations: usize, rcond: f64) -> Result<Mat<f64>, FitError> {
     if !(rcond >= 0.0 && rcond < 1.0) {
         return Err(FitError::InvalidRcond { rcond });
     }
-    let (n, p) = (eq.rows(), eq.unknowns_per_row());
-    if n == 0 {
+    if equations == 0 {
         return Err(FitError::NoEquations);
     }
-    let xs = eq.design_matrix();
-    Ok(Mat::<f64>::from_fn(n, p, |i, j| xs[i * p + j]))
+    Ok(Mat::<f64>::from_fn(xs.len() / p, p, |i, j| xs[i * p + j]))
 }
 
 /// [`score_singular_values`] of `x` itself, as the design matrix of `n` equations (`x` may
-/// be a compressed stand-in with the same `x^T x`, see [`Compressed`]).
+/// be a compressed stand-in with the same `x^T x`, see [`CompressedDesign`]).
 fn singular_score(x: &Mat<f64>, n: usize, criterion: Criterion, rcond: f64) -> Result<Score, FitError> {
     let p = x.ncols();
     let s = x.singular_values().map_err(|_| FitError::SvdNoConvergence { rows: x.nrows(), cols: p })?;
@@ -191,9 +195,9 @@ pub fn score_singular_values(s: &[f64], n: usize, p: usize, criterion: Criterion
             Criterion::Policy => 1.0 / s[..rank].iter().map(|&v| 1.0 / lambda(v)).sum::<f64>(),
         }
     };
-    // The fit's convention: lambda_min is 0 for an underdetermined design.
+    // The fit's convention: lambda_min is 0 for an underdetermined design. (A compressed
+    // matrix has at least p rows whenever its n equations do, so `s.len()` agrees.)
     let lambda_min = if n < p || s.len() < p { 0.0 } else { lambda(s[p - 1]) };
-    // (A compressed matrix has at least p rows whenever the n equations do.)
     Score { rank, unknowns: p, value, lambda_min, lambda_max: lambda(s_max) }
 }
 
@@ -363,11 +367,6 @@ impl CompressedDesign {
         self.equations
     }
 
-    /// Unknowns per row.
-    pub fn unknowns(&self) -> usize {
-        self.p
-    }
-
     /// This design with `other`'s equations stacked under it (uncompressed: the rows of
     /// both, so scoring it is exact).
     pub fn stacked(&self, other: &CompressedDesign) -> Result<Self, FitError> {
@@ -398,15 +397,8 @@ impl CompressedDesign {
     /// (as [`policy_score`] takes it) for [`Criterion::Policy`]; the same value as scoring
     /// the full equations, to rounding.
     pub fn score(&self, criterion: Criterion, noise: Option<&[f64]>, moment: Option<&[f64]>, rcond: f64) -> Result<Score, FitError> {
-        if !(0.0..1.0).contains(&rcond) {
-            return Err(FitError::InvalidRcond { rcond });
-        }
-        if self.equations == 0 {
-            return Err(FitError::NoEquations);
-        }
-        let p = self.p;
-        let x = Mat::<f64>::from_fn(self.x.len() / p, p, |i, j| self.x[i * p + j]);
-        let n = self.equations;
+        let (p, n) = (self.p, self.equations);
+        let x = checked_matrix(&self.x, p, n, rcond)?;
         match (criterion, noise, moment) {
             (c, Some(noise), _) if c.needs_noise() => noise_value(&x, n, c, noise, rcond),
             (c, None, _) if c.needs_noise() => Err(FitError::Length { what: "noise covariance (snr and snr-logdet)", expected: p * p, got: 0 }),

@@ -482,13 +482,13 @@ const POOL_CANDIDATES_PER_SEQUENCE: u64 = 4;
 
 /// The two table rows of a design search: what it cost and what it found.
 pub(crate) fn design_rows(d: &lumos_service::design::DesignReport) -> [(&'static str, String); 2] {
-    let how = match d.kept_random {
-        Some(k) => format!("greedy from a pool of {} ({k} of the random plan kept)", d.candidates),
-        None => format!("{} generations", d.generations),
+    // Only a pool search reports `kept_random`.
+    let (how, from) = match d.kept_random {
+        Some(k) => (format!("greedy from a pool of {} ({k} of the random plan kept)", d.candidates), "pool search".to_string()),
+        None => (format!("{} generations", d.generations), format!("from {} (spread {})", d.start, d.spread)),
     };
     let cost = format!("{} source rollouts ({} samples), 0 target, {:.1} s, {how}, stopped by {}", d.source_rollouts, d.source_samples, d.seconds, d.stopped_by);
     let anchors = d.source.map(|s| format!(", source policy {:.4e} (rank {})", s.value, s.rank)).unwrap_or_default();
-    let from = if d.search == "pool" { "pool search".to_string() } else { format!("from {} (spread {})", d.start, d.spread) };
     let crit = format!("{} on the source, {from}: designed {:.4e} (rank {}), random {:.4e} (rank {}){anchors}", d.criterion, d.designed.value, d.designed.rank, d.random.value, d.random.rank);
     [("design cost", cost), ("design criterion", crit)]
 }
