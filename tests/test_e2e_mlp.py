@@ -185,6 +185,7 @@ def test_obs_dim_mismatch_with_mlp(tmp_path):
     (["--branch-outputs", "3,99"], "0..8"),
     (["--loss-weights", "noise", "--mlp-loss", "cumulative"], "--mlp-loss per-step"),
     (["--loss-weights", "noise", "--source-rollouts", "1"], "--source-rollouts >= 2"),
+    (["--fast-loss", "--debias"], "--fast-loss cannot be combined with --debias"),
 ])
 def test_bad_branch_inputs_are_one_line_errors_before_any_sample(flags, needle):
     res = lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--sequences", "8", "--rollouts", "4",
@@ -283,3 +284,30 @@ def test_branch_outputs_auto_and_list(tmp_path):
         assert keep == sorted(order[:k])
     if b["outputs"] is not None:
         assert set(written(out)) <= set(b["outputs"])
+
+
+def test_fast_loss_trains_the_same_map_and_is_reported(tmp_path):
+    """polar-halfcheetah, tiny budget, the same seed and data: `--fast-loss` averages each
+    sequence's kept rollouts before the network's affine parts, the same loss in exact
+    arithmetic. Its map must lift held-out target observations as the default per-rollout
+    loss's map does, up to float rounding carried through training (RMS difference below
+    0.1 % of the lifted spread; measured 3e-8), and the report says which loss ran."""
+    common = ("--task", "polar-halfcheetah", "--method", "mlp", "--sequences", "30", "--rollouts", "4",
+              "--source-rollouts", "4", "--hidden", "32", "--epochs", "60", "--final-epochs", "60",
+              "--batch-sequences", "10", "--idle-ms", "0", "--device", "cpu", "--verify-rollouts", "8",
+              "--branch-inputs", "9,10,11,12", "--branch-outputs", "10,11,12")
+    slow = calibrate_json(*common, "--out", str(tmp_path / "slow.json"))
+    fast = calibrate_json(*common, "--fast-loss", "--out", str(tmp_path / "fast.json"))
+    assert slow["fast_loss"] is False and fast["fast_loss"] is True
+    assert fast["target_samples"] == slow["target_samples"] == 30 * 4 * 17
+    from lumos_bridge.map_file import lift
+    m_slow = json.loads((tmp_path / "slow.json").read_text())
+    m_fast = json.loads((tmp_path / "fast.json").read_text())
+    x = held_out_target_obs("polar-halfcheetah", 17)
+    y_slow, y_fast = lift(m_slow, x), lift(m_fast, x)
+    spread = np.sqrt(((y_slow - y_slow.mean(0)) ** 2).mean())
+    rel = np.sqrt(((y_slow - y_fast) ** 2).mean()) / spread
+    print(f"relative RMS difference fast vs per-rollout loss: {rel:.2e}")
+    assert rel < 1e-3, rel
+    # Not the same map by accident: the networks trained away from the linear start.
+    assert slow["loss"]["last"] < slow["loss"]["first"]

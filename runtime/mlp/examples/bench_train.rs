@@ -3,6 +3,7 @@
 //!
 //! ```text
 //! bench_train --shape S,K,H,DT,DS,HIDDEN [--epochs N] [--device cpu|cuda|auto] [--threads T]
+//!             [--batch B] [--residual] [--branch-inputs I,J,..] [--fast-loss] [--default-malloc]
 //! bench_train --checkpoint ck.bin [--epochs N] [--device ...] [--map out.json --task T --source S]
 //! bench_train --checkpoint ck.bin --retrain [--arch plain|residual] [--loss per-step|cumulative]
 //!             [--holdout F] [--batch B] [--extrapolate linear|none] [--patience P] --epochs N --map out.json ...
@@ -40,6 +41,9 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     if let Some(t) = arg(&args, "--threads") {
         tch::set_num_threads(t.parse()?);
     }
+    if !args.iter().any(|a| a == "--default-malloc") {
+        lumos_mlp::keep_freed_memory();
+    }
     let epochs: u64 = arg(&args, "--epochs").map(|s| s.parse()).transpose()?.unwrap_or(20);
     if args.iter().any(|a| a == "--retrain") {
         return retrain(&args, device, epochs);
@@ -56,6 +60,12 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         let mut cfg = TrainerConfig::paper(d_t, d_s, h, seqs, k as u64, hidden);
         cfg.buffer_bytes = (seqs * k * h * d_t * 4) as u64;
         cfg.epochs = 1_000_000;
+        cfg.fast_loss = args.iter().any(|a| a == "--fast-loss");
+        cfg.batch_sequences = arg(&args, "--batch").map(|s| s.parse()).transpose()?.unwrap_or(0);
+        if args.iter().any(|a| a == "--residual") {
+            cfg.arch = lumos_mlp::Arch::Residual;
+        }
+        cfg.branch_inputs = arg(&args, "--branch-inputs").map(|s| s.split(',').map(|x| x.parse()).collect::<Result<_, _>>()).transpose()?;
         let mut t = Trainer::new(cfg, device)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         for j in 0..seqs {
@@ -87,6 +97,9 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let losses = &trainer.state().losses;
     let out = serde_json::json!({
         "shape": shape,
+        "fast_loss": cfg.fast_loss,
+        "arch": cfg.arch.name(),
+        "branch_inputs": cfg.branch_inputs,
         "device": format!("{device:?}"),
         "threads": tch::get_num_threads(),
         "epochs": done,

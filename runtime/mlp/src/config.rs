@@ -230,6 +230,13 @@ pub struct TrainerConfig {
     /// How the per-step loss weighs its equations (`--loss-weights`).
     #[serde(default)]
     pub loss_weights: LossWeights,
+    /// Average each sequence's kept rollouts on the hidden activations, before the affine
+    /// last layer, skip and normalisations, instead of averaging every rollout's lifted
+    /// observation (`--fast-loss`). The same loss in exact arithmetic, computed with 2-50x
+    /// less work on wide outputs or a narrow branch; the float rounding differs, so it is
+    /// off by default and maps trained without it are reproduced bit for bit.
+    #[serde(default)]
+    pub fast_loss: bool,
 }
 
 fn default_holdout_every() -> f64 {
@@ -271,6 +278,7 @@ impl TrainerConfig {
             branch_outputs: None,
             debias: false,
             loss_weights: LossWeights::Uniform,
+            fast_loss: false,
         }
     }
 
@@ -332,6 +340,9 @@ impl TrainerConfig {
             if b.is_empty() || b.windows(2).any(|w| w[0] >= w[1]) || b.iter().any(|&j| j >= self.d_s) {
                 return bad(format!("--branch-outputs must list distinct source components in 0..{} in increasing order, got {b:?}", self.d_s));
             }
+        }
+        if self.fast_loss && self.debias {
+            return bad("--fast-loss cannot be combined with --debias (the debiased loss needs every rollout's lifted observation)".into());
         }
         if self.loss_weights == LossWeights::Noise && self.loss != LossForm::PerStep {
             return bad("--loss-weights noise needs --mlp-loss per-step (a cumulative sum mixes the noise of every earlier step)".into());

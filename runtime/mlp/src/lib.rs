@@ -40,6 +40,25 @@ pub use error::MlpError;
 pub use eval::TchUndo;
 pub use trainer::{BestWeights, LossSummary, Norms, ResidualInit, StepBudget, StepReport, Trainer};
 
+/// Tells glibc's allocator to keep freed memory for reuse instead of returning it to the
+/// kernel, for the rest of the process (CPU training; a no-op elsewhere).
+///
+/// Why: a training step allocates and frees tens of MB of activations. By default glibc
+/// unmaps (or trims) them on free, so every step faults the same pages in again and the
+/// kernel zeroes them: on a 2-core VM that was half the time of a PolarAnt-sized step.
+/// Blocks up to 32 MiB then come from the heap, and the heap is never trimmed below 2 GiB.
+/// Process-wide, so it is the caller's choice (the calibration and `bench_train` call it).
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; it is called before training
+    // allocates, and glibc's mallopt is thread-safe.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+    }
+}
+
 /// The tch version this crate is built with, for callers that name devices or tensors.
 pub use tch;
 

@@ -208,6 +208,20 @@ pub struct Trainer {
     step_weights: std::cell::RefCell<Option<Tensor>>,
 }
 
+/// The most kept target observations the non-linearity scores are computed on
+/// ([`Trainer::nonlinearity_scores`]); above it, an evenly strided subset. Larger than
+/// every committed PolarHalfCheetah and PixelCartPole plan (85,000 and 100,000 rows), so
+/// their scores are unchanged.
+const SCORE_ROWS: i64 = 131_072;
+
+/// What a loss is evaluated for: the trainer's own network at some weights (which
+/// [`Trainer::mean_lift`] can average before the last layer), or any map.
+#[derive(Clone, Copy)]
+enum Lift<'a> {
+    Params(&'a [Tensor]),
+    Map(&'a dyn Fn(&Tensor) -> Tensor),
+}
+
 struct NormTensors {
     in_mean: Option<Tensor>,
     in_std: Option<Tensor>,
@@ -748,6 +762,60 @@ impl Trainer {
         h
     }
 
+    /// `sum_k w_k U(x_k)` per sequence and step: the weighted mean of the kept rollouts'
+    /// lifted observations, `[b, h, d_s]` from `x` `[b, k, h, d_t]` and `weight` `[b, k]`,
+    /// with the weights `params` (`TrainerConfig::fast_loss`).
+    ///
+    /// Why: the last layer, the skip and the normalisations are affine, so the mean can be
+    /// taken before them, on the hidden activations and the raw inputs. Only the hidden
+    /// layers run per rollout, and with `branch_inputs` the first of them reads only the
+    /// branch's columns. The same value as averaging [`forward_with`](Self::forward_with)
+    /// in exact arithmetic; the float rounding differs.
+    fn mean_lift(&self, params: &[Tensor], x: &Tensor, weight: &Tensor) -> Tensor {
+        let (b, k) = (weight.size()[0], weight.size()[1]);
+        let w4 = weight.view([b, k, 1, 1]);
+        // 1 where a sequence has kept rollouts, else 0: the affine parts' constants.
+        let sw = weight.sum_dim_intlist(1, false, Kind::Float).view([b, 1, 1]);
+        let residual = self.cfg.arch == Arch::Residual;
+        let layers = (params.len() - usize::from(residual)) / 2;
+        let norm_in = self.norm_t.as_ref().and_then(|n| n.in_mean.as_ref().zip(n.in_std.as_ref()));
+        let keep = self.cfg.branch_inputs.as_ref().map(|keep| Tensor::from_slice(&keep.iter().map(|&j| j as i64).collect::<Vec<_>>()).to_device(self.device));
+        let (mut hdn, w0) = match &keep {
+            Some(ix) => (x.index_select(3, ix), params[0].index_select(1, ix)),
+            None => (x.shallow_clone(), params[0].shallow_clone()),
+        };
+        if let Some((m, s)) = norm_in {
+            hdn = match &keep {
+                Some(ix) => (hdn - m.index_select(0, ix)) / s.index_select(0, ix),
+                None => (hdn - m) / s,
+            };
+        }
+        let weight_of = |l: usize| if l == 0 { w0.shallow_clone() } else { params[2 * l].shallow_clone() };
+        for l in 0..layers - 1 {
+            hdn = hdn.linear(&weight_of(l), Some(&params[2 * l + 1]));
+            hdn = match self.cfg.activation {
+                Activation::Relu => hdn.relu(),
+                Activation::Tanh => hdn.tanh(),
+            };
+        }
+        let last = layers - 1;
+        let hbar = (hdn * &w4).sum_dim_intlist(1, false, Kind::Float);
+        let mut out = hbar.linear::<&Tensor>(&weight_of(last), None) + &params[2 * last + 1] * &sw;
+        if residual {
+            let mut xbar = (x * &w4).sum_dim_intlist(1, false, Kind::Float);
+            if let Some((m, s)) = norm_in {
+                xbar = (xbar - m * &sw) / s;
+            }
+            out = out + xbar.linear::<&Tensor>(&params[2 * layers], None);
+        }
+        if let Some(n) = &self.norm_t {
+            if let (Some(m), Some(s)) = (&n.out_mean, &n.out_std) {
+                out = out * s + m * &sw;
+            }
+        }
+        out
+    }
+
     /// The weights a map is exported with: the best held-out ones when sequences are
     /// held out (and an evaluation happened), else the current ones.
     pub fn export_params(&self) -> &[Tensor] {
@@ -852,11 +920,20 @@ impl Trainer {
         Ok(self.nonlinearity_matrix()?.iter().map(|row| row.iter().sum::<f64>().sqrt()).collect())
     }
 
-    /// `[d_s][d_t]`: `Var_x(s_j dU_i/dx_j / s_i)` over the kept target observations.
+    /// `[d_s][d_t]`: `Var_x(s_j dU_i/dx_j / s_i)` over the kept target observations (every
+    /// k-th of them where more than [`SCORE_ROWS`] are kept).
     fn nonlinearity_matrix(&self) -> Result<Vec<Vec<f64>>, MlpError> {
         let (d_t, d_s) = (self.cfg.d_t, self.cfg.d_s);
         let Some(norms) = &self.norms else { return Ok(Vec::new()) };
-        let Some(x) = self.kept_obs() else { return Ok(Vec::new()) };
+        let Some(mut x) = self.kept_obs() else { return Ok(Vec::new()) };
+        let n = x.size()[0];
+        if n > SCORE_ROWS {
+            // A variance needs no more rows, and the Jacobian costs d_s backward passes
+            // over them (PolarAnt's 525k rows x 105 outputs took minutes): every
+            // `stride`-th row, so the subset is fixed by the data alone.
+            let stride = (n + SCORE_ROWS - 1) / SCORE_ROWS;
+            x = x.slice(0, 0, n, stride);
+        }
         let s_in = norms.input.as_ref().map_or(vec![1.0; d_t], |(_, s)| s.clone());
         let s_out = norms.output.as_ref().map_or(vec![1.0; d_s], |(_, s)| s.clone());
         let mut m = Vec::with_capacity(d_s);
@@ -885,7 +962,7 @@ impl Trainer {
     /// The loss of form `form` over the sequences `idx` with the weights `params`: eq. 9
     /// (cumulative) or its per-step form (see [`LossForm`]).
     fn loss_with(&self, params: &[Tensor], idx: &[usize], form: LossForm) -> Result<Tensor, MlpError> {
-        self.loss_by(&|x| self.forward_with(params, x), idx, form)
+        Ok(self.loss_per_sequence(Lift::Params(params), idx, form)?.mean(Kind::Float))
     }
 
     /// The loss of form `form` of the map `undo` (e.g. a merged ensemble) on this
@@ -895,14 +972,8 @@ impl Trainer {
         if idx.is_empty() {
             return Err(MlpError::NoData);
         }
-        let l = tch::no_grad(|| self.loss_by(&|x| undo.forward(x), &idx, form))?;
+        let l = tch::no_grad(|| self.loss_per_sequence(Lift::Map(&|x| undo.forward(x)), &idx, form).map(|l| l.mean(Kind::Float)))?;
         Ok(l.double_value(&[]))
-    }
-
-    /// The loss of form `form` over the sequences `idx` of the map `f` (`[N, d_t]` to
-    /// `[N, d_s]` on the training device).
-    fn loss_by(&self, f: &dyn Fn(&Tensor) -> Tensor, idx: &[usize], form: LossForm) -> Result<Tensor, MlpError> {
-        Ok(self.loss_per_sequence(f, idx, form)?.mean(Kind::Float))
     }
 
     /// Per held-out sequence, the configured loss at the exported weights (in the order
@@ -914,12 +985,12 @@ impl Trainer {
             return Err(MlpError::NoData);
         }
         let params = self.export_params();
-        let l = tch::no_grad(|| self.loss_per_sequence(&|x| self.forward_with(params, x), &idx, self.cfg.loss))?;
+        let l = tch::no_grad(|| self.loss_per_sequence(Lift::Params(params), &idx, self.cfg.loss))?;
         Ok(Vec::<f64>::try_from(l.to_kind(Kind::Double).to_device(Device::Cpu))?)
     }
 
-    /// The loss of form `form` of the map `f` for each of the sequences `idx` (`[len]`).
-    fn loss_per_sequence(&self, f: &dyn Fn(&Tensor) -> Tensor, idx: &[usize], form: LossForm) -> Result<Tensor, MlpError> {
+    /// The loss of form `form` of the map `lift` for each of the sequences `idx` (`[len]`).
+    fn loss_per_sequence(&self, lift: Lift<'_>, idx: &[usize], form: LossForm) -> Result<Tensor, MlpError> {
         let (s, k, h, d_t, d_s) = (self.cfg.sequences as i64, self.buffer.quota_per_sequence() as i64, self.cfg.horizon as i64, self.cfg.d_t as i64, self.cfg.d_s as i64);
         let all = idx.len() == self.cfg.sequences;
         let obs = self.buffer.obs().view([s, k, h, d_t]);
@@ -934,10 +1005,19 @@ impl Trainer {
             (obs.f_index_select(0, &it)?, self.buffer.mask().f_index_select(0, &it)?, target.f_index_select(0, &it)?)
         };
         let b = idx.len() as i64;
-        let y = f(&x.view([-1, d_t])).view([b, k, h, d_s]);
         let n = mask.sum_dim_intlist(1, true, Kind::Float).clamp_min(1.0);
         let weight = &mask / &n;
-        let m = (&y * weight.view([b, k, 1, 1])).sum_dim_intlist(1, false, Kind::Float);
+        let (m, y) = match lift {
+            Lift::Params(params) if self.cfg.fast_loss => (self.mean_lift(params, &x, &weight), None),
+            _ => {
+                let y = match lift {
+                    Lift::Params(params) => self.forward_with(params, &x.view([-1, d_t])),
+                    Lift::Map(f) => f(&x.view([-1, d_t])),
+                }
+                .view([b, k, h, d_s]);
+                ((&y * weight.view([b, k, 1, 1])).sum_dim_intlist(1, false, Kind::Float), Some(y))
+            }
+        };
         let undone = match form {
             LossForm::Cumulative => m.cumsum(1, Kind::Float),
             LossForm::PerStep => m,
@@ -949,6 +1029,9 @@ impl Trainer {
         };
         let mut loss = weigh((target - &undone).square()).sum_dim_intlist([1i64, 2].as_slice(), false, Kind::Float);
         if self.cfg.debias {
+            let Some(y) = y else {
+                return Err(MlpError::Config("--fast-loss cannot be combined with --debias (the debiased loss needs every rollout's lifted observation)".into()));
+            };
             // Per rollout, what the loss compares: each step's lifted observation, or their
             // running sum (whose mean is the running sum of the means, `undone`).
             let z = match form {
@@ -1431,5 +1514,98 @@ impl Trainer {
             .with_extrapolation(self.extrapolation()?);
         map.validate()?;
         Ok(map)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::Rng;
+
+    /// A trainer on seeded random data with `k` rollouts per sequence, sequence 0 holding
+    /// only 2 of them (a partly filled mask), after `steps` steps (norms frozen, the
+    /// residual start done, a non-zero last layer).
+    fn trainer(mut cfg: TrainerConfig, steps: u64) -> Trainer {
+        let (s, k, h, d_t, d_s) = (cfg.sequences, cfg.rollouts_per_sequence as usize, cfg.horizon, cfg.d_t, cfg.d_s);
+        cfg.buffer_bytes = (s * k * h * d_t * 4) as u64;
+        cfg.warmup_sequences = 2;
+        let mut t = Trainer::new(cfg, Device::Cpu).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for j in 0..s {
+            let w = if j == 0 { 2 } else { k };
+            let x: Vec<f32> = (0..h * w * d_t).map(|_| rng.random_range(-2.0..2.0)).collect();
+            t.add_target_chunk(j, 0, w, &x).unwrap();
+            let y: Vec<f32> = (0..h * d_s).map(|_| rng.random_range(-1.0..1.0) + 3.0).collect();
+            t.add_source_chunk(j, 0, 1, &y).unwrap();
+        }
+        t.finish_ingest();
+        t.step_some(StepBudget::steps(steps)).unwrap();
+        t
+    }
+
+    /// The loss and the gradient Adam uses at the current weights, per rollout or fast.
+    fn loss_and_grads(t: &mut Trainer, fast: bool, idx: &[usize], form: LossForm) -> (f64, Vec<Vec<f32>>) {
+        t.cfg.fast_loss = fast;
+        for p in &mut t.params {
+            p.zero_grad();
+        }
+        let loss = t.loss_per_sequence(Lift::Params(&t.params), idx, form).unwrap().mean(Kind::Float);
+        loss.backward();
+        // The per-rollout path leaves a raw gradient on the masked first-layer columns
+        // (adam_update masks it); the fast path never reads those columns.
+        let grads = t
+            .params
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let g = match (i, &t.branch_mask) {
+                    (0, Some(m)) => p.grad() * m,
+                    _ => p.grad(),
+                };
+                Vec::<f32>::try_from(g.view([-1])).unwrap()
+            })
+            .collect();
+        (loss.double_value(&[]), grads)
+    }
+
+    #[test]
+    fn the_fast_loss_equals_the_per_rollout_loss_and_gradient() {
+        let mut residual = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
+        residual.arch = Arch::Residual;
+        residual.hidden = vec![16, 8];
+        residual.branch_inputs = Some(vec![1, 3]);
+        residual.branch_outputs = Some(vec![0, 2]);
+        let mut tanh = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
+        tanh.activation = Activation::Tanh;
+        tanh.input_norm = false;
+        let mut all_in = residual.clone();
+        all_in.branch_inputs = None;
+        all_in.branch_outputs = None;
+        for (name, cfg) in [("plain", TrainerConfig::paper(5, 4, 6, 7, 4, 16)), ("plain tanh, raw inputs", tanh), ("residual, branch", residual), ("residual, all inputs", all_in)] {
+            let mut t = trainer(cfg, 3);
+            for form in [LossForm::Cumulative, LossForm::PerStep] {
+                for idx in [t.ready(), vec![0, 4, 5]] {
+                    let (a, ga) = loss_and_grads(&mut t, false, &idx, form);
+                    let (b, gb) = loss_and_grads(&mut t, true, &idx, form);
+                    assert!((a - b).abs() <= 1e-5 * a.abs(), "{name} {form:?}: loss {a} per rollout, {b} fast");
+                    for (p, (x, y)) in ga.iter().zip(&gb).enumerate() {
+                        // f32 sums in another order, through a loss that subtracts nearly
+                        // equal cumulative sums: agreement to 1e-3 of the largest entry.
+                        let scale = x.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+                        let worst = x.iter().zip(y).map(|(u, v)| (u - v).abs()).fold(0.0f32, f32::max);
+                        assert!(worst <= 1e-3 * scale, "{name} {form:?}: gradient of parameter {p} differs by {worst} (scale {scale})");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_fast_loss_refuses_the_debiased_loss() {
+        let mut cfg = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
+        cfg.fast_loss = true;
+        cfg.debias = true;
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("--fast-loss cannot be combined with --debias"), "{e}");
     }
 }

@@ -100,6 +100,9 @@ pub struct MlpCalibrateConfig {
     /// Subtract each sequence's sampling variance of its mean lifted observation from
     /// the loss (`TrainerConfig::debias`).
     pub debias: bool,
+    /// Average the kept rollouts before the network's affine parts
+    /// (`TrainerConfig::fast_loss`).
+    pub fast_loss: bool,
     /// How the per-step loss weighs its equations (`TrainerConfig::loss_weights`).
     pub loss_weights: LossWeights,
     /// Which source components the residual network's non-linear branch writes
@@ -401,6 +404,9 @@ pub struct MlpCalibrationReport {
     pub branch_inputs: BranchSelection,
     /// Whether the loss was debiased (`--debias`).
     pub debias: bool,
+    /// Whether the loss averaged the kept rollouts before the affine parts (`--fast-loss`).
+    #[serde(default)]
+    pub fast_loss: bool,
     /// How the per-step loss weighed its equations (`--loss-weights`).
     pub loss_weights: LossWeightsReport,
     /// Which source components the non-linear branch writes, and how that was chosen.
@@ -703,6 +709,7 @@ fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usi
     tc.patience = cfg.patience;
     tc.extrapolate = cfg.extrapolate;
     tc.debias = cfg.debias;
+    tc.fast_loss = cfg.fast_loss;
     tc.loss_weights = cfg.loss_weights;
     tc.branch_outputs = cfg.branch_outputs.listed();
     tc.branch_inputs = cfg.branch_inputs.listed();
@@ -815,6 +822,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     let device = cfg.device.resolve().map_err(|e| CalibrateError::Config(e.to_string()))?;
     if device == Device::Cpu {
         lumos_mlp::tch::set_num_threads(cfg.train_threads.max(1) as i32);
+        lumos_mlp::keep_freed_memory();
     }
     // Checked before the simulators start: a bad checkpoint is an instant one-line error.
     let resumed = match &cfg.resume {
@@ -1091,6 +1099,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         member_best: std::iter::once(head).chain(&members).map(|t| t.state().best.clone()).collect(),
         branch_inputs: branch,
         debias: cfg.debias,
+        fast_loss: cfg.fast_loss,
         branch_outputs: outputs,
         loss_weights: LossWeightsReport {
             mode: cfg.loss_weights.name().into(),

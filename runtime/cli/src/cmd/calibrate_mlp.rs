@@ -104,6 +104,12 @@ pub struct MlpArgs {
     /// noisy mean target observations put on a least-squares fit (errors in variables).
     #[arg(long)]
     pub debias: bool,
+    /// [mlp] Average each sequence's kept rollouts on the hidden activations, before the
+    /// network's affine last layer, skip and normalisations: the same loss in exact
+    /// arithmetic, 2-3x faster on wide networks (PolarAnt). Off by default so that maps
+    /// trained without it are reproduced bit for bit. Not with --debias.
+    #[arg(long)]
+    pub fast_loss: bool,
     /// [mlp] How the per-step loss weighs its equations: `uniform` (the paper) or `noise`
     /// (each step and source component by the inverse of the source's per-step variance,
     /// pooled over the sequences: the first steps' means are nearly exact, the late ones
@@ -222,6 +228,7 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
         retrain: a.retrain,
         ensemble: a.ensemble,
         debias: a.debias,
+        fast_loss: a.fast_loss,
         branch_margin: a.branch_margin,
         branch_outputs: parse_branch_inputs(&a.branch_outputs).map_err(|e| anyhow::anyhow!("invalid configuration: --branch-outputs: {e}"))?,
         loss_weights: if a.loss_weights == "noise" { LossWeights::Noise } else { LossWeights::Uniform },

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Session 17: PolarAnt LUMOS on this 2-core CPU VM at the paper's budget (500 random sequences x 10 target
+# rollouts x H = 105 = 525,000 target samples, 3 source rollouts per sequence), with session 13's
+# PolarHalfCheetah recipe (5-member residual ensemble, the branch's inputs and outputs chosen from the data
+# with the one-standard-error rule, 400 epochs, batches of 25 sequences) and --fast-loss, without which a
+# seed takes ~5 h here. Each map is deployed with the shipped Ant policy on deploy seeds 0, 1, 2 (10 episodes each).
+# usage: [LUMOS_BIN=...] [THREADS=2] [EPOCHS=400] run.sh TAG "SEEDS" [more calibrate flags]
+set -u
+cd "$(dirname "$0")/../../../.."
+TAG=$1; SEEDS=$2; shift 2
+D=docs/results/mlp/polar_ant_s17; W=runs/polar_ant_s17; mkdir -p $W
+export PATH=$PWD/.venv/bin:$PATH; BIN=${LUMOS_BIN:-target/release/lumos}; EP=${EPOCHS:-400}
+for s in $SEEDS; do
+  f=$D/polar-ant_${TAG}_s$s
+  [ -s $f.report.json ] || $BIN calibrate --task polar-ant --method mlp --seed $s --epochs $EP --final-epochs $EP \
+      --ensemble 5 --batch-sequences 25 --device cpu --train-threads ${THREADS:-2} --fast-loss \
+      --branch-inputs auto --branch-outputs auto --branch-margin 1 --checkpoint $W/${TAG}_s$s.ck "$@" \
+      --json --out $f.map.json > $f.report.json 2> $W/${TAG}_s$s.err \
+    || { echo "calibrate $TAG seed $s failed: $(tail -1 $W/${TAG}_s$s.err)"; rm -f $f.report.json; continue; }
+  for ds in 0 1 2; do
+    $BIN deploy --task polar-ant --undo $f.map.json --episodes 10 --worlds 10 --seed $ds --wait polite --json \
+      > $f.deploy_ds$ds.json 2> $W/${TAG}_s${s}_deploy.err
+  done
+  python3 - "$f" <<'PY'
+import json, sys
+f = sys.argv[1]
+r = json.load(open(f + ".report.json"))
+d = [json.load(open(f"{f}.deploy_ds{k}.json")) for k in range(3)]
+ratios = [x["ratio_lifted_over_source"] for x in d]
+low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in d for v in x["rows"][1]["returns"])
+print(f.split("/")[-1], "branch in", r["branch_inputs"]["inputs"], "out", r["branch_outputs"]["outputs"],
+      "verif", round(r["verification"]["relative_rms"], 4), "ratios", [round(v, 3) for v in ratios],
+      "mean", round(sum(ratios) / 3, 3), "episodes < half", low, "/ 30")
+PY
+done
