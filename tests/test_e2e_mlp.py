@@ -110,6 +110,16 @@ def test_resume_continues_exactly(tmp_path):
     b = json.loads((tmp_path / "b2.json").read_text())
     assert a["layers"] == b["layers"], "resumed training must end on the very weights of a straight run"
     assert a["input_norm"] == b["input_norm"] and a["output_norm"] == b["output_norm"]
+    assert straight["fast_loss"] is False and resumed["fast_loss"] is False
+    # A resume may switch to the fast evaluation of the same loss: reported, nothing
+    # sampled again, and the same map up to float rounding.
+    fast = calibrate_json(*common, "--epochs", "120", "--final-epochs", "0", "--resume", str(ck), "--fast-loss",
+                          "--checkpoint", str(tmp_path / "ck_fast.bin"), "--out", str(tmp_path / "b3.json"))
+    assert fast["fast_loss"] is True and fast["target"]["accumulated"] == 0 and fast["epochs"] == 120
+    c = json.loads((tmp_path / "b3.json").read_text())
+    for la, lc in zip(a["layers"], c["layers"]):
+        wa, wc = np.asarray(la["w"]), np.asarray(lc["w"])
+        assert np.abs(wa - wc).max() <= 1e-3 * max(1.0, np.abs(wa).max())
 
 
 @pytest.mark.parametrize("content,needle", [

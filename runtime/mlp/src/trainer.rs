@@ -662,6 +662,17 @@ impl Trainer {
         Ok(())
     }
 
+    /// Switches the loss evaluation (`TrainerConfig::fast_loss`); the loss itself is the
+    /// same in exact arithmetic, so a resumed run may change it (its later steps then differ
+    /// from a straight run's by float rounding).
+    pub fn set_fast_loss(&mut self, fast: bool) -> Result<(), MlpError> {
+        let mut cfg = self.cfg.clone();
+        cfg.fast_loss = fast;
+        cfg.validate()?;
+        self.cfg.fast_loss = fast;
+        Ok(())
+    }
+
     /// No more chunks will come: from now on at least `final_epochs` are trained.
     pub fn finish_ingest(&mut self) {
         if !self.state.ingest_finished {
@@ -1607,5 +1618,11 @@ mod tests {
         cfg.debias = true;
         let e = cfg.validate().unwrap_err().to_string();
         assert!(e.contains("--fast-loss cannot be combined with --debias"), "{e}");
+        // Nor may a resumed debiased run switch to it.
+        cfg.fast_loss = false;
+        let mut t = trainer(cfg, 1);
+        let e = t.set_fast_loss(true).unwrap_err().to_string();
+        assert!(e.contains("--debias") && !t.config().fast_loss, "{e}");
+        t.set_fast_loss(false).unwrap();
     }
 }

@@ -66,8 +66,9 @@ pub struct MlpCalibrateConfig {
     /// Longest time between checkpoints while work completes.
     pub checkpoint_interval: Duration,
     /// Resume from this checkpoint: its committed chunks are not sampled again and
-    /// training continues from its exact state; only `epochs` and `final_epochs` are taken
-    /// from this configuration, everything else from the checkpoint.
+    /// training continues from its exact state; only `epochs`, `final_epochs` and (when
+    /// set) `fast_loss` are taken from this configuration, everything else from the
+    /// checkpoint.
     pub resume: Option<PathBuf>,
     /// Longest stretch of gradient steps while the sampler waits for a batch; zero =
     /// no steps until sampling is done (a run then depends on its seed only).
@@ -890,8 +891,12 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
                 tc.buffer_bytes = t.config().buffer_bytes;
                 t.retrain(tc).map_err(|e| CalibrateError::Config(e.to_string()))?
             } else {
-                // The one setting a resume may change: how long to train.
+                // The settings a resume may change: how long to train, and (asked for
+                // with --fast-loss) how the same loss is evaluated.
                 t.set_schedule(cfg.epochs, cfg.final_epochs).map_err(|e| CalibrateError::Config(e.to_string()))?;
+                if cfg.fast_loss {
+                    t.set_fast_loss(true).map_err(|e| CalibrateError::Config(format!("--resume: {e}")))?;
+                }
                 t
             }
         }
@@ -1099,7 +1104,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         member_best: std::iter::once(head).chain(&members).map(|t| t.state().best.clone()).collect(),
         branch_inputs: branch,
         debias: cfg.debias,
-        fast_loss: cfg.fast_loss,
+        fast_loss: trainer.config().fast_loss,
         branch_outputs: outputs,
         loss_weights: LossWeightsReport {
             mode: cfg.loss_weights.name().into(),
