@@ -522,6 +522,49 @@ def lumos_polar(doc: Doc) -> None:
             "three seeds were stopped to free the cores (docs/MLP.md, session 13).")
 
 
+def polar_ant(doc: Doc) -> None:
+    doc.add("## 9. PolarAnt: LUMOS against LUMOS-LIN at the paper's budget")
+    d = doc.results / "mlp" / "polar_ant_s17"
+    reports = sorted(glob.glob(str(d / "polar-ant_*_s[0-9].report.json")))
+    rows = []
+    for f in reports:
+        stem = f[: -len(".report.json")]
+        deps = [Path(f"{stem}.deploy_ds{k}.json") for k in range(3)]
+        if not all(p.exists() and p.stat().st_size > 0 for p in deps):
+            continue
+        r = json.loads(Path(f).read_text())
+        ds = [json.loads(p.read_text()) for p in deps]
+        ratios = [x["ratio_lifted_over_source"] for x in ds]
+        raw = [x["rows"][2]["return_mean"] / x["rows"][0]["return_mean"] for x in ds]
+        low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in ds for v in x["rows"][1]["returns"])
+        tag = Path(stem).name[len("polar-ant_"):].rsplit("_s", 1)[0]
+        if r["method"] == "lin":
+            ridge = f"ridge from the twin: {fmt(r['ridge'])}" if r.get("twin") else f"ridge {fmt(r['ridge'])}"
+            what = "LUMOS-LIN, " + ("default fit" if r["weights"] == "uniform" and not r.get("twin") else f"{r['weights']} weights, {ridge}")
+            branch, verif = "-", "-"
+        else:
+            what = f"LUMOS, {r['ensemble']} members" + (", fast loss" if r.get("fast_loss") else "")
+            bi = (r.get("branch_inputs") or {}).get("inputs")
+            bo = (r.get("branch_outputs") or {}).get("outputs")
+            branch = f"{'all' if bi is None else bi} / {'all' if bo is None else bo}"
+            verif = fmt(r["verification"]["relative_rms"])
+        rows.append([tag, what, str(r["seed"]), f"{r['target_samples']:,}", branch, verif,
+                     " / ".join(fmt(x) for x in ratios), fmt(sum(ratios) / 3), fmt(sum(raw) / 3), f"{low} / 30"])
+    if not rows:
+        doc.missing("mlp/polar_ant_s17/polar-ant_<TAG>_s<S>.report.json", "bash docs/results/mlp/polar_ant_s17/run.sh TAG SEEDS")
+        return
+    doc.add(table(["run", "method", "seed", "target samples", "branch inputs / outputs", "verification rel. RMS",
+                   "(b)/(a) at deploy seeds 0 / 1 / 2", "mean", "no undo (c)/(a), mean", "episodes below half the source"], rows))
+    doc.add("Files `docs/results/mlp/polar_ant_s17/polar-ant_<run>_s<S>.{map,report,deploy_ds0,deploy_ds1,deploy_ds2}.json`. "
+            "Commands: `bash docs/results/mlp/polar_ant_s17/run.sh recipe \"0\"` (LUMOS: `lumos calibrate --task polar-ant "
+            "--method mlp --seed S --epochs 400 --final-epochs 400 --ensemble 5 --batch-sequences 25 --device cpu --train-threads 2 "
+            "--fast-loss --branch-inputs auto --branch-outputs auto --branch-margin 1`) and `bash docs/results/mlp/polar_ant_s17/lin.sh "
+            "\"0\"` (LUMOS-LIN on the same plan, 500 random sequences x 10 target rollouts x H = 105, 3 source rollouts per "
+            "sequence, with the default fit and with `--weights noise --ridge twin`); each map then `lumos deploy --task polar-ant "
+            "--undo MAP --episodes 10 --worlds 10 --seed D --wait polite` for D = 0, 1, 2 (the shipped Ant policy). Machine: the "
+            "project's 2-core VM.")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--results", default=str(REPO / "docs" / "results"))
@@ -535,7 +578,7 @@ def main(argv: list[str] | None = None) -> None:
             "wrote its file and the machine it ran on. Discussion: docs/BENCHMARKS.md, "
             "docs/CALIBRATION.md, docs/DEPLOY.md, docs/MLP.md.")
     for section in (calibration_throughput, ingest, deploy_latency, fit_time, sample_efficiency, action_sequences,
-                    gpu_e2e, lumos_polar):
+                    gpu_e2e, lumos_polar, polar_ant):
         section(doc)
     out.write_text("\n".join(doc.parts))
     print(f"wrote {out} and {len(list(doc.plots.glob('*.png')))} plots in {doc.plots}")
