@@ -321,3 +321,23 @@ def test_fast_loss_trains_the_same_map_and_is_reported(tmp_path):
     assert rel < 1e-3, rel
     # Not the same map by accident: the networks trained away from the linear start.
     assert slow["loss"]["last"] < slow["loss"]["first"]
+
+
+def test_parallel_training_gives_the_same_map_and_choices(tmp_path):
+    """polar-halfcheetah, tiny budget, `auto` inputs and outputs and 3 members:
+    `--train-parallel 2` trains the candidates and members two at a time on their own
+    threads. Every network is a deterministic function of its data and configuration, so
+    the choices, their held-out losses and the map's weights must be bit-identical."""
+    common = ("--task", "polar-halfcheetah", "--method", "mlp", "--sequences", "40", "--rollouts", "6",
+              "--source-rollouts", "6", "--hidden", "32", "--epochs", "40", "--final-epochs", "40",
+              "--batch-sequences", "10", "--idle-ms", "0", "--device", "cpu", "--verify-rollouts", "16",
+              "--branch-inputs", "auto", "--branch-outputs", "auto", "--branch-margin", "1", "--ensemble", "3")
+    one = calibrate_json(*common, "--out", str(tmp_path / "one.json"))
+    two = calibrate_json(*common, "--train-parallel", "2", "--out", str(tmp_path / "two.json"))
+    assert one["branch_inputs"] == two["branch_inputs"] and one["branch_outputs"] == two["branch_outputs"]
+    assert len(one["branch_inputs"]["candidates"]) >= 3
+    assert one["member_best"] == two["member_best"] and len(one["member_best"]) == 3
+    a = json.loads((tmp_path / "one.json").read_text())
+    b = json.loads((tmp_path / "two.json").read_text())
+    assert a["layers"] == b["layers"] and a["skip"] == b["skip"]
+    assert one["verification"] == two["verification"]

@@ -59,6 +59,11 @@ pub struct MlpCalibrateConfig {
     /// libtorch intra-op threads for CPU training (1 leaves the other cores to the
     /// simulators; on a loaded 2-core machine 2 threads ran 2-12x slower than 1).
     pub train_threads: usize,
+    /// Networks trained at a time after sampling (the ensemble's further members, and
+    /// `auto`'s candidates), each on its own thread with `train_threads` libtorch threads.
+    /// The maps and reports are bit-identical for every value: each network is a
+    /// deterministic function of its data and configuration.
+    pub train_parallel: usize,
     /// Checkpoint file, written atomically every `checkpoint_every` epochs and at the end.
     pub checkpoint: Option<PathBuf>,
     /// Epochs between checkpoints.
@@ -217,6 +222,9 @@ impl MlpCalibrateConfig {
         }
         if self.checkpoint_every == 0 {
             return bad("--checkpoint-every must be at least 1".into());
+        }
+        if !(1..=64).contains(&self.train_parallel) {
+            return bad(format!("--train-parallel must be in 1..=64, got {}", self.train_parallel));
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return bad(format!("--lr must be a finite number > 0, got {}", self.lr));
@@ -719,22 +727,22 @@ fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usi
 
 /// `--branch-inputs auto` on a trained all-input network (see [`BranchInputs::Auto`]):
 /// the best candidate's trained network (`None` when all inputs stay best) and the record.
-fn select_branch_inputs(trainer: &Trainer, margin: f64, every_steps: u64, progress: &dyn Progress) -> Result<(Option<Trainer>, BranchSelection), CalibrateError> {
+fn select_branch_inputs(trainer: &Trainer, margin: f64, pool: Pool, progress: &dyn Progress) -> Result<(Option<Trainer>, BranchSelection), CalibrateError> {
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
     let scores = trainer.nonlinearity_scores().map_err(fit_err)?;
     let all_loss = trainer.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-inputs auto: no held-out loss was recorded for the all-input network".into()))?;
-    let (best, candidates, paired) = select_prefix(trainer, trainer, &scores, all_loss, "inputs", |tc, keep| tc.branch_inputs = Some(keep), margin, every_steps, progress)?;
+    let (best, candidates, paired) = select_prefix(trainer, trainer, &scores, all_loss, "inputs", |tc, keep| tc.branch_inputs = Some(keep), margin, pool, progress)?;
     let inputs = best.as_ref().map(|(k, _)| k.clone());
     Ok((best.map(|(_, t)| t), BranchSelection { inputs, search: BranchSearch { mode: "auto".into(), scores: Some(scores), candidates, paired } }))
 }
 
 /// `--branch-outputs auto`, after the inputs' choice: `head` is the network that choice
 /// kept (trained on `trainer`'s data), the scores come from the all-input `trainer`.
-fn select_branch_outputs(trainer: &Trainer, head: &Trainer, margin: f64, every_steps: u64, progress: &dyn Progress) -> Result<(Option<Trainer>, OutputSelection), CalibrateError> {
+fn select_branch_outputs(trainer: &Trainer, head: &Trainer, margin: f64, pool: Pool, progress: &dyn Progress) -> Result<(Option<Trainer>, OutputSelection), CalibrateError> {
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
     let scores = trainer.output_nonlinearity_scores().map_err(fit_err)?;
     let head_loss = head.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-outputs auto: no held-out loss was recorded for the all-output network".into()))?;
-    let (best, candidates, paired) = select_prefix(trainer, head, &scores, head_loss, "outputs", |tc, keep| tc.branch_outputs = Some(keep), margin, every_steps, progress)?;
+    let (best, candidates, paired) = select_prefix(trainer, head, &scores, head_loss, "outputs", |tc, keep| tc.branch_outputs = Some(keep), margin, pool, progress)?;
     let outputs = best.as_ref().map(|(k, _)| k.clone());
     Ok((best.map(|(_, t)| t), OutputSelection { outputs, search: BranchSearch { mode: "auto".into(), scores: Some(scores), candidates, paired } }))
 }
@@ -756,7 +764,7 @@ fn select_prefix(
     what: &str,
     set: impl Fn(&mut TrainerConfig, Vec<usize>),
     margin: f64,
-    every_steps: u64,
+    pool: Pool,
     progress: &dyn Progress,
 ) -> Result<(Option<(Vec<usize>, Trainer)>, Vec<(Option<Vec<usize>>, f64)>, Vec<(f64, f64)>), CalibrateError> {
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
@@ -768,40 +776,110 @@ fn select_prefix(
     let mut candidates = vec![(None, start_loss)];
     let (mut best_loss, mut best): (f64, Option<(Vec<usize>, Trainer)>) = (start_loss, None);
     let mut worse = 0;
-    let mut last = Instant::now();
-    for k in 1..d.min(AUTO_BRANCH_MAX + 1) {
-        let mut keep = order[..k].to_vec();
-        keep.sort_unstable();
-        let mut tc = base.config().clone();
-        set(&mut tc, keep.clone());
-        let mut t = trainer.fork(tc).map_err(fit_err)?;
-        t.finish_ingest();
-        t.train_to_end(every_steps, |t| {
-            if last.elapsed() > Duration::from_millis(500) {
-                last = Instant::now();
-                progress.phase(&format!("branch {what}, candidate {k} {keep:?}: {:.0}/{} epochs", t.state().epochs, t.config().epochs));
-            }
-            Ok(true)
-        })
-        .map_err(fit_err)?;
-        let loss = t.state().best.as_ref().map_or(f64::INFINITY, |b| b.loss);
-        candidates.push((Some(keep.clone()), loss));
-        let losses = t.holdout_losses().map_err(fit_err)?;
-        let (mean, se) = paired_difference(&losses, &incumbent);
-        paired.push((mean, se));
-        // margin 0: the plain comparison of the recorded losses, as before the margin.
-        let better = if margin > 0.0 { mean < -margin * se } else { loss < best_loss };
-        if better {
-            incumbent = losses;
-            (best_loss, best, worse) = (loss, Some((keep, t)), 0);
-        } else {
-            worse += 1;
+    let ks: Vec<usize> = (1..d.min(AUTO_BRANCH_MAX + 1)).collect();
+    // Candidates are trained `pool.parallel` at a time, then judged one by one in order,
+    // exactly as if trained one at a time: a batch's candidates after the search stops
+    // are dropped unreported (the cost of training ahead).
+    for batch in ks.chunks(pool.parallel.max(1)) {
+        let mut keeps = Vec::with_capacity(batch.len());
+        let mut forks = Vec::with_capacity(batch.len());
+        for &k in batch {
+            let mut keep = order[..k].to_vec();
+            keep.sort_unstable();
+            let mut tc = base.config().clone();
+            set(&mut tc, keep.clone());
+            let mut t = trainer.fork(tc).map_err(fit_err)?;
+            t.finish_ingest();
+            keeps.push(keep);
+            forks.push(t);
+        }
+        let trained = pool.train(forks, &|i| format!("branch {what}, candidate {} {:?}", batch[i], keeps[i]), progress)?;
+        for (keep, t) in keeps.into_iter().zip(trained) {
             if worse >= 2 {
                 break;
             }
+            let loss = t.state().best.as_ref().map_or(f64::INFINITY, |b| b.loss);
+            candidates.push((Some(keep.clone()), loss));
+            let losses = t.holdout_losses().map_err(fit_err)?;
+            let (mean, se) = paired_difference(&losses, &incumbent);
+            paired.push((mean, se));
+            // margin 0: the plain comparison of the recorded losses, as before the margin.
+            let better = if margin > 0.0 { mean < -margin * se } else { loss < best_loss };
+            if better {
+                incumbent = losses;
+                (best_loss, best, worse) = (loss, Some((keep, t)), 0);
+            } else {
+                worse += 1;
+            }
+        }
+        if worse >= 2 {
+            break;
         }
     }
     Ok((best, candidates, paired))
+}
+
+/// How networks are trained after sampling: `parallel` at a time, each on its own thread.
+#[derive(Clone, Copy)]
+struct Pool {
+    parallel: usize,
+    /// libtorch threads per network on the CPU (`None` on CUDA).
+    threads: Option<usize>,
+    /// Steps between the training callbacks (progress, checkpoints).
+    every_steps: u64,
+}
+
+impl Pool {
+    /// Trains `trainers` to the end of their schedules and returns them in order. One at a
+    /// time (`parallel` 1), progress is reported as they train; in parallel, once per batch,
+    /// since the progress sink is not shared across threads. Each network is its own state
+    /// and its ops run on its own thread, so the weights are those of training them one
+    /// after the other.
+    fn train(&self, trainers: Vec<Trainer>, label: &dyn Fn(usize) -> String, progress: &dyn Progress) -> Result<Vec<Trainer>, CalibrateError> {
+        let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
+        if self.parallel <= 1 {
+            let mut out = Vec::with_capacity(trainers.len());
+            for (i, mut t) in trainers.into_iter().enumerate() {
+                let mut last = Instant::now();
+                t.train_to_end(self.every_steps, |t| {
+                    if last.elapsed() > Duration::from_millis(500) {
+                        last = Instant::now();
+                        progress.phase(&format!("{}: {:.0}/{} epochs, loss {:.3e}", label(i), t.state().epochs, t.config().epochs, t.state().losses.last().copied().unwrap_or(f32::NAN)));
+                    }
+                    Ok(true)
+                })
+                .map_err(fit_err)?;
+                out.push(t);
+            }
+            return Ok(out);
+        }
+        let mut out = Vec::with_capacity(trainers.len());
+        let mut rest = trainers.into_iter().enumerate().peekable();
+        while rest.peek().is_some() {
+            let batch: Vec<(usize, Trainer)> = rest.by_ref().take(self.parallel).collect();
+            progress.phase(&format!("training {} at a time: {}", batch.len(), batch.iter().map(|(i, _)| label(*i)).collect::<Vec<_>>().join(", ")));
+            let (every, threads) = (self.every_steps, self.threads);
+            let done: Vec<Result<Trainer, lumos_mlp::MlpError>> = std::thread::scope(|scope| {
+                let handles: Vec<_> = batch
+                    .into_iter()
+                    .map(|(_, mut t)| {
+                        scope.spawn(move || {
+                            if let Some(n) = threads {
+                                // libtorch's intra-op thread count is per OS thread.
+                                lumos_mlp::tch::set_num_threads(n.max(1) as i32);
+                            }
+                            t.train_to_end(every, |_| Ok(true)).map(|()| t)
+                        })
+                    })
+                    .collect();
+                handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(lumos_mlp::MlpError::Config("a training thread panicked".into())))).collect()
+            });
+            for t in done {
+                out.push(t.map_err(fit_err)?);
+            }
+        }
+        Ok(out)
+    }
 }
 
 /// Mean and standard error of `a[j] - b[j]`.
@@ -977,14 +1055,15 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     }
     // The branch's inputs: an automatic choice trains candidates on the same data; the
     // chosen one (`lead`) becomes member 0 of the map, `trainer` keeps the accounting.
+    let pool = Pool { parallel: cfg.train_parallel.max(1), threads: (device == Device::Cpu).then_some(cfg.train_threads), every_steps };
     let (lead, branch) = match &cfg.branch_inputs {
-        BranchInputs::Auto => select_branch_inputs(&trainer, cfg.branch_margin, every_steps, progress)?,
+        BranchInputs::Auto => select_branch_inputs(&trainer, cfg.branch_margin, pool, progress)?,
         given => (None, BranchSelection { inputs: trainer.config().branch_inputs.clone(), search: BranchSearch::given(given) }),
     };
     // Then its outputs, on top of that choice.
     let (lead, outputs) = match &cfg.branch_outputs {
         BranchInputs::Auto => {
-            let (picked, sel) = select_branch_outputs(&trainer, lead.as_ref().unwrap_or(&trainer), cfg.branch_margin, every_steps, progress)?;
+            let (picked, sel) = select_branch_outputs(&trainer, lead.as_ref().unwrap_or(&trainer), cfg.branch_margin, pool, progress)?;
             (picked.or(lead), sel)
         }
         given => (lead, OutputSelection { outputs: trainer.config().branch_outputs.clone(), search: BranchSearch::given(given) }),
@@ -993,23 +1072,16 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     // Further ensemble members: fresh networks on copies of the same data. Each is a
     // deterministic function of the data and its index, so a resumed run retrains them
     // to the very weights of a straight run.
-    let mut members: Vec<Trainer> = Vec::new();
+    let mut forks: Vec<Trainer> = Vec::new();
     for m in 1..cfg.ensemble {
         let mut tc = head.config().clone();
         tc.member = m as u64;
         let mut t = head.fork(tc).map_err(|e| CalibrateError::Fit(e.to_string()))?;
         t.finish_ingest();
-        let n = cfg.ensemble;
-        t.train_to_end(every_steps, |t| {
-            if last_report.elapsed() > Duration::from_millis(500) {
-                last_report = Instant::now();
-                progress.phase(&format!("ensemble member {}/{n}: {:.0}/{} epochs, loss {:.3e}", m + 1, t.state().epochs, t.config().epochs, t.state().losses.last().copied().unwrap_or(f32::NAN)));
-            }
-            Ok(true)
-        })
-        .map_err(|e| CalibrateError::Fit(e.to_string()))?;
-        members.push(t);
+        forks.push(t);
     }
+    let n = cfg.ensemble;
+    let members = pool.train(forks, &|i| format!("ensemble member {}/{n}", i + 2), progress)?;
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
     let mut map = head.to_map(&task.label, &task.source, serde_json::Value::Null).map_err(fit_err)?;
     if !members.is_empty() {

@@ -46,6 +46,11 @@ pub struct MlpArgs {
     /// [mlp] libtorch threads for CPU training (1 leaves the other cores to the simulators).
     #[arg(long, default_value_t = 1)]
     pub train_threads: usize,
+    /// [mlp] Networks trained at a time after sampling (the ensemble's members and
+    /// `auto`'s candidates), each on its own thread with --train-threads libtorch threads.
+    /// The map is bit-identical for every value; use the number of idle cores.
+    #[arg(long, default_value_t = 1)]
+    pub train_parallel: usize,
     /// [mlp] Hidden activation.
     #[arg(long, default_value = "relu", value_parser = ["relu", "tanh"])]
     pub activation: String,
@@ -210,6 +215,7 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
         buffer_bytes: a.buffer_mb << 20,
         device,
         train_threads: a.train_threads,
+        train_parallel: a.train_parallel,
         // Resuming keeps writing the file it resumed from unless --checkpoint names another;
         // a retrain leaves the file it read alone.
         checkpoint: if a.retrain { ck.checkpoint.clone() } else { ck.checkpoint.clone().or_else(|| ck.resume.clone()) },
