@@ -75,13 +75,14 @@ pub struct TrainState {
     /// `epochs` at that moment.
     pub epochs_at_finish: f64,
     /// Loss of every step's minibatch, in order.
+    #[serde(deserialize_with = "nonfinite::nan_f32s")]
     pub losses: Vec<f32>,
     /// `epochs` after every step.
     pub loss_epochs: Vec<f32>,
     /// Seconds spent in gradient steps.
     pub train_seconds: f64,
     /// The held-out loss at every evaluation: `(epochs, loss)`.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "nonfinite::nan_curve")]
     pub holdout_curve: Vec<(f64, f64)>,
     /// The best held-out evaluation so far; its weights are the ones exported.
     #[serde(default)]
@@ -106,7 +107,32 @@ pub struct BestWeights {
     /// Gradient steps taken at that point.
     pub steps: u64,
     /// The held-out loss (the configured loss form, mean over held-out sequences).
+    #[serde(deserialize_with = "nonfinite::nan_f64")]
     pub loss: f64,
+}
+
+/// serde_json writes a non-finite float as `null` and refuses `null` for a float when
+/// reading. These read it back, so that a checkpoint, which holds the expensive sampled
+/// data, always loads: as +inf for a condition number (a rank-deficient design, e.g. the
+/// Ants' 82 identified of 106 unknowns), as NaN for a loss.
+mod nonfinite {
+    use serde::{Deserialize, Deserializer};
+
+    pub fn inf_f64<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
+    }
+
+    pub fn nan_f64<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+
+    pub fn nan_f32s<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+        Ok(Vec::<Option<f32>>::deserialize(d)?.into_iter().map(|x| x.unwrap_or(f32::NAN)).collect())
+    }
+
+    pub fn nan_curve<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<(f64, f64)>, D::Error> {
+        Ok(Vec::<(f64, Option<f64>)>::deserialize(d)?.into_iter().map(|(e, l)| (e, l.unwrap_or(f64::NAN))).collect())
+    }
 }
 
 /// The closed-form affine fit the residual architecture starts from (LUMOS-LIN on the
@@ -116,7 +142,9 @@ pub struct BestWeights {
 pub struct ResidualInit {
     /// Equations (rows of the design matrix).
     pub equations: usize,
-    /// Condition number of the design's second-moment matrix.
+    /// Condition number of the design's second-moment matrix (infinite for a
+    /// rank-deficient design, which the JSON header holds as `null`).
+    #[serde(deserialize_with = "nonfinite::inf_f64")]
     pub condition_number: f64,
     /// Rank of the design (`d_t + 1` when every direction is identified).
     pub rank: usize,
@@ -1609,6 +1637,40 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_rank_deficient_residual_start_checkpoints_and_loads() {
+        // A target component that never moves: the closed-form start identifies 4 of 5
+        // unknowns per output, and its condition number is infinite (`null` in JSON).
+        let mut cfg = TrainerConfig::paper(4, 3, 5, 6, 3, 8);
+        cfg.arch = Arch::Residual;
+        cfg.buffer_bytes = 1 << 20;
+        cfg.warmup_sequences = 2;
+        let mut t = Trainer::new(cfg, Device::Cpu).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for j in 0..6 {
+            let x: Vec<f32> = (0..5 * 3 * 4).map(|i| if i % 4 == 3 { 0.0 } else { rng.random_range(-1.0..1.0) }).collect();
+            t.add_target_chunk(j, 0, 3, &x).unwrap();
+            let y: Vec<f32> = (0..5 * 3).map(|_| rng.random_range(-1.0..1.0)).collect();
+            t.add_source_chunk(j, 0, 1, &y).unwrap();
+        }
+        t.finish_ingest();
+        t.step_some(StepBudget::steps(4)).unwrap();
+        let init = t.state().residual_init.clone().unwrap();
+        assert!(init.condition_number.is_infinite() && init.rank < 5, "{init:?}");
+        let dir = std::env::temp_dir().join(format!("lumos-rank-deficient-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("ck.bin");
+        crate::checkpoint::save(&t, &path).unwrap();
+        let mut back = crate::checkpoint::load(&path, Device::Cpu).unwrap();
+        assert!(back.state().residual_init.as_ref().unwrap().condition_number.is_infinite());
+        assert_eq!(back.state().losses, t.state().losses);
+        // And it trains on exactly as the original does.
+        t.step_some(StepBudget::steps(2)).unwrap();
+        back.step_some(StepBudget::steps(2)).unwrap();
+        assert_eq!(back.state().losses, t.state().losses);
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

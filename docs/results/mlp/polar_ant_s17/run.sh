@@ -4,7 +4,8 @@
 # PolarHalfCheetah recipe (5-member residual ensemble, the branch's inputs and outputs chosen from the data
 # with the one-standard-error rule, 400 epochs, batches of 25 sequences) and --fast-loss, without which a
 # seed takes ~5 h here. Each map is deployed with the shipped Ant policy on deploy seeds 0, 1, 2 (10 episodes each).
-# usage: [LUMOS_BIN=...] [THREADS=2] [EPOCHS=400] run.sh TAG "SEEDS" [more calibrate flags]
+# usage: [LUMOS_BIN=...] [THREADS=2] [PARALLEL=1] [EPOCHS=400] [RESUME=1] run.sh TAG "SEEDS" [more calibrate flags]
+#   RESUME=1 continues from the seed's checkpoint in runs/polar_ant_s17/ (nothing is sampled again).
 set -u
 cd "$(dirname "$0")/../../../.."
 TAG=$1; SEEDS=$2; shift 2
@@ -13,8 +14,9 @@ export PATH=$PWD/.venv/bin:$PATH; BIN=${LUMOS_BIN:-target/release/lumos}; EP=${E
 for s in $SEEDS; do
   f=$D/polar-ant_${TAG}_s$s
   [ -s $f.report.json ] || $BIN calibrate --task polar-ant --method mlp --seed $s --epochs $EP --final-epochs $EP \
-      --ensemble 5 --batch-sequences 25 --device cpu --train-threads ${THREADS:-2} --fast-loss \
-      --branch-inputs auto --branch-outputs auto --branch-margin 1 --checkpoint $W/${TAG}_s$s.ck "$@" \
+      --ensemble 5 --batch-sequences 25 --device cpu --train-threads ${THREADS:-2} --train-parallel ${PARALLEL:-1} --fast-loss \
+      --branch-inputs auto --branch-outputs auto --branch-margin 1 --checkpoint $W/${TAG}_s$s.ck \
+      $([ "${RESUME:-0}" = 1 ] && echo --resume $W/${TAG}_s$s.ck) "$@" \
       --json --out $f.map.json > $f.report.json 2> $W/${TAG}_s$s.err \
     || { echo "calibrate $TAG seed $s failed: $(tail -1 $W/${TAG}_s$s.err)"; rm -f $f.report.json; continue; }
   for ds in 0 1 2; do
