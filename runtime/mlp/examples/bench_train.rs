@@ -5,6 +5,7 @@
 //! bench_train --shape S,K,H,DT,DS,HIDDEN [--epochs N] [--device cpu|cuda|auto] [--threads T]
 //!             [--batch B] [--residual] [--branch-inputs I,J,..] [--fast-loss] [--default-malloc]
 //! bench_train --checkpoint ck.bin [--epochs N] [--device ...] [--map out.json --task T --source S]
+//! bench_train --checkpoint ck.bin --scores   (the non-linearity scores `auto` ranks by)
 //! bench_train --checkpoint ck.bin --retrain [--arch plain|residual] [--loss per-step|cumulative]
 //!             [--holdout F] [--batch B] [--extrapolate linear|none] [--patience P] --epochs N --map out.json ...
 //! ```
@@ -77,6 +78,15 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         t.finish_ingest();
         (t, s)
     };
+    if args.iter().any(|a| a == "--scores") {
+        // The non-linearity scores `--branch-inputs auto` ranks by, of the checkpoint's
+        // exported weights (a diagnostic: which components a search will try first).
+        let scores = trainer.nonlinearity_scores()?;
+        let mut order: Vec<usize> = (0..scores.len()).collect();
+        order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+        println!("{}", serde_json::json!({ "shape": shape, "scores": scores, "ranked": order }));
+        return Ok(());
+    }
     // One step to freeze the normalisation and warm up kernels (and CUDA), not timed.
     trainer.step_some(StepBudget::steps(1))?;
     let target = trainer.state().epochs + epochs as f64;
