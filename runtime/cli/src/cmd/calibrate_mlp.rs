@@ -48,7 +48,8 @@ pub struct MlpArgs {
     pub train_threads: usize,
     /// [mlp] Networks trained at a time after sampling (the ensemble's members and
     /// `auto`'s candidates), each on its own thread with --train-threads libtorch threads.
-    /// The map is bit-identical for every value; use the number of idle cores.
+    /// The map is bit-identical for every value; use the number of idle cores. Each network
+    /// holds its own copy of the buffered target data (up to --buffer-mb).
     #[arg(long, default_value_t = 1)]
     pub train_parallel: usize,
     /// [mlp] Hidden activation.
