@@ -196,6 +196,7 @@ def test_obs_dim_mismatch_with_mlp(tmp_path):
     (["--loss-weights", "noise", "--mlp-loss", "cumulative"], "--mlp-loss per-step"),
     (["--loss-weights", "noise", "--source-rollouts", "1"], "--source-rollouts >= 2"),
     (["--fast-loss", "--debias"], "--fast-loss cannot be combined with --debias"),
+    (["--train-parallel", "0"], "--train-parallel must be in 1..=64, got 0"),
 ])
 def test_bad_branch_inputs_are_one_line_errors_before_any_sample(flags, needle):
     res = lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--sequences", "8", "--rollouts", "4",
