@@ -784,10 +784,7 @@ impl Trainer {
         for l in 0..layers {
             h = h.linear(&params[2 * l], Some(&params[2 * l + 1]));
             if l + 1 < layers {
-                h = match self.cfg.activation {
-                    Activation::Relu => h.relu(),
-                    Activation::Tanh => h.tanh(),
-                };
+                h = self.activate(h);
             }
         }
         if let Some(h0) = h0 {
@@ -799,6 +796,14 @@ impl Trainer {
             }
         }
         h
+    }
+
+    /// The hidden layers' activation (`TrainerConfig::activation`).
+    fn activate(&self, h: Tensor) -> Tensor {
+        match self.cfg.activation {
+            Activation::Relu => h.relu(),
+            Activation::Tanh => h.tanh(),
+        }
     }
 
     /// `sum_k w_k U(x_k)` per sequence and step: the weighted mean of the kept rollouts'
@@ -829,17 +834,13 @@ impl Trainer {
                 None => (hdn - m) / s,
             };
         }
-        let weight_of = |l: usize| if l == 0 { w0.shallow_clone() } else { params[2 * l].shallow_clone() };
+        let weight_of = |l: usize| if l == 0 { &w0 } else { &params[2 * l] };
         for l in 0..layers - 1 {
-            hdn = hdn.linear(&weight_of(l), Some(&params[2 * l + 1]));
-            hdn = match self.cfg.activation {
-                Activation::Relu => hdn.relu(),
-                Activation::Tanh => hdn.tanh(),
-            };
+            hdn = self.activate(hdn.linear(weight_of(l), Some(&params[2 * l + 1])));
         }
         let last = layers - 1;
         let hbar = (hdn * &w4).sum_dim_intlist(1, false, Kind::Float);
-        let mut out = hbar.linear::<&Tensor>(&weight_of(last), None) + &params[2 * last + 1] * &sw;
+        let mut out = hbar.linear::<&Tensor>(weight_of(last), None) + &params[2 * last + 1] * &sw;
         if residual {
             let mut xbar = (x * &w4).sum_dim_intlist(1, false, Kind::Float);
             if let Some((m, s)) = norm_in {

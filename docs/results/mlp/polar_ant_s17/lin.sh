@@ -14,18 +14,6 @@ for s in $SEEDS; do
     [ -s $f.report.json ] || $BIN calibrate --task polar-ant --method lin --seed $s --sequences 500 --rollouts 10 \
         --source-rollouts 3 --horizon 105 $flags --json --out $f.map.json > $f.report.json 2> $W/${tag}_s$s.err \
       || { echo "calibrate $tag seed $s failed: $(tail -1 $W/${tag}_s$s.err)"; rm -f $f.report.json; continue; }
-    for ds in 0 1 2; do
-      $BIN deploy --task polar-ant --undo $f.map.json --episodes 10 --worlds 10 --seed $ds --wait polite --json \
-        > $f.deploy_ds$ds.json 2> $W/${tag}_s${s}_deploy.err
-    done
-    python3 - "$f" <<'PY'
-import json, sys
-f = sys.argv[1]
-d = [json.load(open(f"{f}.deploy_ds{k}.json")) for k in range(3)]
-ratios = [x["ratio_lifted_over_source"] for x in d]
-low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in d for v in x["rows"][1]["returns"])
-print(f.split("/")[-1], "ratios", [round(v, 3) for v in ratios], "mean", round(sum(ratios) / 3, 3), "episodes < half", low, "/ 30",
-      {r["row"]: round(r["return_mean"]) for r in d[0]["rows"]})
-PY
+    bash docs/results/mlp/deploy_seeds.sh polar-ant $f $W/${tag}_s${s}_deploy.err
   done
 done

@@ -19,19 +19,5 @@ for s in $SEEDS; do
       $([ "${RESUME:-0}" = 1 ] && echo --resume $W/${TAG}_s$s.ck) "$@" \
       --json --out $f.map.json > $f.report.json 2> $W/${TAG}_s$s.err \
     || { echo "calibrate $TAG seed $s failed: $(tail -1 $W/${TAG}_s$s.err)"; rm -f $f.report.json; continue; }
-  for ds in 0 1 2; do
-    $BIN deploy --task polar-ant --undo $f.map.json --episodes 10 --worlds 10 --seed $ds --wait polite --json \
-      > $f.deploy_ds$ds.json 2> $W/${TAG}_s${s}_deploy.err
-  done
-  python3 - "$f" <<'PY'
-import json, sys
-f = sys.argv[1]
-r = json.load(open(f + ".report.json"))
-d = [json.load(open(f"{f}.deploy_ds{k}.json")) for k in range(3)]
-ratios = [x["ratio_lifted_over_source"] for x in d]
-low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in d for v in x["rows"][1]["returns"])
-print(f.split("/")[-1], "branch in", r["branch_inputs"]["inputs"], "out", r["branch_outputs"]["outputs"],
-      "verif", round(r["verification"]["relative_rms"], 4), "ratios", [round(v, 3) for v in ratios],
-      "mean", round(sum(ratios) / 3, 3), "episodes < half", low, "/ 30")
-PY
+  bash docs/results/mlp/deploy_seeds.sh polar-ant $f $W/${TAG}_s${s}_deploy.err
 done
