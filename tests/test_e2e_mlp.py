@@ -324,6 +324,46 @@ def test_fast_loss_trains_the_same_map_and_is_reported(tmp_path):
     assert slow["loss"]["last"] < slow["loss"]["first"]
 
 
+def test_a_resume_restores_the_trained_candidates_and_members(tmp_path):
+    """The networks trained after sampling (auto's candidates, the ensemble's members) are
+    written to <checkpoint>.nets/ as each finishes. A run stopped in that phase resumes
+    without training them again: here the files of one candidate and one member are
+    removed and another is damaged, as a kill would leave them at worst, and the resumed
+    run must restore the rest, train those three again and write the very same map."""
+    common = ("--task", "polar-halfcheetah", "--method", "mlp", "--sequences", "40", "--rollouts", "6",
+              "--source-rollouts", "6", "--hidden", "32", "--epochs", "40", "--final-epochs", "40",
+              "--batch-sequences", "10", "--idle-ms", "0", "--device", "cpu", "--verify-rollouts", "16",
+              "--branch-inputs", "auto", "--branch-outputs", "auto", "--branch-margin", "1", "--ensemble", "3",
+              "--train-parallel", "2")
+    ck = tmp_path / "run.ck"
+    one = calibrate_json(*common, "--checkpoint", str(ck), "--out", str(tmp_path / "one.json"))
+    nets = tmp_path / "run.ck.nets"
+    files = sorted(p.name for p in nets.iterdir())
+    assert one["restored_networks"] == [] and one["refused_network_files"] == []
+    assert "member-1.net" in files and "member-2.net" in files, files
+    inputs = [f for f in files if f.startswith("inputs-")]
+    assert len(inputs) >= len(one["branch_inputs"]["candidates"]) - 1 >= 2, (files, one["branch_inputs"])
+    assert all(p.stat().st_size < 2_000_000 for p in nets.iterdir()), "network files carry no data"
+    (nets / "member-2.net").unlink()
+    (nets / inputs[-1]).unlink()
+    (nets / "inputs-1.net").write_bytes(b"not a network")
+    two = calibrate_json(*common, "--resume", str(ck), "--out", str(tmp_path / "two.json"))
+    assert two["target"]["accumulated"] == 0 and two["target_samples"] == one["target_samples"]
+    assert sorted(two["restored_networks"]) == sorted(set(files) - {"member-2.net", inputs[-1], "inputs-1.net"})
+    assert len(two["refused_network_files"]) == 1 and "inputs-1.net" in two["refused_network_files"][0]
+    assert "\n" not in two["refused_network_files"][0]
+    assert one["branch_inputs"] == two["branch_inputs"] and one["branch_outputs"] == two["branch_outputs"]
+    assert one["member_best"] == two["member_best"]
+    a = json.loads((tmp_path / "one.json").read_text())
+    b = json.loads((tmp_path / "two.json").read_text())
+    assert a["layers"] == b["layers"] and a["skip"] == b["skip"]
+    assert one["verification"] == two["verification"]
+    # The files retrained are written again: a further resume restores every network.
+    three = calibrate_json(*common, "--resume", str(ck), "--out", str(tmp_path / "three.json"))
+    assert sorted(three["restored_networks"]) == files and three["refused_network_files"] == []
+    assert json.loads((tmp_path / "three.json").read_text())["layers"] == a["layers"]
+
+
 def test_parallel_training_gives_the_same_map_and_choices(tmp_path):
     """polar-halfcheetah, tiny budget, `auto` inputs and outputs and 3 members:
     `--train-parallel 2` trains the candidates and members two at a time on their own

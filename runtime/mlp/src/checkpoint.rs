@@ -74,7 +74,29 @@ fn tensor_f32(t: &Tensor) -> Result<Vec<f32>, MlpError> {
 
 /// Writes the trainer's complete state to `path` atomically.
 pub fn save(trainer: &Trainer, path: &Path) -> Result<(), MlpError> {
-    let werr = |source| MlpError::CheckpointWrite { path: path.to_path_buf(), source };
+    let mut f32_blobs = network_blobs(trainer)?;
+    f32_blobs.push(("buffer_obs".into(), tensor_f32(trainer.buffer.obs())?));
+    f32_blobs.push(("buffer_mask".into(), tensor_f32(trainer.buffer.mask())?));
+    let f64_blobs = [("source_sum", &trainer.src_sum), ("source_sumsq", &trainer.src_sumsq)];
+    let mut blobs = blob_list(&f32_blobs);
+    blobs.extend(f64_blobs.iter().map(|(n, v)| Blob { name: (*n).into(), kind: "f64".into(), len: v.len() as u64 }));
+    let header = Header {
+        format: FORMAT.into(),
+        version: VERSION,
+        config: trainer.cfg.clone(),
+        state: trainer.state.clone(),
+        norms: trainer.norms.clone(),
+        buffer: trainer.buffer.meta().clone(),
+        source: trainer.src.clone(),
+        run: trainer.run_meta.clone(),
+        blobs,
+    };
+    let header = serde_json::to_vec(&header).map_err(|e| MlpError::CheckpointWrite { path: path.to_path_buf(), source: std::io::Error::other(e) })?;
+    write_atomic(path, &header, &f32_blobs, &f64_blobs)
+}
+
+/// The network's own arrays: weights, Adam's moments and the best held-out weights.
+fn network_blobs(trainer: &Trainer) -> Result<Vec<(String, Vec<f32>)>, MlpError> {
     let mut f32_blobs: Vec<(String, Vec<f32>)> = Vec::new();
     for (i, p) in trainer.params.iter().enumerate() {
         f32_blobs.push((format!("param{i}"), tensor_f32(p)?));
@@ -89,36 +111,30 @@ pub fn save(trainer: &Trainer, path: &Path) -> Result<(), MlpError> {
     for (i, p) in trainer.best_params.iter().flatten().enumerate() {
         f32_blobs.push((format!("best{i}"), tensor_f32(p)?));
     }
-    f32_blobs.push(("buffer_obs".into(), tensor_f32(trainer.buffer.obs())?));
-    f32_blobs.push(("buffer_mask".into(), tensor_f32(trainer.buffer.mask())?));
-    let f64_blobs = [("source_sum", &trainer.src_sum), ("source_sumsq", &trainer.src_sumsq)];
-    let mut blobs: Vec<Blob> = f32_blobs.iter().map(|(n, v)| Blob { name: n.clone(), kind: "f32".into(), len: v.len() as u64 }).collect();
-    blobs.extend(f64_blobs.iter().map(|(n, v)| Blob { name: (*n).into(), kind: "f64".into(), len: v.len() as u64 }));
-    let header = Header {
-        format: FORMAT.into(),
-        version: VERSION,
-        config: trainer.cfg.clone(),
-        state: trainer.state.clone(),
-        norms: trainer.norms.clone(),
-        buffer: trainer.buffer.meta().clone(),
-        source: trainer.src.clone(),
-        run: trainer.run_meta.clone(),
-        blobs,
-    };
-    let header = serde_json::to_vec(&header).map_err(|e| werr(std::io::Error::other(e)))?;
-    let mut out: Vec<u8> = Vec::with_capacity(24 + header.len() + f32_blobs.iter().map(|b| b.1.len() * 4).sum::<usize>() + 16 * trainer.src_sum.len() + 8);
+    Ok(f32_blobs)
+}
+
+fn blob_list(f32_blobs: &[(String, Vec<f32>)]) -> Vec<Blob> {
+    f32_blobs.iter().map(|(n, v)| Blob { name: n.clone(), kind: "f32".into(), len: v.len() as u64 }).collect()
+}
+
+/// Frames `header` and the blobs (in the header's order) with magic, version, length and
+/// checksum, and writes the file through a fsynced temporary sibling and a rename.
+fn write_atomic(path: &Path, header: &[u8], f32_blobs: &[(String, Vec<f32>)], f64_blobs: &[(&str, &Vec<f64>)]) -> Result<(), MlpError> {
+    let werr = |source| MlpError::CheckpointWrite { path: path.to_path_buf(), source };
+    let mut out: Vec<u8> = Vec::with_capacity(24 + header.len() + f32_blobs.iter().map(|b| b.1.len() * 4).sum::<usize>() + f64_blobs.iter().map(|b| b.1.len() * 8).sum::<usize>() + 8);
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&VERSION.to_le_bytes());
     out.extend_from_slice(&0u32.to_le_bytes());
     out.extend_from_slice(&(header.len() as u64).to_le_bytes());
-    out.extend_from_slice(&header);
-    for (_, v) in &f32_blobs {
+    out.extend_from_slice(header);
+    for (_, v) in f32_blobs {
         for x in v {
             out.extend_from_slice(&x.to_le_bytes());
         }
     }
     for (_, v) in f64_blobs {
-        for x in v {
+        for x in v.iter() {
             out.extend_from_slice(&x.to_le_bytes());
         }
     }
@@ -131,7 +147,7 @@ pub fn save(trainer: &Trainer, path: &Path) -> Result<(), MlpError> {
     };
     fs::create_dir_all(dir).map_err(werr)?;
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let tmp = dir.join(format!(".{name}.tmp-{}-{:?}", std::process::id(), std::thread::current().id()));
     let result = (|| {
         let mut f = OpenOptions::new().write(true).create(true).truncate(true).open(&tmp)?;
         f.write_all(&out)?;
@@ -149,8 +165,9 @@ pub fn save(trainer: &Trainer, path: &Path) -> Result<(), MlpError> {
     Ok(())
 }
 
-/// Reads a checkpoint and rebuilds the trainer on `device`.
-pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
+/// Reads a framed file and checks magic, version, header length and checksum: the bytes
+/// and where the header ends.
+fn read_frame(path: &Path) -> Result<(Vec<u8>, usize), MlpError> {
     let bad = |problem: String| MlpError::Checkpoint { path: path.to_path_buf(), problem };
     let bytes = fs::read(path).map_err(|e| bad(format!("cannot read: {e}")))?;
     if bytes.len() < 24 || &bytes[..8] != MAGIC {
@@ -164,8 +181,15 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
     let header_end = 24usize.checked_add(header_len).filter(|&e| e <= bytes.len()).ok_or_else(|| {
         bad(format!("truncated: {} bytes, but its header alone claims {}", bytes.len(), 24u64.saturating_add(header_len as u64)))
     })?;
-    let header: Header = serde_json::from_slice(&bytes[24..header_end]).map_err(|e| bad(format!("header is not valid: {e}")))?;
-    let data_len: u64 = header.blobs.iter().map(|b| b.len.saturating_mul(if b.kind == "f64" { 8 } else { 4 })).sum();
+    Ok((bytes, header_end))
+}
+
+type BlobMaps = (std::collections::HashMap<String, Vec<f32>>, std::collections::HashMap<String, Vec<f64>>);
+
+/// The blobs after the header, once the file's length and checksum agree with them.
+fn read_blobs(path: &Path, bytes: &[u8], header_end: usize, blobs: &[Blob]) -> Result<BlobMaps, MlpError> {
+    let bad = |problem: String| MlpError::Checkpoint { path: path.to_path_buf(), problem };
+    let data_len: u64 = blobs.iter().map(|b| b.len.saturating_mul(if b.kind == "f64" { 8 } else { 4 })).sum();
     let expected = header_end as u64 + data_len + 8;
     if bytes.len() as u64 != expected {
         return Err(bad(format!("truncated or padded: {} bytes, expected {expected} from its header", bytes.len())));
@@ -175,15 +199,9 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
     if checksum(&bytes[..body]) != stored {
         return Err(bad("corrupt: checksum mismatch".into()));
     }
-    if header.format != FORMAT {
-        return Err(bad(format!("field `format` is `{}`, expected `{FORMAT}`", header.format)));
-    }
-    let cfg = header.config;
-    cfg.validate().map_err(|e| bad(e.to_string()))?;
     let mut at = header_end;
-    let mut f32s: std::collections::HashMap<String, Vec<f32>> = std::collections::HashMap::new();
-    let mut f64s: std::collections::HashMap<String, Vec<f64>> = std::collections::HashMap::new();
-    for b in &header.blobs {
+    let (mut f32s, mut f64s) = (std::collections::HashMap::new(), std::collections::HashMap::new());
+    for b in blobs {
         let n = b.len as usize;
         match b.kind.as_str() {
             "f32" => {
@@ -199,6 +217,20 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
             k => return Err(bad(format!("blob `{}` has unknown kind `{k}`", b.name))),
         }
     }
+    Ok((f32s, f64s))
+}
+
+/// Reads a checkpoint and rebuilds the trainer on `device`.
+pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
+    let bad = |problem: String| MlpError::Checkpoint { path: path.to_path_buf(), problem };
+    let (bytes, header_end) = read_frame(path)?;
+    let header: Header = serde_json::from_slice(&bytes[24..header_end]).map_err(|e| bad(format!("header is not valid: {e}")))?;
+    let (mut f32s, mut f64s) = read_blobs(path, &bytes, header_end, &header.blobs)?;
+    if header.format != FORMAT {
+        return Err(bad(format!("field `format` is `{}`, expected `{FORMAT}`", header.format)));
+    }
+    let cfg = header.config;
+    cfg.validate().map_err(|e| bad(e.to_string()))?;
     let mut take32 = |name: &str, len: usize| -> Result<Vec<f32>, MlpError> {
         let v = f32s.remove(name).ok_or_else(|| bad(format!("blob `{name}` is missing")))?;
         if v.len() != len {
@@ -206,22 +238,7 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
         }
         Ok(v)
     };
-    let shapes = param_shapes(&cfg);
-    let tensors = |prefix: &str, take: &mut dyn FnMut(&str, usize) -> Result<Vec<f32>, MlpError>| -> Result<Vec<Tensor>, MlpError> {
-        shapes
-            .iter()
-            .enumerate()
-            .map(|(i, s)| {
-                let n: i64 = s.iter().product();
-                let v = take(&format!("{prefix}{i}"), n as usize)?;
-                Ok(Tensor::from_slice(&v).view(s.as_slice()).to_device(device))
-            })
-            .collect()
-    };
-    let params: Vec<Tensor> = tensors("param", &mut take32)?.into_iter().map(|t| t.set_requires_grad(true)).collect();
-    let adam_m = tensors("adam_m", &mut take32)?;
-    let adam_v = tensors("adam_v", &mut take32)?;
-    let best_params = if header.state.best.is_some() && header.blobs.iter().any(|b| b.name == "best0") { Some(tensors("best", &mut take32)?) } else { None };
+    let (params, adam_m, adam_v, best_params) = network_tensors(&cfg, header.state.best.is_some() && header.blobs.iter().any(|b| b.name == "best0"), &mut take32, device)?;
     let (s, h, d_t, d_s) = (cfg.sequences, cfg.horizon, cfg.d_t, cfg.d_s);
     let meta = header.buffer;
     let k = meta.quota;
@@ -252,4 +269,117 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
     let mut t = Trainer::from_parts(cfg, device, buffer, src_sum, src_sumsq, header.source, header.norms, params, adam_m, adam_v, best_params, header.state)?;
     t.set_run_meta(header.run);
     Ok(t)
+}
+
+type Network = (Vec<Tensor>, Vec<Tensor>, Vec<Tensor>, Option<Vec<Tensor>>);
+
+/// Weights, Adam's moments and (when `with_best`) the best weights, shaped for `cfg`.
+fn network_tensors(cfg: &TrainerConfig, with_best: bool, take: &mut dyn FnMut(&str, usize) -> Result<Vec<f32>, MlpError>, device: Device) -> Result<Network, MlpError> {
+    let shapes = param_shapes(cfg);
+    let mut tensors = |prefix: &str| -> Result<Vec<Tensor>, MlpError> {
+        shapes
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let n: i64 = s.iter().product();
+                let v = take(&format!("{prefix}{i}"), n as usize)?;
+                Ok(Tensor::from_slice(&v).view(s.as_slice()).to_device(device))
+            })
+            .collect()
+    };
+    let params: Vec<Tensor> = tensors("param")?.into_iter().map(|t| t.set_requires_grad(true)).collect();
+    let adam_m = tensors("adam_m")?;
+    let adam_v = tensors("adam_v")?;
+    let best = if with_best { Some(tensors("best")?) } else { None };
+    Ok((params, adam_m, adam_v, best))
+}
+
+const NETWORK_FORMAT: &str = "lumos-mlp-network";
+
+/// The header of a network file: a trained network without its data.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NetworkHeader {
+    format: String,
+    version: u32,
+    /// [`data_fingerprint`] of the data it was trained on, in hex.
+    data: String,
+    config: TrainerConfig,
+    state: TrainState,
+    norms: Option<Norms>,
+    blobs: Vec<Blob>,
+}
+
+/// A fingerprint of a trainer's data (the replay buffer's observations and mask, and the
+/// source statistics): networks trained on it may be restored onto any trainer with the
+/// same fingerprint ([`load_network`]).
+pub fn data_fingerprint(trainer: &Trainer) -> Result<u64, MlpError> {
+    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
+    let mut mix = |w: u64| h = (h ^ w).wrapping_mul(0x0000_0100_0000_01B3).rotate_left(29);
+    for v in [tensor_f32(trainer.buffer.obs())?, tensor_f32(trainer.buffer.mask())?] {
+        mix(v.len() as u64);
+        v.iter().for_each(|x| mix(u64::from(x.to_bits())));
+    }
+    for v in [&trainer.src_sum, &trainer.src_sumsq] {
+        mix(v.len() as u64);
+        v.iter().for_each(|x| mix(x.to_bits()));
+    }
+    Ok(h)
+}
+
+/// Writes `trainer`'s network (weights, Adam's moments, best weights, schedule state and
+/// normalisation, a few MB at most) without its data to `path` atomically, tagged with
+/// the data's fingerprint `data` ([`data_fingerprint`]). The layout is a checkpoint's
+/// with format `lumos-mlp-network` and no buffer or source blobs.
+pub fn save_network(trainer: &Trainer, data: u64, path: &Path) -> Result<(), MlpError> {
+    let f32_blobs = network_blobs(trainer)?;
+    let header = NetworkHeader {
+        format: NETWORK_FORMAT.into(),
+        version: VERSION,
+        data: format!("{data:016x}"),
+        config: trainer.cfg.clone(),
+        state: trainer.state.clone(),
+        norms: trainer.norms.clone(),
+        blobs: blob_list(&f32_blobs),
+    };
+    let header = serde_json::to_vec(&header).map_err(|e| MlpError::CheckpointWrite { path: path.to_path_buf(), source: std::io::Error::other(e) })?;
+    write_atomic(path, &header, &f32_blobs, &[])
+}
+
+/// Restores a network written by [`save_network`] onto `onto`, which must hold the same
+/// data (fingerprint `data`) and have the same configuration; `onto` is unchanged on any
+/// error, each a one-line [`MlpError::Checkpoint`] naming the file.
+pub fn load_network(onto: &mut Trainer, data: u64, path: &Path) -> Result<(), MlpError> {
+    let bad = |problem: String| MlpError::Checkpoint { path: path.to_path_buf(), problem };
+    let (bytes, header_end) = read_frame(path)?;
+    let header: NetworkHeader = serde_json::from_slice(&bytes[24..header_end]).map_err(|e| bad(format!("header is not a network file's: {e}")))?;
+    let (mut f32s, _) = read_blobs(path, &bytes, header_end, &header.blobs)?;
+    if header.format != NETWORK_FORMAT {
+        return Err(bad(format!("field `format` is `{}`, expected `{NETWORK_FORMAT}`", header.format)));
+    }
+    let want = format!("{data:016x}");
+    if header.data != want {
+        return Err(bad(format!("trained on other data (fingerprint {}, this run's is {want})", header.data)));
+    }
+    if header.config != onto.cfg {
+        return Err(bad("trained under another configuration than this network's".into()));
+    }
+    let (d_t, d_s) = (onto.cfg.d_t, onto.cfg.d_s);
+    if let Some(n) = &header.norms {
+        let ok = n.input.as_ref().is_none_or(|(m, sd)| m.len() == d_t && sd.len() == d_t) && n.output.as_ref().is_none_or(|(m, sd)| m.len() == d_s && sd.len() == d_s);
+        if !ok {
+            return Err(bad("field `norms` does not match d_t/d_s".into()));
+        }
+    }
+    let mut take32 = |name: &str, len: usize| -> Result<Vec<f32>, MlpError> {
+        let v = f32s.remove(name).ok_or_else(|| bad(format!("blob `{name}` is missing")))?;
+        if v.len() != len {
+            return Err(bad(format!("blob `{name}` has {} values, expected {len}", v.len())));
+        }
+        Ok(v)
+    };
+    let with_best = header.state.best.is_some() && header.blobs.iter().any(|b| b.name == "best0");
+    let (params, adam_m, adam_v, best) = network_tensors(&onto.cfg, with_best, &mut take32, onto.device)?;
+    onto.install_network(header.norms, params, adam_m, adam_v, best, header.state);
+    Ok(())
 }

@@ -1495,6 +1495,20 @@ impl Trainer {
         Ok(t)
     }
 
+    /// Replaces the network and its schedule state wholesale (a restored network file).
+    pub(crate) fn install_network(&mut self, norms: Option<Norms>, params: Vec<Tensor>, adam_m: Vec<Tensor>, adam_v: Vec<Tensor>, best: Option<Vec<Tensor>>, state: TrainState) {
+        self.norm_t = norms.as_ref().map(|n| norm_tensors(n, self.device));
+        self.norms = norms;
+        self.params = params;
+        self.adam_m = adam_m;
+        self.adam_v = adam_v;
+        self.best_params = best;
+        self.state = state;
+        self.sec_per_seq = None;
+        *self.extrapolation.borrow_mut() = None;
+        *self.step_weights.borrow_mut() = None;
+    }
+
     /// Replaces the weights (and resets Adam's moments), e.g. to start from given ones;
     /// layout as [`params_host`](Self::params_host).
     pub fn set_params(&mut self, values: &[Vec<f32>]) -> Result<(), MlpError> {

@@ -254,3 +254,69 @@ fn map_file_round_trip_and_three_evaluators_agree() {
     let e = any.lift(&[1.0, 2.0]).unwrap_err().to_string();
     assert!(e.contains("expected 3"), "{e}");
 }
+
+#[test]
+fn a_network_file_restores_a_trained_fork_exactly_and_refuses_others() {
+    let s = synthetic(8, 4, 5, 11);
+    let mut cfg = config(&s);
+    cfg.batch_sequences = 3;
+    cfg.epochs = 30;
+    cfg.final_epochs = 5;
+    cfg.holdout_fraction = 0.25;
+    let mut base = Trainer::new(cfg.clone(), Device::Cpu).unwrap();
+    feed(&mut base, &s, &(0..8).collect::<Vec<_>>());
+    base.finish_ingest();
+    let data = checkpoint::data_fingerprint(&base).unwrap();
+    let mut other = cfg.clone();
+    other.member = 1;
+    let fresh = || {
+        let mut f = base.fork(other.clone()).unwrap();
+        f.finish_ingest();
+        f
+    };
+    // Half-trained, saved, restored onto a fresh fork: training on continues bit for bit.
+    let mut a = fresh();
+    run_steps(&mut a, 20);
+    let dir = tmp("network");
+    let path = dir.join("member-1.net");
+    checkpoint::save_network(&a, data, &path).unwrap();
+    assert!(std::fs::metadata(&path).unwrap().len() < 200_000, "a network file carries no data");
+    let mut b = fresh();
+    checkpoint::load_network(&mut b, data, &path).unwrap();
+    assert_eq!(a.params_host().unwrap(), b.params_host().unwrap());
+    a.train_to_end(7, |_| Ok(true)).unwrap();
+    b.train_to_end(7, |_| Ok(true)).unwrap();
+    assert_eq!(a.params_host().unwrap(), b.params_host().unwrap(), "restored network must continue bit for bit");
+    assert_eq!(a.holdout_losses().unwrap(), b.holdout_losses().unwrap());
+    assert!(a.state().best.is_some());
+    assert_eq!(a.export_params().iter().map(|p| Vec::<f32>::try_from(p.flatten(0, -1)).unwrap()).collect::<Vec<_>>(),
+               b.export_params().iter().map(|p| Vec::<f32>::try_from(p.flatten(0, -1)).unwrap()).collect::<Vec<_>>());
+
+    // Other data, another configuration, a corrupt file: one-line errors, `onto` untouched.
+    let mut c = fresh();
+    let before = c.params_host().unwrap();
+    let e = checkpoint::load_network(&mut c, data ^ 1, &path).unwrap_err().to_string();
+    assert!(e.contains("trained on other data") && e.contains("member-1.net") && !e.contains('\n'), "{e}");
+    let mut d = base.fork(cfg.clone()).unwrap();
+    let e = checkpoint::load_network(&mut d, data, &path).unwrap_err().to_string();
+    assert!(e.contains("another configuration"), "{e}");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let i = bytes.len() - 30;
+    bytes[i] ^= 0x10;
+    let bad = dir.join("flipped.net");
+    std::fs::write(&bad, bytes).unwrap();
+    let e = checkpoint::load_network(&mut c, data, &bad).unwrap_err().to_string();
+    assert!(e.contains("checksum mismatch"), "{e}");
+    // A full checkpoint is not a network file, and the reverse.
+    let ck = dir.join("full.ck");
+    checkpoint::save(&a, &ck).unwrap();
+    let e = checkpoint::load_network(&mut c, data, &ck).unwrap_err().to_string();
+    assert!(e.contains("not a network file"), "{e}");
+    assert!(checkpoint::load(&path, Device::Cpu).is_err());
+    assert_eq!(c.params_host().unwrap(), before);
+    // Another trainer's data has another fingerprint.
+    let s2 = synthetic(8, 4, 5, 12);
+    let mut t2 = Trainer::new(cfg, Device::Cpu).unwrap();
+    feed(&mut t2, &s2, &(0..8).collect::<Vec<_>>());
+    assert_ne!(checkpoint::data_fingerprint(&t2).unwrap(), data);
+}

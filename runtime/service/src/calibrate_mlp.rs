@@ -452,6 +452,13 @@ pub struct MlpCalibrationReport {
     pub checkpoint: Option<String>,
     /// Checkpoints written by this process.
     pub checkpoints_written: u64,
+    /// Networks trained after sampling (`auto`'s candidates, ensemble members) that were
+    /// restored from the checkpoint's network files (`<checkpoint>.nets/`) instead of
+    /// trained again, by file name.
+    pub restored_networks: Vec<String>,
+    /// Network files found but not used (other data or settings, damaged), one line each;
+    /// those networks were trained again.
+    pub refused_network_files: Vec<String>,
     /// Simulator processes.
     pub sims: usize,
     /// Run seed.
@@ -727,7 +734,7 @@ fn trainer_config(cfg: &MlpCalibrateConfig, d_t: usize, d_s: usize, horizon: usi
 
 /// `--branch-inputs auto` on a trained all-input network (see [`BranchInputs::Auto`]):
 /// the best candidate's trained network (`None` when all inputs stay best) and the record.
-fn select_branch_inputs(trainer: &Trainer, margin: f64, pool: Pool, progress: &dyn Progress) -> Result<(Option<Trainer>, BranchSelection), CalibrateError> {
+fn select_branch_inputs(trainer: &Trainer, margin: f64, pool: Pool<'_>, progress: &dyn Progress) -> Result<(Option<Trainer>, BranchSelection), CalibrateError> {
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
     let scores = trainer.nonlinearity_scores().map_err(fit_err)?;
     let all_loss = trainer.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-inputs auto: no held-out loss was recorded for the all-input network".into()))?;
@@ -738,7 +745,7 @@ fn select_branch_inputs(trainer: &Trainer, margin: f64, pool: Pool, progress: &d
 
 /// `--branch-outputs auto`, after the inputs' choice: `head` is the network that choice
 /// kept (trained on `trainer`'s data), the scores come from the all-input `trainer`.
-fn select_branch_outputs(trainer: &Trainer, head: &Trainer, margin: f64, pool: Pool, progress: &dyn Progress) -> Result<(Option<Trainer>, OutputSelection), CalibrateError> {
+fn select_branch_outputs(trainer: &Trainer, head: &Trainer, margin: f64, pool: Pool<'_>, progress: &dyn Progress) -> Result<(Option<Trainer>, OutputSelection), CalibrateError> {
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
     let scores = trainer.output_nonlinearity_scores().map_err(fit_err)?;
     let head_loss = head.state().best.as_ref().map(|b| b.loss).ok_or_else(|| CalibrateError::Fit("--branch-outputs auto: no held-out loss was recorded for the all-output network".into()))?;
@@ -764,7 +771,7 @@ fn select_prefix(
     what: &str,
     set: impl Fn(&mut TrainerConfig, Vec<usize>),
     margin: f64,
-    pool: Pool,
+    pool: Pool<'_>,
     progress: &dyn Progress,
 ) -> Result<(Option<(Vec<usize>, Trainer)>, Vec<(Option<Vec<usize>>, f64)>, Vec<(f64, f64)>), CalibrateError> {
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
@@ -793,7 +800,7 @@ fn select_prefix(
             keeps.push(keep);
             forks.push(t);
         }
-        let trained = pool.train(forks, &|i| format!("branch {what}, candidate {} {:?}", batch[i], keeps[i]), progress)?;
+        let trained = pool.train(forks, &|i| format!("branch {what}, candidate {} {:?}", batch[i], keeps[i]), &|i| format!("{what}-{}", batch[i]), progress)?;
         for (keep, t) in keeps.into_iter().zip(trained) {
             if worse >= 2 {
                 break;
@@ -821,25 +828,90 @@ fn select_prefix(
 
 /// How networks are trained after sampling: `parallel` at a time, each on its own thread.
 #[derive(Clone, Copy)]
-struct Pool {
+struct Pool<'a> {
     parallel: usize,
     /// libtorch threads per network on the CPU (`None` on CUDA).
     threads: Option<usize>,
     /// Steps between the training callbacks (progress, checkpoints).
     every_steps: u64,
+    /// Where trained networks are kept (with `--checkpoint`).
+    stash: Option<&'a Stash>,
 }
 
-impl Pool {
+/// The network files of a checkpoint, `<checkpoint>.nets/<name>.net`: every network the
+/// search and the ensemble train after sampling is written there once trained, so a run
+/// stopped during that phase and resumed restores what was done instead of training it
+/// again (on this project's CPU machine one PolarAnt candidate is ~10 minutes). A file is
+/// used only for a network of the same configuration on data of the same fingerprint;
+/// since each network is a deterministic function of both, a restored one is bit for bit
+/// the one training would give.
+struct Stash {
+    dir: PathBuf,
+    data: u64,
+    restored: std::sync::Mutex<Vec<String>>,
+    refused: std::sync::Mutex<Vec<String>>,
+}
+
+impl Stash {
+    fn path(&self, name: &str) -> PathBuf {
+        self.dir.join(format!("{name}.net"))
+    }
+
+    /// Restores `t` from its file if there is a usable one (then `true`).
+    fn restore(&self, t: &mut Trainer, name: &str, progress: &dyn Progress) -> bool {
+        let path = self.path(name);
+        if !path.exists() {
+            return false;
+        }
+        match checkpoint::load_network(t, self.data, &path) {
+            Ok(()) if t.is_done() => {
+                progress.phase(&format!("{name}: restored from {}", path.display()));
+                self.restored.lock().unwrap_or_else(|e| e.into_inner()).push(format!("{name}.net"));
+                true
+            }
+            Ok(()) => {
+                // Not a finished network (this code writes none): training goes on from
+                // it, and a restored trainer continues exactly.
+                false
+            }
+            Err(e) => {
+                let line = format!("{e}; trained again");
+                progress.phase(&line);
+                self.refused.lock().unwrap_or_else(|e| e.into_inner()).push(line);
+                false
+            }
+        }
+    }
+}
+
+impl Pool<'_> {
     /// Trains `trainers` to the end of their schedules and returns them in order. One at a
     /// time (`parallel` 1), progress is reported as they train; in parallel, once per batch,
     /// since the progress sink is not shared across threads. Each network is its own state
     /// and its ops run on its own thread, so the weights are those of training them one
     /// after the other.
-    fn train(&self, trainers: Vec<Trainer>, label: &dyn Fn(usize) -> String, progress: &dyn Progress) -> Result<Vec<Trainer>, CalibrateError> {
+    fn train(&self, trainers: Vec<Trainer>, label: &dyn Fn(usize) -> String, name: &dyn Fn(usize) -> String, progress: &dyn Progress) -> Result<Vec<Trainer>, CalibrateError> {
         let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
+        // Networks restored from their files are done; the rest train below and are
+        // written as each finishes.
+        let mut trainers: Vec<(Trainer, bool)> = trainers.into_iter().enumerate().map(|(i, mut t)| {
+            let done = self.stash.is_some_and(|s| s.restore(&mut t, &name(i), progress));
+            (t, done)
+        }).collect();
+        let files: Vec<Option<(PathBuf, u64)>> = (0..trainers.len()).map(|i| self.stash.map(|s| (s.path(&name(i)), s.data))).collect();
+        let save = |t: &Trainer, i: usize| -> Result<(), lumos_mlp::MlpError> {
+            match &files[i] {
+                Some((path, data)) => checkpoint::save_network(t, *data, path),
+                None => Ok(()),
+            }
+        };
         if self.parallel <= 1 {
             let mut out = Vec::with_capacity(trainers.len());
-            for (i, mut t) in trainers.into_iter().enumerate() {
+            for (i, (mut t, done)) in trainers.drain(..).enumerate() {
+                if done {
+                    out.push(t);
+                    continue;
+                }
                 let mut last = Instant::now();
                 t.train_to_end(self.every_steps, |t| {
                     if last.elapsed() > Duration::from_millis(500) {
@@ -849,37 +921,55 @@ impl Pool {
                     Ok(true)
                 })
                 .map_err(fit_err)?;
+                save(&t, i).map_err(fit_err)?;
                 out.push(t);
             }
             return Ok(out);
         }
-        let mut out = Vec::with_capacity(trainers.len());
-        let mut rest = trainers.into_iter().enumerate().peekable();
+        let mut out: Vec<Option<Trainer>> = Vec::with_capacity(trainers.len());
+        let mut todo = Vec::new();
+        for (i, (t, done)) in trainers.into_iter().enumerate() {
+            if done {
+                out.push(Some(t));
+            } else {
+                out.push(None);
+                todo.push((i, t));
+            }
+        }
+        let mut rest = todo.into_iter().peekable();
         while rest.peek().is_some() {
             let batch: Vec<(usize, Trainer)> = rest.by_ref().take(self.parallel).collect();
             progress.phase(&format!("training {} at a time: {}", batch.len(), batch.iter().map(|(i, _)| label(*i)).collect::<Vec<_>>().join(", ")));
             let (every, threads) = (self.every_steps, self.threads);
-            let done: Vec<Result<Trainer, lumos_mlp::MlpError>> = std::thread::scope(|scope| {
+            let save = &save;
+            let done: Vec<(usize, Result<Trainer, lumos_mlp::MlpError>)> = std::thread::scope(|scope| {
                 let handles: Vec<_> = batch
                     .into_iter()
-                    .map(|(_, mut t)| {
-                        scope.spawn(move || {
+                    .map(|(i, mut t)| {
+                        (i, scope.spawn(move || {
                             if let Some(n) = threads {
                                 // libtorch's intra-op thread count is per OS thread.
                                 lumos_mlp::tch::set_num_threads(n.max(1) as i32);
                             }
-                            t.train_to_end(every, |_| Ok(true)).map(|()| t)
-                        })
+                            t.train_to_end(every, |_| Ok(true))?;
+                            save(&t, i)?;
+                            Ok(t)
+                        }))
                     })
                     .collect();
-                handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(lumos_mlp::MlpError::Config("a training thread panicked".into())))).collect()
+                handles.into_iter().map(|(i, h)| (i, h.join().unwrap_or_else(|_| Err(lumos_mlp::MlpError::Config("a training thread panicked".into()))))).collect()
             });
-            for t in done {
-                out.push(t.map_err(fit_err)?);
+            for (i, t) in done {
+                out[i] = Some(t.map_err(fit_err)?);
             }
         }
-        Ok(out)
+        Ok(out.into_iter().map(|t| t.expect("every network trained or restored")).collect())
     }
+}
+
+/// Whether networks are trained after the head one (a search or further members).
+fn needs_pool(cfg: &MlpCalibrateConfig) -> bool {
+    matches!(cfg.branch_inputs, BranchInputs::Auto) || matches!(cfg.branch_outputs, BranchInputs::Auto) || cfg.ensemble > 1
 }
 
 /// Mean and standard error of `a[j] - b[j]`.
@@ -1055,7 +1145,16 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     }
     // The branch's inputs: an automatic choice trains candidates on the same data; the
     // chosen one (`lead`) becomes member 0 of the map, `trainer` keeps the accounting.
-    let pool = Pool { parallel: cfg.train_parallel.max(1), threads: (device == Device::Cpu).then_some(cfg.train_threads), every_steps };
+    let stash = match &cfg.checkpoint {
+        Some(ck) if cfg.train_parallel > 0 && needs_pool(cfg) => {
+            let mut dir = ck.clone().into_os_string();
+            dir.push(".nets");
+            let data = checkpoint::data_fingerprint(&trainer).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+            Some(Stash { dir: PathBuf::from(dir), data, restored: Default::default(), refused: Default::default() })
+        }
+        _ => None,
+    };
+    let pool = Pool { parallel: cfg.train_parallel.max(1), threads: (device == Device::Cpu).then_some(cfg.train_threads), every_steps, stash: stash.as_ref() };
     let (lead, branch) = match &cfg.branch_inputs {
         BranchInputs::Auto => select_branch_inputs(&trainer, cfg.branch_margin, pool, progress)?,
         given => (None, BranchSelection { inputs: trainer.config().branch_inputs.clone(), search: BranchSearch::given(given) }),
@@ -1081,7 +1180,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         forks.push(t);
     }
     let n = cfg.ensemble;
-    let members = pool.train(forks, &|i| format!("ensemble member {}/{n}", i + 2), progress)?;
+    let members = pool.train(forks, &|i| format!("ensemble member {}/{n}", i + 2), &|i| format!("member-{}", i + 1), progress)?;
     let fit_err = |e: lumos_mlp::MlpError| CalibrateError::Fit(e.to_string());
     let mut map = head.to_map(&task.label, &task.source, serde_json::Value::Null).map_err(fit_err)?;
     if !members.is_empty() {
@@ -1197,6 +1296,8 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         resumed_from: cfg.resume.as_ref().map(|p| p.display().to_string()),
         checkpoint: cfg.checkpoint.as_ref().map(|p| p.display().to_string()),
         checkpoints_written: ckpt.as_ref().map_or(0, |c| c.written),
+        restored_networks: stash.as_ref().map(|s| s.restored.lock().unwrap_or_else(|e| e.into_inner()).clone()).unwrap_or_default(),
+        refused_network_files: stash.as_ref().map(|s| s.refused.lock().unwrap_or_else(|e| e.into_inner()).clone()).unwrap_or_default(),
         sims: base.sims,
         seed: base.seed,
         out: base.out.display().to_string(),

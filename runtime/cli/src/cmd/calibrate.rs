@@ -170,7 +170,10 @@ pub struct Args {
     #[arg(long)]
     run_id: Option<String>,
     /// Checkpoint file, for every --method: written atomically (temporary file, fsync,
-    /// rename) as work completes, so `--resume` can continue after a crash.
+    /// rename) as work completes, so `--resume` can continue after a crash. With mlp, the
+    /// networks trained after sampling (auto's candidates, ensemble members) are also
+    /// written, each once trained, to PATH.nets/ (a few MB each), and a resumed run
+    /// restores them instead of training them again.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Write the checkpoint after every N completed units of work, for every --method

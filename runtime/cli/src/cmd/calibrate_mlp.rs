@@ -281,7 +281,10 @@ fn print_table(r: &MlpCalibrationReport) {
         None => rows.push(("|U - U*| lifted", "n/a (no closed-form ground truth)".into())),
     }
     if let Some(c) = &r.checkpoint {
-        rows.push(("checkpoint", c.clone()));
+        rows.push(("checkpoint", format!("{c} (trained networks in {c}.nets/)")));
+    }
+    if !r.restored_networks.is_empty() || !r.refused_network_files.is_empty() {
+        rows.push(("restored networks", format!("{} ({}); {} files refused", r.restored_networks.len(), r.restored_networks.join(", "), r.refused_network_files.len())));
     }
     if let Some(c) = &r.resumed_from {
         rows.push(("resumed from", c.clone()));
