@@ -40,7 +40,7 @@ test-rust:
 	cargo test --release --workspace
 
 test-python:
-	LUMOS_BIN=$(CURDIR)/$(BIN) $(PY) -m pytest -q sim_bridge/tests tests
+	LUMOS_BIN=$(CURDIR)/$(BIN) $(PY) -m pytest -q --durations=25 sim_bridge/tests tests
 
 bench: setup
 	$(PY) sim_bridge/scripts/bench_calibrate.py
