@@ -557,8 +557,11 @@ def polar_ant(doc: Doc) -> None:
                    "(b)/(a) at deploy seeds 0 / 1 / 2", "mean", "no undo (c)/(a), mean", "episodes below half the source"], rows))
     doc.add("Files `docs/results/mlp/polar_ant_s17/polar-ant_<run>_s<S>.{map,report,deploy_ds0,deploy_ds1,deploy_ds2}.json`. "
             "Commands: `bash docs/results/mlp/polar_ant_s17/run.sh recipe \"0\"` (LUMOS: `lumos calibrate --task polar-ant "
-            "--method mlp --seed S --epochs 400 --final-epochs 400 --ensemble 5 --batch-sequences 25 --device cpu --train-threads 2 "
-            "--fast-loss --branch-inputs auto --branch-outputs auto --branch-margin 1`) and `bash docs/results/mlp/polar_ant_s17/lin.sh "
+            "--method mlp --seed S --epochs 400 --final-epochs 400 --ensemble 5 --batch-sequences 25 --device cpu --train-threads T "
+            "--train-parallel P --fast-loss --branch-inputs auto --branch-outputs auto --branch-margin 1 --checkpoint CK`, with "
+            "`--resume CK` under `RESUME=1`; seed 0 trained its head network at T = 2, P = 1 to epoch 372, was stopped, and was "
+            "resumed with `THREADS=1 PARALLEL=2 RESUME=1`, which trained everything after; P never changes a map, T may in the "
+            "last digits) and `bash docs/results/mlp/polar_ant_s17/lin.sh "
             "\"0\"` (LUMOS-LIN on the same plan, 500 random sequences x 10 target rollouts x H = 105, 3 source rollouts per "
             "sequence, with the default fit and with `--weights noise --ridge twin`); each map then `lumos deploy --task polar-ant "
             "--undo MAP --episodes 10 --worlds 10 --seed D --wait polite` for D = 0, 1, 2 (the shipped Ant policy). Machine: the "
