@@ -1146,7 +1146,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     // The branch's inputs: an automatic choice trains candidates on the same data; the
     // chosen one (`lead`) becomes member 0 of the map, `trainer` keeps the accounting.
     let stash = match &cfg.checkpoint {
-        Some(ck) if cfg.train_parallel > 0 && needs_pool(cfg) => {
+        Some(ck) if needs_pool(cfg) => {
             let mut dir = ck.clone().into_os_string();
             dir.push(".nets");
             let data = checkpoint::data_fingerprint(&trainer).map_err(|e| CalibrateError::Fit(e.to_string()))?;
