@@ -5,7 +5,8 @@
 # with the one-standard-error rule, 400 epochs, batches of 25 sequences) and --fast-loss, without which a
 # seed takes ~5 h here. Each map is deployed with the shipped Ant policy on deploy seeds 0, 1, 2 (10 episodes each).
 # usage: [LUMOS_BIN=...] [THREADS=2] [PARALLEL=1] [EPOCHS=400] [RESUME=1] run.sh TAG "SEEDS" [more calibrate flags]
-#   RESUME=1 continues from the seed's checkpoint in runs/polar_ant_s17/ (nothing is sampled again).
+#   RESUME=1 continues each seed that has a checkpoint in runs/polar_ant_s17/ (nothing is sampled again, and
+#   the networks in its .nets/ folder are restored); a seed without one starts afresh.
 set -u
 cd "$(dirname "$0")/../../../.."
 TAG=$1; SEEDS=$2; shift 2
@@ -16,7 +17,7 @@ for s in $SEEDS; do
   [ -s $f.report.json ] || $BIN calibrate --task polar-ant --method mlp --seed $s --epochs $EP --final-epochs $EP \
       --ensemble 5 --batch-sequences 25 --device cpu --train-threads ${THREADS:-2} --train-parallel ${PARALLEL:-1} --fast-loss \
       --branch-inputs auto --branch-outputs auto --branch-margin 1 --checkpoint $W/${TAG}_s$s.ck \
-      $([ "${RESUME:-0}" = 1 ] && echo --resume $W/${TAG}_s$s.ck) "$@" \
+      $([ "${RESUME:-0}" = 1 ] && [ -f $W/${TAG}_s$s.ck ] && echo --resume $W/${TAG}_s$s.ck) "$@" \
       --json --out $f.map.json > $f.report.json 2> $W/${TAG}_s$s.err \
     || { echo "calibrate $TAG seed $s failed: $(tail -1 $W/${TAG}_s$s.err)"; rm -f $f.report.json; continue; }
   bash docs/results/mlp/deploy_seeds.sh polar-ant $f $W/${TAG}_s${s}_deploy.err
