@@ -54,13 +54,20 @@ struct Header {
     blobs: Vec<Blob>,
 }
 
+const HASH_START: u64 = 0xCBF2_9CE4_8422_2325;
+
+/// One word into the hash of [`checksum`] and [`data_fingerprint`].
+fn mix(h: u64, w: u64) -> u64 {
+    (h ^ w).wrapping_mul(0x0000_0100_0000_01B3).rotate_left(29)
+}
+
 /// A word-at-a-time 64-bit hash (FNV-style multiply-xor), enough to catch truncation,
 /// bit rot and partial overwrites; not a cryptographic checksum.
 fn checksum(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
+    let mut h = HASH_START;
     let mut words = bytes.chunks_exact(8);
     for w in &mut words {
-        h = (h ^ u64::from_le_bytes(w.try_into().expect("8 bytes"))).wrapping_mul(0x0000_0100_0000_01B3).rotate_left(29);
+        h = mix(h, u64::from_le_bytes(w.try_into().expect("8 bytes")));
     }
     for &b in words.remainder() {
         h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01B3);
@@ -91,7 +98,6 @@ pub fn save(trainer: &Trainer, path: &Path) -> Result<(), MlpError> {
         run: trainer.run_meta.clone(),
         blobs,
     };
-    let header = serde_json::to_vec(&header).map_err(|e| MlpError::CheckpointWrite { path: path.to_path_buf(), source: std::io::Error::other(e) })?;
     write_atomic(path, &header, &f32_blobs, &f64_blobs)
 }
 
@@ -118,16 +124,17 @@ fn blob_list(f32_blobs: &[(String, Vec<f32>)]) -> Vec<Blob> {
     f32_blobs.iter().map(|(n, v)| Blob { name: n.clone(), kind: "f32".into(), len: v.len() as u64 }).collect()
 }
 
-/// Frames `header` and the blobs (in the header's order) with magic, version, length and
-/// checksum, and writes the file through a fsynced temporary sibling and a rename.
-fn write_atomic(path: &Path, header: &[u8], f32_blobs: &[(String, Vec<f32>)], f64_blobs: &[(&str, &Vec<f64>)]) -> Result<(), MlpError> {
+/// Frames the JSON `header` and the blobs (in the header's order) with magic, version,
+/// length and checksum, and writes the file through a fsynced temporary sibling and a rename.
+fn write_atomic(path: &Path, header: &impl Serialize, f32_blobs: &[(String, Vec<f32>)], f64_blobs: &[(&str, &Vec<f64>)]) -> Result<(), MlpError> {
     let werr = |source| MlpError::CheckpointWrite { path: path.to_path_buf(), source };
+    let header = serde_json::to_vec(header).map_err(|e| werr(std::io::Error::other(e)))?;
     let mut out: Vec<u8> = Vec::with_capacity(24 + header.len() + f32_blobs.iter().map(|b| b.1.len() * 4).sum::<usize>() + f64_blobs.iter().map(|b| b.1.len() * 8).sum::<usize>() + 8);
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&VERSION.to_le_bytes());
     out.extend_from_slice(&0u32.to_le_bytes());
     out.extend_from_slice(&(header.len() as u64).to_le_bytes());
-    out.extend_from_slice(header);
+    out.extend_from_slice(&header);
     for (_, v) in f32_blobs {
         for x in v {
             out.extend_from_slice(&x.to_le_bytes());
@@ -231,14 +238,8 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
     }
     let cfg = header.config;
     cfg.validate().map_err(|e| bad(e.to_string()))?;
-    let mut take32 = |name: &str, len: usize| -> Result<Vec<f32>, MlpError> {
-        let v = f32s.remove(name).ok_or_else(|| bad(format!("blob `{name}` is missing")))?;
-        if v.len() != len {
-            return Err(bad(format!("blob `{name}` has {} values, expected {len}", v.len())));
-        }
-        Ok(v)
-    };
-    let (params, adam_m, adam_v, best_params) = network_tensors(&cfg, header.state.best.is_some() && header.blobs.iter().any(|b| b.name == "best0"), &mut take32, device)?;
+    let mut take32 = |name: &str, len: usize| take_f32(&mut f32s, path, name, len);
+    let (params, adam_m, adam_v, best_params) = network_tensors(&cfg, header.state.best.is_some(), &header.blobs, &mut take32, device)?;
     let (s, h, d_t, d_s) = (cfg.sequences, cfg.horizon, cfg.d_t, cfg.d_s);
     let meta = header.buffer;
     let k = meta.quota;
@@ -259,22 +260,39 @@ pub fn load(path: &Path, device: Device) -> Result<Trainer, MlpError> {
     };
     let src_sum = take64("source_sum")?;
     let src_sumsq = take64("source_sumsq")?;
-    if let Some(n) = &header.norms {
-        let ok = n.input.as_ref().is_none_or(|(m, sd)| m.len() == d_t && sd.len() == d_t) && n.output.as_ref().is_none_or(|(m, sd)| m.len() == d_s && sd.len() == d_s);
-        if !ok {
-            return Err(bad("field `norms` does not match d_t/d_s".into()));
-        }
-    }
+    check_norms(header.norms.as_ref(), d_t, d_s, path)?;
     let buffer = ReplayBuffer::from_parts(s, h, d_t, meta, obs, mask);
     let mut t = Trainer::from_parts(cfg, device, buffer, src_sum, src_sumsq, header.source, header.norms, params, adam_m, adam_v, best_params, header.state)?;
     t.set_run_meta(header.run);
     Ok(t)
 }
 
+/// Blob `name` of `len` values, taken out of `f32s`.
+fn take_f32(f32s: &mut std::collections::HashMap<String, Vec<f32>>, path: &Path, name: &str, len: usize) -> Result<Vec<f32>, MlpError> {
+    let bad = |problem: String| MlpError::Checkpoint { path: path.to_path_buf(), problem };
+    let v = f32s.remove(name).ok_or_else(|| bad(format!("blob `{name}` is missing")))?;
+    if v.len() != len {
+        return Err(bad(format!("blob `{name}` has {} values, expected {len}", v.len())));
+    }
+    Ok(v)
+}
+
+/// A header's normalisation must have the data's widths.
+fn check_norms(norms: Option<&Norms>, d_t: usize, d_s: usize, path: &Path) -> Result<(), MlpError> {
+    let ok = norms.is_none_or(|n| n.input.as_ref().is_none_or(|(m, sd)| m.len() == d_t && sd.len() == d_t) && n.output.as_ref().is_none_or(|(m, sd)| m.len() == d_s && sd.len() == d_s));
+    if ok {
+        Ok(())
+    } else {
+        Err(MlpError::Checkpoint { path: path.to_path_buf(), problem: "field `norms` does not match d_t/d_s".into() })
+    }
+}
+
 type Network = (Vec<Tensor>, Vec<Tensor>, Vec<Tensor>, Option<Vec<Tensor>>);
 
-/// Weights, Adam's moments and (when `with_best`) the best weights, shaped for `cfg`.
-fn network_tensors(cfg: &TrainerConfig, with_best: bool, take: &mut dyn FnMut(&str, usize) -> Result<Vec<f32>, MlpError>, device: Device) -> Result<Network, MlpError> {
+/// Weights, Adam's moments and, when the state records a best evaluation (`has_best`)
+/// and `blobs` carry its weights, the best weights, shaped for `cfg`.
+fn network_tensors(cfg: &TrainerConfig, has_best: bool, blobs: &[Blob], take: &mut dyn FnMut(&str, usize) -> Result<Vec<f32>, MlpError>, device: Device) -> Result<Network, MlpError> {
+    let with_best = has_best && blobs.iter().any(|b| b.name == "best0");
     let shapes = param_shapes(cfg);
     let mut tensors = |prefix: &str| -> Result<Vec<Tensor>, MlpError> {
         shapes
@@ -314,15 +332,12 @@ struct NetworkHeader {
 /// source statistics): networks trained on it may be restored onto any trainer with the
 /// same fingerprint ([`load_network`]).
 pub fn data_fingerprint(trainer: &Trainer) -> Result<u64, MlpError> {
-    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
-    let mut mix = |w: u64| h = (h ^ w).wrapping_mul(0x0000_0100_0000_01B3).rotate_left(29);
+    let mut h = HASH_START;
     for v in [tensor_f32(trainer.buffer.obs())?, tensor_f32(trainer.buffer.mask())?] {
-        mix(v.len() as u64);
-        v.iter().for_each(|x| mix(u64::from(x.to_bits())));
+        h = v.iter().fold(mix(h, v.len() as u64), |h, x| mix(h, u64::from(x.to_bits())));
     }
     for v in [&trainer.src_sum, &trainer.src_sumsq] {
-        mix(v.len() as u64);
-        v.iter().for_each(|x| mix(x.to_bits()));
+        h = v.iter().fold(mix(h, v.len() as u64), |h, x| mix(h, x.to_bits()));
     }
     Ok(h)
 }
@@ -342,7 +357,6 @@ pub fn save_network(trainer: &Trainer, data: u64, path: &Path) -> Result<(), Mlp
         norms: trainer.norms.clone(),
         blobs: blob_list(&f32_blobs),
     };
-    let header = serde_json::to_vec(&header).map_err(|e| MlpError::CheckpointWrite { path: path.to_path_buf(), source: std::io::Error::other(e) })?;
     write_atomic(path, &header, &f32_blobs, &[])
 }
 
@@ -364,22 +378,9 @@ pub fn load_network(onto: &mut Trainer, data: u64, path: &Path) -> Result<(), Ml
     if header.config != onto.cfg {
         return Err(bad("trained under another configuration than this network's".into()));
     }
-    let (d_t, d_s) = (onto.cfg.d_t, onto.cfg.d_s);
-    if let Some(n) = &header.norms {
-        let ok = n.input.as_ref().is_none_or(|(m, sd)| m.len() == d_t && sd.len() == d_t) && n.output.as_ref().is_none_or(|(m, sd)| m.len() == d_s && sd.len() == d_s);
-        if !ok {
-            return Err(bad("field `norms` does not match d_t/d_s".into()));
-        }
-    }
-    let mut take32 = |name: &str, len: usize| -> Result<Vec<f32>, MlpError> {
-        let v = f32s.remove(name).ok_or_else(|| bad(format!("blob `{name}` is missing")))?;
-        if v.len() != len {
-            return Err(bad(format!("blob `{name}` has {} values, expected {len}", v.len())));
-        }
-        Ok(v)
-    };
-    let with_best = header.state.best.is_some() && header.blobs.iter().any(|b| b.name == "best0");
-    let (params, adam_m, adam_v, best) = network_tensors(&onto.cfg, with_best, &mut take32, onto.device)?;
+    check_norms(header.norms.as_ref(), onto.cfg.d_t, onto.cfg.d_s, path)?;
+    let mut take32 = |name: &str, len: usize| take_f32(&mut f32s, path, name, len);
+    let (params, adam_m, adam_v, best) = network_tensors(&onto.cfg, header.state.best.is_some(), &header.blobs, &mut take32, onto.device)?;
     onto.install_network(header.norms, params, adam_m, adam_v, best, header.state);
     Ok(())
 }

@@ -848,8 +848,9 @@ struct Pool<'a> {
 struct Stash {
     dir: PathBuf,
     data: u64,
-    restored: std::sync::Mutex<Vec<String>>,
-    refused: std::sync::Mutex<Vec<String>>,
+    /// Written by [`restore`](Self::restore), which runs on the calling thread only.
+    restored: std::cell::RefCell<Vec<String>>,
+    refused: std::cell::RefCell<Vec<String>>,
 }
 
 impl Stash {
@@ -866,7 +867,7 @@ impl Stash {
         match checkpoint::load_network(t, self.data, &path) {
             Ok(()) if t.is_done() => {
                 progress.phase(&format!("{name}: restored from {}", path.display()));
-                self.restored.lock().unwrap_or_else(|e| e.into_inner()).push(format!("{name}.net"));
+                self.restored.borrow_mut().push(format!("{name}.net"));
                 true
             }
             Ok(()) => {
@@ -877,7 +878,7 @@ impl Stash {
             Err(e) => {
                 let line = format!("{e}; trained again");
                 progress.phase(&line);
-                self.refused.lock().unwrap_or_else(|e| e.into_inner()).push(line);
+                self.refused.borrow_mut().push(line);
                 false
             }
         }
@@ -1296,8 +1297,8 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         resumed_from: cfg.resume.as_ref().map(|p| p.display().to_string()),
         checkpoint: cfg.checkpoint.as_ref().map(|p| p.display().to_string()),
         checkpoints_written: ckpt.as_ref().map_or(0, |c| c.written),
-        restored_networks: stash.as_ref().map(|s| s.restored.lock().unwrap_or_else(|e| e.into_inner()).clone()).unwrap_or_default(),
-        refused_network_files: stash.as_ref().map(|s| s.refused.lock().unwrap_or_else(|e| e.into_inner()).clone()).unwrap_or_default(),
+        restored_networks: stash.as_ref().map(|s| s.restored.borrow().clone()).unwrap_or_default(),
+        refused_network_files: stash.as_ref().map(|s| s.refused.borrow().clone()).unwrap_or_default(),
         sims: base.sims,
         seed: base.seed,
         out: base.out.display().to_string(),
