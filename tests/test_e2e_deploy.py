@@ -8,6 +8,7 @@ returns of a row are still real returns of the shipped policy.
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
 import shutil
@@ -99,6 +100,11 @@ def test_a_missing_or_corrupt_map_is_a_one_line_error(tmp_path):
     bad.write_text('{"format": "lumos-undo-map", "version": 1, "kind": "lin')
     line = one_line_error(lumos("deploy", "--task", "rotated-swimmer", "--undo", str(bad)))
     assert "bad.json" in line
+    # a gzip map cut short names the file and says it does not decompress
+    cut = tmp_path / "cut.json.gz"
+    cut.write_bytes(gzip.compress((PAPER_MAPS / "rotated-swimmer.json").read_bytes())[:200])
+    line = one_line_error(lumos("deploy", "--task", "rotated-swimmer", "--undo", str(cut)))
+    assert "cut.json.gz" in line and "gzip data does not decompress" in line, line
 
 
 def test_out_of_range_flags_are_refused():
@@ -167,12 +173,14 @@ def test_an_mlp_map_deploys_through_the_same_trait(tmp_path):
     # LUMOS (--method mlp) on the affine rotated-swimmer, a small budget; its map file loads
     # in deploy like a linear one (kind "mlp", native SIMD evaluation) and lifts well enough
     # for the source policy.
-    m = tmp_path / "mlp.json"
+    # Written as gzip through the .gz name, as the large PolarAnt maps are committed.
+    m = tmp_path / "mlp.json.gz"
     res = lumos("calibrate", "--task", "rotated-swimmer", "--method", "mlp", "--sequences", "48",
                 "--rollouts", "8", "--source-rollouts", "32", "--horizon", "12", "--hidden", "64",
                 "--epochs", "1500", "--final-epochs", "1500", "--idle-ms", "0", "--device", "cpu",
                 "--out", str(m), "--json")
     assert res.returncode == 0, res.stderr
+    assert m.read_bytes()[:2] == b"\x1f\x8b"
     r = deploy_json("--task", "rotated-swimmer", "--undo", str(m), "--episodes", "2",
                     "--max-episode-steps", "300", "--rows", "source,lifted")
     lifted = rows(r)["lifted"]

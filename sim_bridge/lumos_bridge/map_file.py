@@ -3,20 +3,31 @@ for verification scripts and tests: one implementation, read from the format's
 documentation alone, independent of the Rust runtime that it checks.
 
     m = map_file.load("map.json")      # the JSON with its matrices as float64 arrays
+                                       # (gzip-compressed files, e.g. map.json.gz, too)
     y = map_file.lift(m, x)            # x (..., d_t) -> U(x) (..., d_s)
 """
 
 from __future__ import annotations
 
+import gzip
 import json
 from pathlib import Path
 
 import numpy as np
 
 
+def read(path: str | Path) -> dict:
+    """The map file's JSON as written, decompressed first when it is gzip. As in the
+    Rust reader, gzip is told by its magic bytes, not by the name."""
+    data = Path(path).read_bytes()
+    if data[:2] == b"\x1f\x8b":
+        data = gzip.decompress(data)
+    return json.loads(data)
+
+
 def load(path: str | Path) -> dict:
     """The map file with its matrices as arrays, so `lift` converts nothing per call."""
-    return prepare(json.loads(Path(path).read_text()))
+    return prepare(read(path))
 
 
 def prepare(m: dict) -> dict:

@@ -35,6 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "sim_bridge"))
 
+from lumos_bridge import map_file  # noqa: E402
 from lumos_bridge.machine import cpu_model  # noqa: E402
 
 
@@ -259,7 +260,7 @@ def median_of(runs: list[dict], key: str, field: str) -> float:
 def main() -> None:
     args = parse_args()
     undo = args.undo or str(ROOT / "models/maps/paper-budget" / f"{args.task}.json")
-    m = json.loads(Path(undo).read_text())
+    m = map_file.read(undo)
     a = np.asarray(m["a"], np.float32)
     b = np.asarray(m["b"] if m.get("b") is not None else np.zeros(a.shape[0]), np.float32)
     results: dict = {"socket": []}

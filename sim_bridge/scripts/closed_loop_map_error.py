@@ -72,7 +72,7 @@ def main(argv=None) -> dict:
     from lumos_bridge.policy import SourcePolicy
     from lumos_bridge.tasks import task_info, true_undo
 
-    m = json.loads(Path(args.undo).read_text())
+    m = map_file.read(args.undo)
     if m.get("task") not in (None, args.task):
         raise SystemExit(f"{args.undo}: a map for task {m.get('task')}, not {args.task}")
     env = TaskEnv(args.task)

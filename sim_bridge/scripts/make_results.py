@@ -505,13 +505,13 @@ def lumos_polar(doc: Doc) -> None:
                    "(b)/(a) at deploy seeds 0 / 1 / 2", "mean", "episodes below half the source"], rows))
     doc.add("Per run, the mean over seeds of the per-seed means: "
             + "; ".join(f"{t} {fmt(sum(v) / len(v))} ({len(v)} seed{'s' * (len(v) > 1)}, lowest {fmt(min(v))})" for t, v in by_tag.items()) + ".")
-    doc.add("Files `docs/results/mlp/branch_s12/polar-halfcheetah_<run>_s<S>.{map,report,deploy_ds0,deploy_ds1,deploy_ds2}.json`. "
+    doc.add("Files `docs/results/mlp/branch_s12/polar-halfcheetah_<run>_s<S>.{report,deploy_ds0,deploy_ds1,deploy_ds2}.json` and `.map.json.gz` (gzip, see DECISIONS.md session 19). "
             "Command: `bash docs/results/mlp/branch_s12/run.sh auto \"0 1 2\" --branch-inputs auto` (and `auto_debias ... "
             "--branch-inputs auto --debias`; `auto_debias_1000x5 ... --sequences 1000 --rollouts 5 --branch-inputs auto --debias`): "
             "`lumos calibrate --task polar-halfcheetah --method mlp --seed S --epochs 400 --final-epochs 400 --ensemble 5 "
             "--batch-sequences 25 --device cpu FLAGS`, then `lumos deploy --task polar-halfcheetah --undo MAP --episodes 10 "
             "--worlds 10 --seed D --wait polite` for D = 0, 1, 2 (the shipped 700k HalfCheetah policy). Machine: the project's "
-            "2-core VM. The session-5 rows are `docs/results/mlp/ensemble_s5/polar-halfcheetah_ens5_s<S>.map.json` (5 members, all "
+            "2-core VM. The session-5 rows are `docs/results/mlp/ensemble_s5/polar-halfcheetah_ens5_s<S>.map.json.gz` (5 members, all "
             "inputs), deploy seed 0 from section 6 (`.deploy700k.json`), seeds 1 and 2 redeployed with the same command (`.deploy_ds<D>.json`).")
     doc.add("Session 13's runs are in `docs/results/mlp/weights_s13/`, from the same script with "
             "`OUT_DIR=docs/results/mlp/weights_s13`: `auto_noise` with `--branch-inputs auto --loss-weights noise`, "
@@ -555,7 +555,7 @@ def polar_ant(doc: Doc) -> None:
         return
     doc.add(table(["run", "method", "seed", "target samples", "branch inputs / outputs", "verification rel. RMS",
                    "(b)/(a) at deploy seeds 0 / 1 / 2", "mean", "no undo (c)/(a), mean", "episodes below half the source"], rows))
-    doc.add("Files `docs/results/mlp/polar_ant_s17/polar-ant_<run>_s<S>.{map,report,deploy_ds0,deploy_ds1,deploy_ds2}.json`. "
+    doc.add("Files `docs/results/mlp/polar_ant_s17/polar-ant_<run>_s<S>.{report,deploy_ds0,deploy_ds1,deploy_ds2}.json` with `.map.json.gz` for the LUMOS maps and `.map.json` for the LIN ones. "
             "Commands: `bash docs/results/mlp/polar_ant_s17/run.sh recipe \"0\"` (LUMOS: `lumos calibrate --task polar-ant "
             "--method mlp --seed S --epochs 400 --final-epochs 400 --ensemble 5 --batch-sequences 25 --device cpu --train-threads T "
             "--train-parallel P --fast-loss --branch-inputs auto --branch-outputs auto --branch-margin 1 --checkpoint CK`, with "

@@ -46,3 +46,17 @@ def test_a_linear_map_file():
     want = x @ np.array(m["a"]).T + (np.array(m["b"]) if m["affine"] else 0.0)
     np.testing.assert_allclose(map_file.lift(map_file.load(path), x), want, atol=1e-12)
     assert not map_file.outside_box(m, x).any()
+
+
+def test_a_gzip_map_reads_as_its_json_whatever_its_name(tmp_path):
+    import gzip
+    m = tiny_mlp()
+    text = json.dumps(m).encode()
+    (tmp_path / "m.json").write_bytes(text)
+    (tmp_path / "m.json.gz").write_bytes(gzip.compress(text))
+    (tmp_path / "renamed.json").write_bytes(gzip.compress(text))
+    assert map_file.read(tmp_path / "m.json.gz") == map_file.read(tmp_path / "m.json") == m
+    x = np.random.default_rng(3).normal(size=(7, 3))
+    want = map_file.lift(map_file.load(tmp_path / "m.json"), x)
+    for name in ("m.json.gz", "renamed.json"):
+        np.testing.assert_array_equal(map_file.lift(map_file.load(tmp_path / name), x), want)

@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
-# Deploys the map STEM.map.json with the task's shipped source policy on deploy seeds 0, 1 and 2 (10 episodes
+# Deploys the map STEM.map.json.gz (or STEM.map.json where there is no .gz) with the task's shipped source policy on deploy seeds 0, 1 and 2 (10 episodes
 # each) into STEM.deploy_ds{0,1,2}.json, and prints one line: the branch's choice and the verification error where
 # the report STEM.report.json has them, the three ratios (b)/(a), their mean, the episodes below half the source
 # return, and deploy seed 0's row means. Shared by the PolarHalfCheetah and PolarAnt run scripts.
 # usage (repo root): [LUMOS_BIN=...] deploy_seeds.sh TASK STEM [STDERR-FILE]
 set -u
 TASK=$1; f=$2; ERR=${3:-/dev/null}; BIN=${LUMOS_BIN:-target/release/lumos}
+MAP=$f.map.json.gz; [ -f $MAP ] || MAP=$f.map.json
 for ds in 0 1 2; do
-  $BIN deploy --task $TASK --undo $f.map.json --episodes 10 --worlds 10 --seed $ds --wait polite --json \
+  $BIN deploy --task $TASK --undo $MAP --episodes 10 --worlds 10 --seed $ds --wait polite --json \
     > $f.deploy_ds$ds.json 2> $ERR
 done
 python3 - "$f" <<'PY'

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lumos_bridge.map_file import lift
+from lumos_bridge.map_file import lift, read
 from lumos_bridge.tasks import make_simulator, task_info
 
 
@@ -59,7 +59,7 @@ def main() -> None:
     a = Args(**vars(p.parse_args()))
     t0 = time.time()
     info = task_info(a.task)
-    m = json.loads(open(a.map).read())
+    m = read(a.map)
     sim = make_simulator(a.task, "target", 1)
     horizon = a.horizon or info["obs_dim"]
     rng = np.random.default_rng(a.seed)

@@ -7,10 +7,13 @@
 //! trait a consumer (`lumos deploy`) needs: dimensions, identity and a native f64 `lift`.
 //! [`UndoMap::save`] writes atomically (temporary file in the same directory, fsync,
 //! rename), so a reader never sees a half-written map. [`UndoMap::load`] checks every
-//! field and names the file and the field in its errors.
+//! field and names the file and the field in its errors. A map saved to a path ending in
+//! `.gz` is gzip-compressed JSON (an MLP ensemble's masked weights are mostly zeros, so
+//! PolarAnt's 6.6 MB map becomes 1.3 MB); loading detects gzip by its magic bytes, not the
+//! name.
 
 use std::fs::{self, OpenOptions};
-use std::io::{self, Write};
+use std::io::{self, Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -79,6 +82,14 @@ pub enum MapFileError {
         /// The destination file.
         path: PathBuf,
         /// The I/O error.
+        source: io::Error,
+    },
+    /// The file starts as gzip but does not decompress (truncated or corrupt).
+    #[error("undo map {}: gzip data does not decompress: {source}", .path.display())]
+    Gzip {
+        /// The file.
+        path: PathBuf,
+        /// The decoder's error.
         source: io::Error,
     },
     /// The file is not a JSON object (syntax error, truncation, wrong top-level type).
@@ -344,18 +355,13 @@ impl UndoMap {
         self.check_at(None)
     }
 
-    /// Reads and validates a map file.
+    /// Reads and validates a map file (gzip-compressed or not, see the module docs).
     pub fn load(path: impl AsRef<Path>) -> Result<UndoMap, MapFileError> {
         let path = path.as_ref();
-        let bytes = fs::read(path).map_err(|source| MapFileError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let value: Value =
-            serde_json::from_slice(&bytes).map_err(|source| MapFileError::Parse {
-                path: path.to_path_buf(),
-                source,
-            })?;
+        UndoMap::from_value(read_json(path)?, path)
+    }
+
+    fn from_value(value: Value, path: &Path) -> Result<UndoMap, MapFileError> {
         let map = decode(value).map_err(|Problem { field, problem }| MapFileError::Invalid {
             path: Some(path.to_path_buf()),
             field,
@@ -367,54 +373,16 @@ impl UndoMap {
 
     /// Validates, then writes the map to `path` atomically: a temporary file in the same
     /// directory is written, fsynced and renamed over `path`, so readers see the old map
-    /// or the new one, never a mixture. On failure the temporary file is removed.
+    /// or the new one, never a mixture. On failure the temporary file is removed. A path
+    /// ending in `.gz` gets the JSON gzip-compressed.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), MapFileError> {
         let path = path.as_ref();
         self.check_at(Some(path))?;
-        let write_err = |source| MapFileError::Write {
+        let json = serde_json::to_vec_pretty(self).map_err(|e| MapFileError::Write {
             path: path.to_path_buf(),
-            source,
-        };
-        let mut json =
-            serde_json::to_vec_pretty(self).map_err(|e| write_err(io::Error::other(e)))?;
-        json.push(b'\n');
-        let file_name = path.file_name().ok_or_else(|| {
-            write_err(io::Error::new(
-                io::ErrorKind::InvalidInput,
-                "path has no file name",
-            ))
+            source: io::Error::other(e),
         })?;
-        let dir = match path.parent() {
-            Some(d) if !d.as_os_str().is_empty() => d,
-            _ => Path::new("."),
-        };
-        // A user naming a new directory for their maps expects it to be created.
-        fs::create_dir_all(dir).map_err(write_err)?;
-        // Same directory, so the rename cannot cross filesystems; pid and counter keep
-        // concurrent writers from sharing a temporary file.
-        let tmp = dir.join(format!(
-            ".{}.tmp-{}-{}",
-            file_name.to_string_lossy(),
-            std::process::id(),
-            TEMP_COUNTER.fetch_add(1, Ordering::Relaxed)
-        ));
-        let result = (|| {
-            let mut f = OpenOptions::new().write(true).create_new(true).open(&tmp)?;
-            f.write_all(&json)?;
-            f.sync_all()?;
-            drop(f);
-            fs::rename(&tmp, path)
-        })();
-        if let Err(source) = result {
-            let _ = fs::remove_file(&tmp);
-            return Err(write_err(source));
-        }
-        // Makes the rename itself durable; some filesystems refuse to sync a directory,
-        // and the map is already in place, so a failure here is not worth reporting.
-        if let Ok(d) = fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
+        write_atomic(path, json)
     }
 
     /// Checks that the map was fitted for target `task` with these dimensions.
@@ -897,11 +865,33 @@ impl MlpUndoMap {
     }
 }
 
-/// Writes `json` (plus a newline) to `path` through a fsynced temporary sibling and a
-/// rename, as [`UndoMap::save`] does.
+/// A file that starts with these bytes is gzip: [`read_json`] decompresses it whatever its
+/// name, so a renamed map still loads.
+const GZIP_MAGIC: [u8; 2] = [0x1f, 0x8b];
+
+/// The file's JSON value, decompressed first when the file is gzip.
+fn read_json(path: &Path) -> Result<Value, MapFileError> {
+    let mut bytes = fs::read(path).map_err(|source| MapFileError::Read { path: path.to_path_buf(), source })?;
+    if bytes.starts_with(&GZIP_MAGIC) {
+        let mut json = Vec::new();
+        flate2::read::MultiGzDecoder::new(bytes.as_slice())
+            .read_to_end(&mut json)
+            .map_err(|source| MapFileError::Gzip { path: path.to_path_buf(), source })?;
+        bytes = json;
+    }
+    serde_json::from_slice(&bytes).map_err(|source| MapFileError::Parse { path: path.to_path_buf(), source })
+}
+
+/// Writes `json` (plus a newline; gzip-compressed when `path` ends in `.gz`) to `path`
+/// through a fsynced temporary sibling and a rename.
 fn write_atomic(path: &Path, mut json: Vec<u8>) -> Result<(), MapFileError> {
     let write_err = |source| MapFileError::Write { path: path.to_path_buf(), source };
     json.push(b'\n');
+    if path.extension().is_some_and(|e| e == "gz") {
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+        gz.write_all(&json).map_err(write_err)?;
+        json = gz.finish().map_err(write_err)?;
+    }
     let file_name = path
         .file_name()
         .ok_or_else(|| write_err(io::Error::new(io::ErrorKind::InvalidInput, "path has no file name")))?;
@@ -1102,9 +1092,7 @@ impl AnyUndoMap {
     /// Reads a map file of either kind, dispatching on its `kind` field, and validates it.
     pub fn load(path: impl AsRef<Path>) -> Result<AnyUndoMap, MapFileError> {
         let path = path.as_ref();
-        let bytes = fs::read(path).map_err(|source| MapFileError::Read { path: path.to_path_buf(), source })?;
-        let value: Value = serde_json::from_slice(&bytes)
-            .map_err(|source| MapFileError::Parse { path: path.to_path_buf(), source })?;
+        let value = read_json(path)?;
         let invalid = |field: &str, problem: String| MapFileError::Invalid {
             path: Some(path.to_path_buf()),
             field: field.to_string(),
@@ -1117,7 +1105,7 @@ impl AnyUndoMap {
             None => return Err(invalid("(top level)", "is not a JSON object".into())),
         };
         match kind.as_str() {
-            KIND_LINEAR => UndoMap::load(path).map(AnyUndoMap::Linear),
+            KIND_LINEAR => UndoMap::from_value(value, path).map(AnyUndoMap::Linear),
             KIND_MLP => {
                 let map: MlpUndoMap = serde_json::from_value(value)
                     .map_err(|e| invalid("(mlp map)", format!("does not decode: {e}")))?;

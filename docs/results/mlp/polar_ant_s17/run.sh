@@ -3,7 +3,8 @@
 # rollouts x H = 105 = 525,000 target samples, 3 source rollouts per sequence), with session 13's
 # PolarHalfCheetah recipe (5-member residual ensemble, the branch's inputs and outputs chosen from the data
 # with the one-standard-error rule, 400 epochs, batches of 25 sequences) and --fast-loss, without which a
-# seed takes ~5 h here. Each map is deployed with the shipped Ant policy on deploy seeds 0, 1, 2 (10 episodes each).
+# seed takes ~5 h here. Maps are written gzip-compressed (.map.json.gz, 1.3 MB against 6.6 MB as JSON, since
+# the branch's masked weights are zeros; session 19). Each map is deployed with the shipped Ant policy on deploy seeds 0, 1, 2 (10 episodes each).
 # usage: [LUMOS_BIN=...] [THREADS=2] [PARALLEL=1] [EPOCHS=400] [RESUME=1] run.sh TAG "SEEDS" [more calibrate flags]
 #   RESUME=1 continues each seed that has a checkpoint in runs/polar_ant_s17/ (nothing is sampled again, and
 #   the networks in its .nets/ folder are restored); a seed without one starts afresh.
@@ -18,7 +19,7 @@ for s in $SEEDS; do
       --ensemble 5 --batch-sequences 25 --device cpu --train-threads ${THREADS:-2} --train-parallel ${PARALLEL:-1} --fast-loss \
       --branch-inputs auto --branch-outputs auto --branch-margin 1 --checkpoint $W/${TAG}_s$s.ck \
       $([ "${RESUME:-0}" = 1 ] && [ -f $W/${TAG}_s$s.ck ] && echo --resume $W/${TAG}_s$s.ck) "$@" \
-      --json --out $f.map.json > $f.report.json 2> $W/${TAG}_s$s.err \
+      --json --out $f.map.json.gz > $f.report.json 2> $W/${TAG}_s$s.err \
     || { echo "calibrate $TAG seed $s failed: $(tail -1 $W/${TAG}_s$s.err)"; rm -f $f.report.json; continue; }
   bash docs/results/mlp/deploy_seeds.sh polar-ant $f $W/${TAG}_s${s}_deploy.err
 done

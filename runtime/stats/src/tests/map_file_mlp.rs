@@ -184,3 +184,47 @@ fn assert_each_mutation_is_named(dir: &TempDir, good: &Value, cases: Vec<(Box<dy
         assert!(e.contains(want) && e.contains("bad.json") && !e.contains('\n'), "want `{want}`, got: {e}");
     }
 }
+
+#[test]
+fn a_gz_path_writes_gzip_and_either_kind_loads_back_whatever_the_name() {
+    let dir = TempDir::new("map-gzip");
+    let m = tiny_residual();
+    let plain = dir.path().join("m.json");
+    let gz = dir.path().join("m.json.gz");
+    m.save(&plain).unwrap();
+    m.save(&gz).unwrap();
+    let bytes = std::fs::read(&gz).unwrap();
+    assert_eq!(&bytes[..2], &[0x1f, 0x8b], "a .gz path is written as gzip");
+    assert!(bytes.len() < std::fs::read(&plain).unwrap().len());
+    assert_eq!(AnyUndoMap::load(&gz).unwrap(), AnyUndoMap::Mlp(m.clone()));
+    // Detection is by content, not name: a gzip map renamed to .json still loads.
+    let renamed = dir.path().join("renamed.json");
+    std::fs::copy(&gz, &renamed).unwrap();
+    assert_eq!(MlpUndoMap::load(&renamed).unwrap(), m);
+
+    let mut eq = crate::fit::Equations::new(1, 2, false);
+    eq.push_job(&[1.0, 3.0], &[1.0, 0.0, 2.0, 1.0]).unwrap();
+    let fit = crate::fit::fit_lin(&eq, &crate::fit::LinFitOptions::default()).unwrap();
+    let lin = crate::map_file::UndoMap::from_fit("rotated-swimmer", "swimmer", &fit, 4, json!({}));
+    let lin_gz = dir.path().join("lin.json.gz");
+    lin.save(&lin_gz).unwrap();
+    assert_eq!(crate::map_file::UndoMap::load(&lin_gz).unwrap(), lin);
+    assert_eq!(AnyUndoMap::load(&lin_gz).unwrap(), AnyUndoMap::Linear(lin));
+
+    // A truncated gzip file is a one-line error naming the file, not a JSON error.
+    std::fs::write(&gz, &bytes[..bytes.len() / 2]).unwrap();
+    let err = AnyUndoMap::load(&gz).unwrap_err();
+    assert!(matches!(err, crate::map_file::MapFileError::Gzip { .. }), "{err}");
+    let msg = err.to_string();
+    assert!(msg.starts_with(&format!("undo map {}: gzip data does not decompress", gz.display())), "{msg}");
+    assert!(!msg.contains('\n'));
+    // Gzip of something that is not a map: the usual JSON error.
+    let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    std::io::Write::write_all(&mut enc, b"{\"kind\": ").unwrap();
+    std::fs::write(&gz, enc.finish().unwrap()).unwrap();
+    assert!(AnyUndoMap::load(&gz).unwrap_err().to_string().contains("invalid JSON"));
+    // No temporary files are left beside the maps.
+    let mut names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    names.sort();
+    assert_eq!(names, ["lin.json.gz", "m.json", "m.json.gz", "renamed.json"]);
+}
