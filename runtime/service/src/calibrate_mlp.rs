@@ -59,6 +59,10 @@ pub struct MlpCalibrateConfig {
     /// libtorch intra-op threads for CPU training (1 leaves the other cores to the
     /// simulators; on a loaded 2-core machine 2 threads ran 2-12x slower than 1).
     pub train_threads: usize,
+    /// libtorch threads for the head network once sampling is over: it then trains alone,
+    /// so with `train_parallel` P a value of `train_threads` x P uses the cores the pool
+    /// will use afterwards. The thread count may change the map's last digits.
+    pub head_threads: usize,
     /// Networks trained at a time after sampling (the ensemble's further members, and
     /// `auto`'s candidates), each on its own thread with `train_threads` libtorch threads.
     /// The maps and reports are bit-identical for every value: each network is a
@@ -223,6 +227,11 @@ impl MlpCalibrateConfig {
         if self.checkpoint_every == 0 {
             return bad("--checkpoint-every must be at least 1".into());
         }
+        for (flag, n) in [("--train-threads", self.train_threads), ("--head-threads", self.head_threads)] {
+            if !(1..=1024).contains(&n) {
+                return bad(format!("{flag} must be in 1..=1024, got {n}"));
+            }
+        }
         if !(1..=64).contains(&self.train_parallel) {
             return bad(format!("--train-parallel must be in 1..=64, got {}", self.train_parallel));
         }
@@ -306,6 +315,17 @@ pub struct Verification {
     pub rms_per_component: Vec<f64>,
     /// What the truth is (`linear` or `polar`).
     pub truth: String,
+}
+
+/// CPU thread counts of a run (`--train-threads`, `--head-threads`, `--train-parallel`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TrainThreads {
+    /// libtorch threads while sampling and for each network trained after it in the pool.
+    pub train: usize,
+    /// libtorch threads for the head network after sampling.
+    pub head: usize,
+    /// Networks trained at a time after sampling.
+    pub parallel: usize,
 }
 
 /// Everything a LUMOS calibration reports (table, or JSON with `--json`).
@@ -436,6 +456,9 @@ pub struct MlpCalibrationReport {
     pub sampling_s: f64,
     /// Seconds from the end of sampling to the end of training.
     pub training_after_sampling_s: f64,
+    /// libtorch threads on the CPU (`None` on CUDA): the thread count may change a map's
+    /// last digits, so it is part of how a map was made.
+    pub threads: Option<TrainThreads>,
     /// Verification against the ground truth (held-out rollouts), where the task has one.
     pub verification: Option<Verification>,
     /// Held-out target samples drawn for verification only (not used by training).
@@ -1124,8 +1147,12 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         )));
     }
 
-    // --- train to the end of the schedule.
+    // --- train to the end of the schedule; the simulators are gone, so the head network
+    // may take the cores they had.
     progress.phase("training");
+    if device == Device::Cpu && cfg.head_threads != cfg.train_threads {
+        lumos_mlp::tch::set_num_threads(cfg.head_threads.max(1) as i32);
+    }
     let mut last_report = Instant::now();
     let every_steps = if cfg.batch_sequences == 0 { 10 } else { 50 };
     let every_steps: u64 = every_steps;
@@ -1289,6 +1316,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         train_compute_s: st.train_seconds,
         sampling_s: outcome.sampling_s,
         training_after_sampling_s: training_after_s,
+        threads: (device == Device::Cpu).then_some(TrainThreads { train: cfg.train_threads, head: cfg.head_threads, parallel: cfg.train_parallel }),
         verification,
         verification_target_samples: verify_samples,
         dead_simulators: outcome.dead,

@@ -5,7 +5,9 @@
 # with the one-standard-error rule, 400 epochs, batches of 25 sequences) and --fast-loss, without which a
 # seed takes ~5 h here. Maps are written gzip-compressed (.map.json.gz, 1.3 MB against 6.6 MB as JSON, since
 # the branch's masked weights are zeros; session 19). Each map is deployed with the shipped Ant policy on deploy seeds 0, 1, 2 (10 episodes each).
-# usage: [LUMOS_BIN=...] [THREADS=2] [PARALLEL=1] [EPOCHS=400] [RESUME=1] run.sh TAG "SEEDS" [more calibrate flags]
+# usage: [LUMOS_BIN=...] [THREADS=2] [HEAD_THREADS=THREADS] [PARALLEL=1] [EPOCHS=400] [RESUME=1] run.sh TAG "SEEDS" [more flags]
+#   HEAD_THREADS: libtorch threads for the head network after sampling (--head-threads; session 19). Seeds 1-2 ran
+#   THREADS=1 HEAD_THREADS=2 PARALLEL=2 (seed 0 had its head at 2 threads to epoch 372, everything after at 1 x 2).
 #   RESUME=1 continues each seed that has a checkpoint in runs/polar_ant_s17/ (nothing is sampled again, and
 #   the networks in its .nets/ folder are restored); a seed without one starts afresh.
 set -u
@@ -16,7 +18,7 @@ export PATH=$PWD/.venv/bin:$PATH; BIN=${LUMOS_BIN:-target/release/lumos}; EP=${E
 for s in $SEEDS; do
   f=$D/polar-ant_${TAG}_s$s
   [ -s $f.report.json ] || $BIN calibrate --task polar-ant --method mlp --seed $s --epochs $EP --final-epochs $EP \
-      --ensemble 5 --batch-sequences 25 --device cpu --train-threads ${THREADS:-2} --train-parallel ${PARALLEL:-1} --fast-loss \
+      --ensemble 5 --batch-sequences 25 --device cpu --train-threads ${THREADS:-2} --head-threads ${HEAD_THREADS:-${THREADS:-2}} --train-parallel ${PARALLEL:-1} --fast-loss \
       --branch-inputs auto --branch-outputs auto --branch-margin 1 --checkpoint $W/${TAG}_s$s.ck \
       $([ "${RESUME:-0}" = 1 ] && [ -f $W/${TAG}_s$s.ck ] && echo --resume $W/${TAG}_s$s.ck) "$@" \
       --json --out $f.map.json.gz > $f.report.json 2> $W/${TAG}_s$s.err \

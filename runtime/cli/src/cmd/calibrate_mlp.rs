@@ -46,6 +46,11 @@ pub struct MlpArgs {
     /// [mlp] libtorch threads for CPU training (1 leaves the other cores to the simulators).
     #[arg(long, default_value_t = 1)]
     pub train_threads: usize,
+    /// [mlp] libtorch threads for the head network's training after sampling, when it
+    /// trains alone (default: --train-threads). With --train-parallel P, give it
+    /// --train-threads x P to use the cores the later networks will use.
+    #[arg(long)]
+    pub head_threads: Option<usize>,
     /// [mlp] Networks trained at a time after sampling (the ensemble's members and
     /// `auto`'s candidates), each on its own thread with --train-threads libtorch threads.
     /// The map is bit-identical for every value; use the number of idle cores. Each network
@@ -216,6 +221,7 @@ fn mlp_config(base: &CalibrateConfig, a: &MlpArgs, ck: &CheckpointFlags) -> anyh
         buffer_bytes: a.buffer_mb << 20,
         device,
         train_threads: a.train_threads,
+        head_threads: a.head_threads.unwrap_or(a.train_threads),
         train_parallel: a.train_parallel,
         // Resuming keeps writing the file it resumed from unless --checkpoint names another;
         // a retrain leaves the file it read alone.
@@ -263,7 +269,7 @@ fn print_table(r: &MlpCalibrationReport) {
         ("training", format!("{:.0} epochs, {} steps ({} while sampling), lr {}, wd {}, {} arch, {} loss{}{}, ensemble of {}", r.epochs, r.steps, r.steps_during_sampling, r.lr, r.weight_decay, r.arch, r.loss_form, match (r.debias, r.loss_weights.mode.as_str()) { (true, "noise") => " (debiased, noise weights)", (true, _) => " (debiased)", (false, "noise") => " (noise weights)", _ => "" }, if r.fast_loss { ", fast evaluation" } else { "" }, r.ensemble)),
         ("loss", format!("first {:.4e}, 10% {:.4e}, 50% {:.4e}, last {:.4e}, final full {:.4e} (eq. 9: {:.4e})", r.loss.first, r.loss.at_10, r.loss.at_50, r.loss.last, r.final_loss, r.final_loss_eq9)),
         ("throughput", format!("{:.3e} rollouts/s, {:.2} epochs/s in training; ingest {:.0} target rollouts/s", r.train_rollouts_per_s, r.epochs_per_s, r.ingest_rollouts_per_s)),
-        ("time", format!("sampling {:.2} s, training after sampling {:.2} s (compute {:.2} s)", r.sampling_s, r.training_after_sampling_s, r.train_compute_s)),
+        ("time", format!("sampling {:.2} s, training after sampling {:.2} s (compute {:.2} s){}", r.sampling_s, r.training_after_sampling_s, r.train_compute_s, match &r.threads { Some(t) => format!("; libtorch threads {} (head after sampling {}), {} network(s) at a time", t.train, t.head, t.parallel), None => String::new() })),
     ];
     if let Some(d) = &r.design {
         let [cost, crit] = super::calibrate::design_rows(d);
