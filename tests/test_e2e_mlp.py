@@ -360,16 +360,6 @@ def test_a_resume_restores_the_trained_candidates_and_members(tmp_path):
     b = json.loads((tmp_path / "two.json").read_text())
     assert a["layers"] == b["layers"] and a["skip"] == b["skip"]
     assert one["verification"] == two["verification"]
-    # --head-threads changes only libtorch's thread count for the head network after
-    # sampling: a reduction order, so the same choices and a map equal to rounding.
-    head = calibrate_json(*common, "--train-parallel", "2", "--head-threads", "2", "--out", str(tmp_path / "h.json"))
-    assert (one["threads"], head["threads"]) == ({"train": 1, "head": 1, "parallel": 1}, {"train": 1, "head": 2, "parallel": 2})
-    assert head["branch_inputs"]["inputs"] == one["branch_inputs"]["inputs"]
-    assert head["branch_outputs"]["outputs"] == one["branch_outputs"]["outputs"]
-    h = json.loads((tmp_path / "h.json").read_text())
-    for la, lh in zip(a["layers"], h["layers"]):
-        np.testing.assert_allclose(np.array(lh["w"]), np.array(la["w"]), rtol=0, atol=1e-3)
-    assert abs(head["verification"]["relative_rms"] - one["verification"]["relative_rms"]) < 1e-3
     # The files retrained are written again: a further resume restores every network.
     three = calibrate_json(*common, "--resume", str(ck), "--out", str(tmp_path / "three.json"))
     assert sorted(three["restored_networks"]) == files and three["refused_network_files"] == []

@@ -69,13 +69,18 @@ fn invalid_mlp_maps_name_the_field() {
     assert!(AnyUndoMap::load(&p).unwrap_err().to_string().contains("not a JSON object"));
 }
 
-#[test]
-fn any_map_loads_a_linear_map_and_lifts_it() {
-    let dir = TempDir::new("mlp-any-linear");
+/// A fitted linear map, d_t = 2 -> d_s = 1.
+fn tiny_linear() -> crate::map_file::UndoMap {
     let mut eq = crate::fit::Equations::new(1, 2, false);
     eq.push_job(&[1.0, 3.0], &[1.0, 0.0, 2.0, 1.0]).unwrap();
     let fit = crate::fit::fit_lin(&eq, &crate::fit::LinFitOptions::default()).unwrap();
-    let map = crate::map_file::UndoMap::from_fit("rotated-swimmer", "swimmer", &fit, 4, json!({}));
+    crate::map_file::UndoMap::from_fit("rotated-swimmer", "swimmer", &fit, 4, json!({}))
+}
+
+#[test]
+fn any_map_loads_a_linear_map_and_lifts_it() {
+    let dir = TempDir::new("mlp-any-linear");
+    let map = tiny_linear();
     let p = dir.path().join("lin.json");
     map.save(&p).unwrap();
     let any = AnyUndoMap::load(&p).unwrap();
@@ -202,10 +207,7 @@ fn a_gz_path_writes_gzip_and_either_kind_loads_back_whatever_the_name() {
     std::fs::copy(&gz, &renamed).unwrap();
     assert_eq!(MlpUndoMap::load(&renamed).unwrap(), m);
 
-    let mut eq = crate::fit::Equations::new(1, 2, false);
-    eq.push_job(&[1.0, 3.0], &[1.0, 0.0, 2.0, 1.0]).unwrap();
-    let fit = crate::fit::fit_lin(&eq, &crate::fit::LinFitOptions::default()).unwrap();
-    let lin = crate::map_file::UndoMap::from_fit("rotated-swimmer", "swimmer", &fit, 4, json!({}));
+    let lin = tiny_linear();
     let lin_gz = dir.path().join("lin.json.gz");
     lin.save(&lin_gz).unwrap();
     assert_eq!(crate::map_file::UndoMap::load(&lin_gz).unwrap(), lin);
