@@ -899,7 +899,10 @@ fn write_atomic(path: &Path, mut json: Vec<u8>) -> Result<(), MapFileError> {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
     };
+    // A user naming a new directory for their maps expects it to be created.
     fs::create_dir_all(dir).map_err(write_err)?;
+    // Same directory, so the rename cannot cross filesystems; pid and counter keep
+    // concurrent writers from sharing a temporary file.
     let tmp = dir.join(format!(
         ".{}.tmp-{}-{}",
         file_name.to_string_lossy(),
@@ -917,6 +920,8 @@ fn write_atomic(path: &Path, mut json: Vec<u8>) -> Result<(), MapFileError> {
         let _ = fs::remove_file(&tmp);
         return Err(write_err(source));
     }
+    // Makes the rename itself durable; some filesystems refuse to sync a directory,
+    // and the map is already in place, so a failure here is not worth reporting.
     if let Ok(d) = fs::File::open(dir) {
         let _ = d.sync_all();
     }
