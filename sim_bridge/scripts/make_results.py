@@ -527,6 +527,7 @@ def polar_ant(doc: Doc) -> None:
     d = doc.results / "mlp" / "polar_ant_s17"
     reports = sorted(glob.glob(str(d / "polar-ant_*_s[0-9].report.json")))
     rows = []
+    by_run: dict[str, list[float]] = {}  # run -> each seed's mean ratio
     for f in reports:
         stem = f[: -len(".report.json")]
         deps = [Path(f"{stem}.deploy_ds{k}.json") for k in range(3)]
@@ -550,11 +551,16 @@ def polar_ant(doc: Doc) -> None:
             verif = fmt(r["verification"]["relative_rms"])
         rows.append([tag, what, str(r["seed"]), f"{r['target_samples']:,}", branch, verif,
                      " / ".join(fmt(x) for x in ratios), fmt(sum(ratios) / 3), fmt(sum(raw) / 3), f"{low} / 30"])
+        by_run.setdefault(tag, []).append(sum(ratios) / 3)
     if not rows:
         doc.missing("mlp/polar_ant_s17/polar-ant_<TAG>_s<S>.report.json", "bash docs/results/mlp/polar_ant_s17/run.sh TAG SEEDS")
         return
     doc.add(table(["run", "method", "seed", "target samples", "branch inputs / outputs", "verification rel. RMS",
                    "(b)/(a) at deploy seeds 0 / 1 / 2", "mean", "no undo (c)/(a), mean", "episodes below half the source"], rows))
+    for tag, means in by_run.items():
+        if len(means) > 1:
+            doc.add(f"Run `{tag}` over its {len(means)} calibration seeds: mean ratio {fmt(sum(means) / len(means))}, "
+                    f"lowest seed {fmt(min(means))} (issue 5's bar: 0.9 on every seed).")
     doc.add("Files `docs/results/mlp/polar_ant_s17/polar-ant_<run>_s<S>.{report,deploy_ds0,deploy_ds1,deploy_ds2}.json` with `.map.json.gz` for the LUMOS maps and `.map.json` for the LIN ones. "
             "Commands: `bash docs/results/mlp/polar_ant_s17/run.sh recipe \"0\"` (LUMOS: `lumos calibrate --task polar-ant "
             "--method mlp --seed S --epochs 400 --final-epochs 400 --ensemble 5 --batch-sequences 25 --device cpu --train-threads T "
