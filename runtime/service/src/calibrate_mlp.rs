@@ -59,9 +59,10 @@ pub struct MlpCalibrateConfig {
     /// libtorch intra-op threads for CPU training (1 leaves the other cores to the
     /// simulators; on a loaded 2-core machine 2 threads ran 2-12x slower than 1).
     pub train_threads: usize,
-    /// libtorch threads for the head network once sampling is over: it then trains alone,
-    /// so with `train_parallel` P a value of `train_threads` x P uses the cores the pool
-    /// will use afterwards. The thread count may change the map's last digits.
+    /// libtorch threads of the calling thread once sampling is over: the head network
+    /// trains alone then, and the map's assembly (extrapolation slopes, final loss) runs
+    /// there too, so with `train_parallel` P a value of `train_threads` x P uses the cores
+    /// the pool uses. The thread count may change the map's last digits.
     pub head_threads: usize,
     /// Networks trained at a time after sampling (the ensemble's further members, and
     /// `auto`'s candidates), each on its own thread with `train_threads` libtorch threads.
@@ -322,7 +323,8 @@ pub struct Verification {
 pub struct TrainThreads {
     /// libtorch threads while sampling and for each network trained after it in the pool.
     pub train: usize,
-    /// libtorch threads for the head network after sampling.
+    /// libtorch threads of the calling thread after sampling (the head network's training
+    /// and the map's assembly).
     pub head: usize,
     /// Networks trained at a time after sampling.
     pub parallel: usize,

@@ -378,11 +378,7 @@ impl UndoMap {
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), MapFileError> {
         let path = path.as_ref();
         self.check_at(Some(path))?;
-        let json = serde_json::to_vec_pretty(self).map_err(|e| MapFileError::Write {
-            path: path.to_path_buf(),
-            source: io::Error::other(e),
-        })?;
-        write_atomic(path, json)
+        write_atomic(path, self)
     }
 
     /// Checks that the map was fitted for target `task` with these dimensions.
@@ -857,11 +853,7 @@ impl MlpUndoMap {
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), MapFileError> {
         let path = path.as_ref();
         self.check_at(Some(path))?;
-        let json = serde_json::to_vec_pretty(self).map_err(|e| MapFileError::Write {
-            path: path.to_path_buf(),
-            source: io::Error::other(e),
-        })?;
-        write_atomic(path, json)
+        write_atomic(path, self)
     }
 }
 
@@ -882,10 +874,11 @@ fn read_json(path: &Path) -> Result<Value, MapFileError> {
     serde_json::from_slice(&bytes).map_err(|source| MapFileError::Parse { path: path.to_path_buf(), source })
 }
 
-/// Writes `json` (plus a newline; gzip-compressed when `path` ends in `.gz`) to `path`
-/// through a fsynced temporary sibling and a rename.
-fn write_atomic(path: &Path, mut json: Vec<u8>) -> Result<(), MapFileError> {
+/// Writes `map` as pretty JSON (plus a newline; gzip-compressed when `path` ends in `.gz`)
+/// to `path` through a fsynced temporary sibling and a rename.
+fn write_atomic(path: &Path, map: &impl Serialize) -> Result<(), MapFileError> {
     let write_err = |source| MapFileError::Write { path: path.to_path_buf(), source };
+    let mut json = serde_json::to_vec_pretty(map).map_err(|e| write_err(io::Error::other(e)))?;
     json.push(b'\n');
     if path.extension().is_some_and(|e| e == "gz") {
         let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());

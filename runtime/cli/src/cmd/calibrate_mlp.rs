@@ -46,9 +46,9 @@ pub struct MlpArgs {
     /// [mlp] libtorch threads for CPU training (1 leaves the other cores to the simulators).
     #[arg(long, default_value_t = 1)]
     pub train_threads: usize,
-    /// [mlp] libtorch threads for the head network's training after sampling, when it
-    /// trains alone (default: --train-threads). With --train-parallel P, give it
-    /// --train-threads x P to use the cores the later networks will use.
+    /// [mlp] libtorch threads after sampling for the head network's training and the map's
+    /// assembly, which run alone (default: --train-threads). With --train-parallel P, give
+    /// it --train-threads x P to use the cores the later networks will use.
     #[arg(long)]
     pub head_threads: Option<usize>,
     /// [mlp] Networks trained at a time after sampling (the ensemble's members and
