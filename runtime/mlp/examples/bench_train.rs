@@ -6,6 +6,7 @@
 //!             [--batch B] [--residual] [--branch-inputs I,J,..] [--fast-loss] [--default-malloc]
 //! bench_train --checkpoint ck.bin [--epochs N] [--device ...] [--map out.json --task T --source S]
 //! bench_train --checkpoint ck.bin --scores   (the non-linearity scores `auto` ranks by)
+//! bench_train --checkpoint ck.bin|--shape ... --slopes   (the extrapolation slope: closed form vs backward passes)
 //! bench_train --checkpoint ck.bin --retrain [--arch plain|residual] [--loss per-step|cumulative]
 //!             [--holdout F] [--batch B] [--extrapolate linear|none] [--patience P] --epochs N --map out.json ...
 //! ```
@@ -87,6 +88,9 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         println!("{}", serde_json::json!({ "shape": shape, "scores": scores, "ranked": order }));
         return Ok(());
     }
+    if args.iter().any(|a| a == "--slopes") {
+        return slopes(&mut trainer, &shape, device);
+    }
     // One step to freeze the normalisation and warm up kernels (and CUDA), not timed.
     trainer.step_some(StepBudget::steps(1))?;
     let target = trainer.state().epochs + epochs as f64;
@@ -132,6 +136,48 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         checkpoint::save(&trainer, std::path::Path::new(&path))?;
     }
     println!("{out}");
+    Ok(())
+}
+
+/// `--slopes`: the extrapolation slope (the map's mean Jacobian over the kept rows) in
+/// closed form against the d_S backward passes it replaced (session 20), timed on the same
+/// weights: medians of `--repeats` runs (default 3) and the largest difference.
+fn slopes(trainer: &mut Trainer, shape: &str, device: Device) -> Result<(), Box<dyn std::error::Error>> {
+    if trainer.state().steps == 0 {
+        // A synthetic network: a few steps, so the weights are not the initial ones.
+        trainer.step_some(StepBudget::steps(3))?;
+    }
+    let repeats: usize = 3;
+    let sync = || {
+        if let Device::Cuda(_) = device {
+            tch::Cuda::synchronize(0);
+        }
+    };
+    let time = |f: &dyn Fn() -> Result<Option<Vec<Vec<f64>>>, lumos_mlp::MlpError>| -> Result<(f64, Vec<Vec<f64>>), Box<dyn std::error::Error>> {
+        let mut secs = Vec::new();
+        let mut last = Vec::new();
+        for _ in 0..repeats {
+            let t0 = Instant::now();
+            last = f()?.ok_or("no kept rows, or more than two hidden layers")?;
+            sync();
+            secs.push(t0.elapsed().as_secs_f64());
+        }
+        secs.sort_by(f64::total_cmp);
+        Ok((secs[repeats / 2], last))
+    };
+    let (closed_s, a) = time(&|| trainer.mean_jacobian_closed_form())?;
+    let (backward_s, b) = time(&|| trainer.mean_jacobian_backward())?;
+    let scale = b.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+    let worst = a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x - y).abs()).fold(0.0f64, f64::max);
+    println!(
+        "{}",
+        serde_json::json!({
+            "shape": shape, "rows": trainer.buffer().kept_total() as usize * trainer.config().horizon,
+            "device": format!("{device:?}"), "threads": tch::get_num_threads(), "repeats": repeats,
+            "closed_form_s": closed_s, "backward_s": backward_s, "speedup": backward_s / closed_s,
+            "max_abs_diff": worst, "max_abs_slope": scale,
+        })
+    );
     Ok(())
 }
 

@@ -907,13 +907,114 @@ impl Trainer {
         let to_vec = |t: Tensor| -> Result<Vec<f64>, MlpError> { Ok(Vec::<f64>::try_from(t.to_kind(Kind::Double).to_device(Device::Cpu))?) };
         let lo = to_vec(x.amin(0, false))?;
         let hi = to_vec(x.amax(0, false))?;
+        let slope = match self.mean_jacobian(&x)? {
+            Some(j) => j,
+            None => self.mean_jacobian_autograd(&x)?,
+        };
+        Ok(Some(MlpExtrapolation { lo, hi, slope }))
+    }
+
+    /// The exported map's mean Jacobian `dU/dx` `[d_s][d_t]` over the kept target
+    /// observations, in closed form: the extrapolation slope as the map stores it. `None`
+    /// before any observation is kept, or for networks deeper than two hidden layers
+    /// (whose slope takes [`mean_jacobian_backward`](Self::mean_jacobian_backward)).
+    pub fn mean_jacobian_closed_form(&self) -> Result<Option<Vec<Vec<f64>>>, MlpError> {
+        match self.kept_obs() {
+            Some(x) => self.mean_jacobian(&x),
+            None => Ok(None),
+        }
+    }
+
+    /// The same mean Jacobian by `d_s` backward passes over the kept observations, the
+    /// reference [`mean_jacobian_closed_form`](Self::mean_jacobian_closed_form) is checked
+    /// and benchmarked against (`bench_train --slopes`). `None` before any is kept.
+    pub fn mean_jacobian_backward(&self) -> Result<Option<Vec<Vec<f64>>>, MlpError> {
+        self.kept_obs().map(|x| self.mean_jacobian_autograd(&x)).transpose()
+    }
+
+    /// The exported map's mean Jacobian over the rows `x` by `d_s` backward passes: any
+    /// depth, but PolarAnt's 525k rows x 105 outputs took 3 min per member.
+    fn mean_jacobian_autograd(&self, x: &Tensor) -> Result<Vec<Vec<f64>>, MlpError> {
         let n = x.size()[0] as f64;
         let mut slope = Vec::with_capacity(self.cfg.d_s);
-        self.output_gradients(&x, |_, g| {
-            slope.push(to_vec(g.sum_dim_intlist(0, false, Kind::Double) / n)?);
+        self.output_gradients(x, |_, g| {
+            slope.push(Vec::<f64>::try_from((g.sum_dim_intlist(0, false, Kind::Double) / n).to_device(Device::Cpu))?);
             Ok(())
         })?;
-        Ok(Some(MlpExtrapolation { lo, hi, slope }))
+        Ok(slope)
+    }
+
+    /// The exported map's mean Jacobian `[d_s][d_t]` over the rows `x` in closed form, for
+    /// networks of at most two hidden layers (`None` for deeper ones).
+    ///
+    /// Why: the Jacobian at `x` is `S_out (W_3 D_2(x) W_2 D_1(x) W_1 + P) S_in^-1` with
+    /// `D_l(x)` the diagonal of the activation's derivative, so its mean needs only the
+    /// means of `D_1` (one hidden layer) or of the outer products `d_2 d_1^T` (two): one
+    /// forward pass instead of `d_s` backward passes. The pre-activations are computed by
+    /// the same f32 operations as [`forward_with`](Self::forward_with), so the ReLU's
+    /// active sets are the lift's own; the sums and products run in f64.
+    fn mean_jacobian(&self, x: &Tensor) -> Result<Option<Vec<Vec<f64>>>, MlpError> {
+        let params = self.export_params();
+        let residual = self.cfg.arch == Arch::Residual;
+        let layers = (params.len() - usize::from(residual)) / 2;
+        if layers > 3 {
+            return Ok(None);
+        }
+        let dbl = |t: &Tensor| t.detach().to_kind(Kind::Double);
+        let deriv = |z: &Tensor| match self.cfg.activation {
+            Activation::Relu => z.gt(0.0).to_kind(Kind::Double),
+            Activation::Tanh => 1.0 - z.to_kind(Kind::Double).tanh().square(),
+        };
+        let n = x.size()[0];
+        // Rows per chunk: bounds the hidden activations held at once.
+        const CHUNK: i64 = 1 << 15;
+        let w = |l: usize| dbl(&params[2 * l]);
+        let core = tch::no_grad(|| {
+            let mut acc: Option<Tensor> = None;
+            if layers > 1 {
+                for start in (0..n).step_by(CHUNK as usize) {
+                    let mut h = x.slice(0, start, (start + CHUNK).min(n), 1);
+                    if let Some(nt) = &self.norm_t {
+                        if let (Some(m), Some(s)) = (&nt.in_mean, &nt.in_std) {
+                            h = (h - m) / s;
+                        }
+                    }
+                    let z1 = h.linear(&params[0], Some(&params[1]));
+                    let d1 = deriv(&z1);
+                    let part = if layers == 2 {
+                        d1.sum_dim_intlist(0, false, Kind::Double)
+                    } else {
+                        let z2 = self.activate(z1).linear(&params[2], Some(&params[3]));
+                        deriv(&z2).tr().matmul(&d1)
+                    };
+                    acc = Some(match acc {
+                        None => part,
+                        Some(a) => a + part,
+                    });
+                }
+            }
+            let mut core = match (layers, acc) {
+                (1, _) => w(0),
+                (2, Some(p)) => w(1).matmul(&(w(0) * (p / n as f64).unsqueeze(1))),
+                (3, Some(m)) => w(2).matmul(&(w(1) * (m / n as f64))).matmul(&w(0)),
+                _ => unreachable!("layers is 1..=3 and n > 0 rows were summed"),
+            };
+            if residual {
+                core = core + dbl(&params[2 * layers]);
+            }
+            if let Some(nt) = &self.norm_t {
+                if let Some(s) = &nt.out_std {
+                    core = core * dbl(s).unsqueeze(1);
+                }
+                if let Some(s) = &nt.in_std {
+                    core = core / dbl(s).unsqueeze(0);
+                }
+            }
+            core
+        });
+        let d_t = self.cfg.d_t;
+        let flat = Vec::<f64>::try_from(core.to_device(Device::Cpu).contiguous().view([-1]))?;
+        Ok(Some(flat.chunks(d_t).map(<[f64]>::to_vec).collect()))
     }
 
     /// The kept target observations, `[N, d_t]` on the training device; `None` when the
@@ -1652,6 +1753,40 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_closed_form_mean_jacobian_equals_the_backward_passes() {
+        let mut residual = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
+        residual.arch = Arch::Residual;
+        residual.hidden = vec![16, 8];
+        residual.branch_inputs = Some(vec![1, 3]);
+        residual.branch_outputs = Some(vec![0, 2]);
+        let mut tanh = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
+        tanh.activation = Activation::Tanh;
+        tanh.input_norm = false;
+        tanh.hidden = vec![12, 9];
+        let mut one = residual.clone();
+        one.hidden = vec![16];
+        one.branch_inputs = None;
+        one.branch_outputs = None;
+        let mut deep = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
+        deep.hidden = vec![8, 8, 8];
+        for (name, cfg) in [("plain", TrainerConfig::paper(5, 4, 6, 7, 4, 16)), ("tanh, two layers, raw inputs", tanh), ("residual, two layers, branch", residual), ("residual, one layer", one)] {
+            let t = trainer(cfg, 5);
+            let x = t.kept_obs().unwrap();
+            let want = t.mean_jacobian_autograd(&x).unwrap();
+            let got = t.mean_jacobian(&x).unwrap().expect("at most two hidden layers");
+            let scale = want.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+            let worst = want.iter().flatten().zip(got.iter().flatten()).map(|(a, b)| (a - b).abs()).fold(0.0f64, f64::max);
+            assert!(scale > 1e-2 && worst <= 1e-5 * scale, "{name}: worst difference {worst} (scale {scale})");
+            assert_eq!((got.len(), got[0].len()), (4, 5), "{name}: [d_s][d_t]");
+            // The exported tail is the closed form.
+            assert_eq!(t.compute_extrapolation().unwrap().unwrap().slope, got, "{name}");
+        }
+        // Deeper networks keep the backward passes.
+        let t = trainer(deep, 2);
+        assert!(t.mean_jacobian(&t.kept_obs().unwrap()).unwrap().is_none());
     }
 
     #[test]
