@@ -469,7 +469,7 @@ def action_sequences(doc: Doc) -> None:
 def lumos_polar(doc: Doc) -> None:
     doc.add("## 8. LUMOS on PolarHalfCheetah at the paper's budget: the branch's inputs and outputs, debiased and weighted losses")
     # by run (the tag between the task and the seed), then seed; session 12's runs, then session 13's
-    reports = [f for sub in ("branch_s12", "weights_s13")
+    reports = [f for sub in ("branch_s12", "weights_s13", "gpu_s20")
                for f in sorted(glob.glob(str(doc.results / "mlp" / sub / "polar-halfcheetah_*_s[0-9].report.json")),
                                key=lambda f: f.rsplit("_s", 1))]
     if not reports:
@@ -493,7 +493,8 @@ def lumos_polar(doc: Doc) -> None:
         if f in before:
             tag = "session 5 (all inputs)"
         flags = (f"{r['sequences']} x {r['rollouts']}" + (", debiased" if r.get("debias") else "")
-                 + (", noise weights" if (r.get("loss_weights") or {}).get("mode") == "noise" else ""))
+                 + (", noise weights" if (r.get("loss_weights") or {}).get("mode") == "noise" else "")
+                 + (", fast loss" if r.get("fast_loss") else "") + (", CUDA" if str(r.get("device", "")).startswith("cuda") else ""))
         inputs = (r.get("branch_inputs") or {}).get("inputs")
         outputs = r.get("branch_outputs")  # a plain list in the first (out1112) reports, later {mode, outputs, ...}
         outputs = outputs.get("outputs") if isinstance(outputs, dict) else outputs
@@ -520,6 +521,10 @@ def lumos_polar(doc: Doc) -> None:
             "`auto_out_1000x5` adds `--sequences 1000 --rollouts 5`) and `auto_out_m1` with `--branch-inputs auto "
             "--branch-outputs auto --branch-margin 1` (`auto_out_m1_1000x5` the same with 1000 x 5). Runs with fewer than "
             "three seeds were stopped to free the cores (docs/MLP.md, session 13).")
+    doc.add("Session 20's `auto_out_m1_gpu` seed 3 is in `docs/results/mlp/gpu_s20/`: the same recipe on the GPU machine "
+            "(one H100, 16 cores; `machine.txt`) with `--device cuda --sims 8 --fast-loss --train-parallel 4`, from "
+            "`CAL_S=280 EXTRA=\"--fast-loss --train-parallel 4\" bash runtime/mlp/scripts/polar_halfcheetah_gpu.sh \"3\"` "
+            "(payload `.gpu/` as the script's header says), deployed there with the same `lumos deploy` command.")
 
 
 def polar_ant(doc: Doc) -> None:
@@ -544,7 +549,8 @@ def polar_ant(doc: Doc) -> None:
             what = "LUMOS-LIN, " + ("default fit" if r["weights"] == "uniform" and not r.get("twin") else f"{r['weights']} weights, {ridge}")
             branch, verif = "-", "-"
         else:
-            what = f"LUMOS, {r['ensemble']} members" + (", fast loss" if r.get("fast_loss") else "")
+            what = (f"LUMOS, {r['ensemble']} members" + (", fast loss" if r.get("fast_loss") else "")
+                    + (", CUDA" if str(r.get("device", "")).startswith("cuda") else ""))
             bi = (r.get("branch_inputs") or {}).get("inputs")
             bo = (r.get("branch_outputs") or {}).get("outputs")
             branch = f"{'all' if bi is None else bi} / {'all' if bo is None else bo}"
@@ -561,6 +567,10 @@ def polar_ant(doc: Doc) -> None:
         if len(means) > 1:
             doc.add(f"Run `{tag}` over its {len(means)} calibration seeds: mean ratio {fmt(sum(means) / len(means))}, "
                     f"lowest seed {fmt(min(means))} (issue 5's bar: 0.9 on every seed).")
+    lumos = [m for tag, means in by_run.items() if tag in ("recipe", "gpu") for m in means]
+    if "recipe" in by_run and "gpu" in by_run:
+        doc.add(f"The recipe on both machines (`recipe` and `gpu`, {len(lumos)} calibration seeds): mean ratio "
+                f"{fmt(sum(lumos) / len(lumos))}, lowest seed {fmt(min(lumos))}.")
     doc.add("Files `docs/results/mlp/polar_ant_s17/polar-ant_<run>_s<S>.{report,deploy_ds0,deploy_ds1,deploy_ds2}.json` with `.map.json.gz` for the LUMOS maps and `.map.json` for the LIN ones. "
             "Commands: `bash docs/results/mlp/polar_ant_s17/run.sh recipe \"0\"` (LUMOS: `lumos calibrate --task polar-ant "
             "--method mlp --seed S --epochs 400 --final-epochs 400 --ensemble 5 --batch-sequences 25 --device cpu --train-threads T "
@@ -573,7 +583,9 @@ def polar_ant(doc: Doc) -> None:
             "\"0\"` (LUMOS-LIN on the same plan, 500 random sequences x 10 target rollouts x H = 105, 3 source rollouts per "
             "sequence, with the default fit and with `--weights noise --ridge twin`); each map then `lumos deploy --task polar-ant "
             "--undo MAP --episodes 10 --worlds 10 --seed D --wait polite` for D = 0, 1, 2 (the shipped Ant policy). Machine: the "
-            "project's 2-core VM.")
+            "project's 2-core VM. Run `gpu` (session 20, seeds 3 and 4) is the same recipe on the GPU machine (one H100, 16 cores) "
+            "with `--device cuda --sims 8 --train-parallel 4`, from `CAL_S=440 bash runtime/mlp/scripts/polar_ant_gpu.sh \"S\" 400` "
+            "(payload `.gpu/` as the script's header says), deployed there with the same `lumos deploy` command.")
 
 
 def main(argv: list[str] | None = None) -> None:

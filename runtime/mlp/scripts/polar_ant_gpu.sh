@@ -1,33 +1,49 @@
 #!/bin/bash
-# Device run (not yet run: the device refused every start in sessions 12-19): PolarAnt LUMOS at the
-# paper budget on CUDA with 8 simulator processes, then lumos deploy of each map. Flags as session 13's
-# best PolarHalfCheetah recipe: the branch's inputs and outputs chosen from the data (one-standard-error rule).
+# Device run of PolarAnt LUMOS at the paper budget on CUDA with 8 simulator processes, then lumos deploy of
+# each map on deploy seeds 0-2. Flags as the VM recipe (docs/results/mlp/polar_ant_s17/run.sh): the branch's
+# inputs and outputs chosen from the data (one-standard-error rule), --fast-loss, --train-parallel 4.
 # Payload, carried as the ignored folder .gpu/: .gpu/w/*.whl (mujoco 4.0.1, mujoco-core, iceoryx2 0.10.0,
-# gymnasium 1.4.0 and their pure deps, cp312 manylinux wheels) and .gpu/bin/lumos.gz (the stripped
-# release binary, gzip). The wheels: python3 -m pip download -q --no-deps --only-binary=:all:
+# gymnasium 1.4.0 and their pure deps, cp312 manylinux wheels), .gpu/bin/lumos.gz (the stripped release
+# binary, gzip) and optionally .gpu/bin/bench_train.gz (the lumos-mlp example, for STEP=slopes). The wheels:
+#   python3 -m pip download -q --no-deps --only-binary=:all:
 #   --python-version 3.12 --implementation cp --platform manylinux_2_34_x86_64 --platform manylinux_2_28_x86_64
 #   --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .gpu/w
 #   mujoco==4.0.1 mujoco-core==4.0.1 iceoryx2==0.10.0 glfw pyopengl etils gymnasium==1.4.0 farama-notifications
-#   cloudpickle typing-extensions. Session 19: the VM recipe's --fast-loss and --train-parallel 4, gzip maps, three
-#   deploy seeds as docs/results/mlp/deploy_seeds.sh does. Run from the repo root: bash runtime/mlp/scripts/polar_ant_gpu.sh "SEEDS" EPOCHS
-SEEDS=${1:-0}; EP=${2:-400}
+#   cloudpickle typing-extensions.
+# A device call runs at most 10 min, so the calibration checkpoints to /tmp/pa (kept on a warm machine) and a
+# second call with the same SEEDS resumes it; the deploys run once the map exists.
+# usage (repo root): [CAL_S=480] bash runtime/mlp/scripts/polar_ant_gpu.sh "SEEDS" EPOCHS [slopes]
+SEEDS=${1:-0}; EP=${2:-400}; STEP=${3:-}
 export PYTHONNOUSERSITE=1
-mkdir -p /tmp/site /tmp/bin
-python3 -m pip install -q --no-deps --target /tmp/site .gpu/w/*.whl > /tmp/pip.log 2>&1
+mkdir -p /tmp/site /tmp/bin /tmp/pa
+[ -f /tmp/site/.done ] || { python3 -m pip install -q --no-deps --target /tmp/site .gpu/w/*.whl > /tmp/pip.log 2>&1 && touch /tmp/site/.done; }
 export PYTHONPATH=/tmp/site
 TL=$(python3 -c 'import torch,os;print(os.path.dirname(torch.__file__))')/lib
 export LD_LIBRARY_PATH=$TL
 gunzip -c .gpu/bin/lumos.gz > /tmp/bin/lumos && chmod +x /tmp/bin/lumos
 (nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; nproc; python3 --version) > $OUT/machine.txt 2>&1
+if [ "$STEP" = slopes ] && [ -f .gpu/bin/bench_train.gz ]; then
+  # The extrapolation slope (closed form vs the d_S backward passes) at PolarAnt's shape on CUDA.
+  gunzip -c .gpu/bin/bench_train.gz > /tmp/bin/bench_train && chmod +x /tmp/bin/bench_train
+  LD_PRELOAD=$TL/libtorch_cuda.so timeout 120 /tmp/bin/bench_train --shape 500,10,105,105,105,256 --device cuda --slopes \
+    > $OUT/slopes_cuda.json 2> $OUT/slopes_cuda.err; cat $OUT/slopes_cuda.json; tail -c 300 $OUT/slopes_cuda.err
+fi
 for s in $SEEDS; do
-  echo "seed $s $(date +%T)"
-  LD_PRELOAD=$TL/libtorch_cuda.so timeout 420 /tmp/bin/lumos calibrate --task polar-ant --method mlp --seed $s --sims 8 \
-    --device cuda --ensemble 5 --branch-inputs auto --branch-outputs auto --branch-margin 1 --epochs $EP --final-epochs $EP --batch-sequences 25 --fast-loss --train-parallel 4 --json \
-    --out $OUT/polar-ant_auto_s$s.map.json.gz > $OUT/polar-ant_auto_s$s.report.json 2> $OUT/polar-ant_auto_s$s.err
-  echo "calibrate rc $? $(date +%T)"; tail -c 300 $OUT/polar-ant_auto_s$s.err
+  m=/tmp/pa/polar-ant_gpu_s$s.map.json.gz
+  if [ ! -s $m ]; then
+    echo "seed $s $(date +%T)"
+    LD_PRELOAD=$TL/libtorch_cuda.so timeout ${CAL_S:-480} /tmp/bin/lumos calibrate --task polar-ant --method mlp --seed $s --sims 8 \
+      --device cuda --ensemble 5 --branch-inputs auto --branch-outputs auto --branch-margin 1 --epochs $EP --final-epochs $EP --batch-sequences 25 --fast-loss --train-parallel 4 \
+      --checkpoint /tmp/pa/s$s.ck $([ -f /tmp/pa/s$s.ck ] && echo --resume /tmp/pa/s$s.ck) --json \
+      --out $m > /tmp/pa/s$s.report.json 2>> /tmp/pa/s$s.err
+    echo "calibrate rc $? $(date +%T)"; tail -c 300 /tmp/pa/s$s.err; ls /tmp/pa/s$s.ck.nets 2>/dev/null | tr '\n' ' '; echo
+  fi
+  [ -s $m ] || continue
+  cp $m /tmp/pa/s$s.report.json $OUT/ 2>/dev/null; cp /tmp/pa/s$s.err $OUT/s$s.calibrate.err
   for ds in 0 1 2; do
-    timeout 100 /tmp/bin/lumos deploy --task polar-ant --undo $OUT/polar-ant_auto_s$s.map.json.gz --episodes 10 --worlds 10 --seed $ds \
-      --wait polite --json > $OUT/polar-ant_auto_s$s.deploy_ds$ds.json 2> $OUT/polar-ant_auto_s$s.deploy_ds$ds.err
-    python3 -c "import json;d=json.load(open('$OUT/polar-ant_auto_s$s.deploy_ds$ds.json'));print('seed',$s,'ds',$ds,round(d['ratio_lifted_over_source'],3),{r['row']:round(r['return_mean']) for r in d['rows']})"
+    f=$OUT/polar-ant_gpu_s$s.deploy_ds$ds.json
+    timeout 100 /tmp/bin/lumos deploy --task polar-ant --undo $m --episodes 10 --worlds 10 --seed $ds \
+      --wait polite --json > $f 2> $f.err
+    python3 -c "import json;d=json.load(open('$f'));print('seed',$s,'ds',$ds,round(d['ratio_lifted_over_source'],3),{r['row']:round(r['return_mean']) for r in d['rows']})"
   done
 done
