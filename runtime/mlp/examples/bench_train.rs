@@ -6,7 +6,7 @@
 //!             [--batch B] [--residual] [--branch-inputs I,J,..] [--fast-loss] [--default-malloc]
 //! bench_train --checkpoint ck.bin [--epochs N] [--device ...] [--map out.json --task T --source S]
 //! bench_train --checkpoint ck.bin --scores   (the non-linearity scores `auto` ranks by)
-//! bench_train --checkpoint ck.bin|--shape ... --slopes   (the extrapolation slope: closed form vs backward passes)
+//! bench_train --checkpoint ck.bin|--shape ... --slopes [--repeats R]   (the extrapolation slope: closed form vs backward passes)
 //! bench_train --checkpoint ck.bin --retrain [--arch plain|residual] [--loss per-step|cumulative]
 //!             [--holdout F] [--batch B] [--extrapolate linear|none] [--patience P] --epochs N --map out.json ...
 //! ```
@@ -89,7 +89,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         return Ok(());
     }
     if args.iter().any(|a| a == "--slopes") {
-        return slopes(&mut trainer, &shape, device);
+        return slopes(&args, &mut trainer, &shape, device);
     }
     // One step to freeze the normalisation and warm up kernels (and CUDA), not timed.
     trainer.step_some(StepBudget::steps(1))?;
@@ -142,12 +142,12 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
 /// `--slopes`: the extrapolation slope (the map's mean Jacobian over the kept rows) in
 /// closed form against the d_S backward passes it replaced (session 20), timed on the same
 /// weights: medians of `--repeats` runs (default 3) and the largest difference.
-fn slopes(trainer: &mut Trainer, shape: &str, device: Device) -> Result<(), Box<dyn std::error::Error>> {
+fn slopes(args: &[String], trainer: &mut Trainer, shape: &str, device: Device) -> Result<(), Box<dyn std::error::Error>> {
     if trainer.state().steps == 0 {
         // A synthetic network: a few steps, so the weights are not the initial ones.
         trainer.step_some(StepBudget::steps(3))?;
     }
-    let repeats: usize = 3;
+    let repeats: usize = arg(args, "--repeats").map(|s| s.parse()).transpose()?.unwrap_or(3).max(1);
     let sync = || {
         if let Device::Cuda(_) = device {
             tch::Cuda::synchronize(0);
