@@ -997,7 +997,8 @@ impl Trainer {
                 (1, _) => w(0),
                 (2, Some(p)) => w(1).matmul(&(w(0) * (p / n as f64).unsqueeze(1))),
                 (3, Some(m)) => w(2).matmul(&(w(1) * (m / n as f64))).matmul(&w(0)),
-                _ => unreachable!("layers is 1..=3 and n > 0 rows were summed"),
+                // No rows were summed: leave it to the backward passes.
+                _ => return None,
             };
             if residual {
                 core = core + dbl(&params[2 * layers]);
@@ -1010,8 +1011,9 @@ impl Trainer {
                     core = core / dbl(s).unsqueeze(0);
                 }
             }
-            core
+            Some(core)
         });
+        let Some(core) = core else { return Ok(None) };
         let d_t = self.cfg.d_t;
         let flat = Vec::<f64>::try_from(core.to_device(Device::Cpu).contiguous().view([-1]))?;
         Ok(Some(flat.chunks(d_t).map(<[f64]>::to_vec).collect()))
