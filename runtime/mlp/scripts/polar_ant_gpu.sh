@@ -11,7 +11,8 @@
 #   mujoco==4.0.1 mujoco-core==4.0.1 iceoryx2==0.10.0 glfw pyopengl etils gymnasium==1.4.0 farama-notifications
 #   cloudpickle typing-extensions.
 # A device call runs at most 10 min, so the calibration checkpoints to /tmp/pa (kept on a warm machine) and a
-# second call with the same SEEDS resumes it; the deploys run once the map exists.
+# second call with the same SEEDS resumes it; the deploys run once the map exists. Session 20 ran seeds 3 and 4
+# (CAL_S=440 and 450), each in one call: calibration 4.1 and 5.4 min on one H100 with 16 cores.
 # usage (repo root): [CAL_S=480] bash runtime/mlp/scripts/polar_ant_gpu.sh "SEEDS" EPOCHS [slopes]
 SEEDS=${1:-0}; EP=${2:-400}; STEP=${3:-}
 export PYTHONNOUSERSITE=1
