@@ -15,13 +15,8 @@
 # (CAL_S=440 and 450), each in one call: calibration 4.1 and 5.4 min on one H100 with 16 cores.
 # usage (repo root): [CAL_S=480] bash runtime/mlp/scripts/polar_ant_gpu.sh "SEEDS" EPOCHS [slopes]
 SEEDS=${1:-0}; EP=${2:-400}; STEP=${3:-}
-export PYTHONNOUSERSITE=1
-mkdir -p /tmp/site /tmp/bin /tmp/pa
-[ -f /tmp/site/.done ] || { python3 -m pip install -q --no-deps --target /tmp/site .gpu/w/*.whl > /tmp/pip.log 2>&1 && touch /tmp/site/.done; }
-export PYTHONPATH=/tmp/site
-TL=$(python3 -c 'import torch,os;print(os.path.dirname(torch.__file__))')/lib
-export LD_LIBRARY_PATH=$TL
-gunzip -c .gpu/bin/lumos.gz > /tmp/bin/lumos && chmod +x /tmp/bin/lumos
+. "$(dirname "$0")/gpu_env.sh"
+mkdir -p /tmp/pa
 (nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; nproc; python3 --version) > $OUT/machine.txt 2>&1
 if [ "$STEP" = slopes ] && [ -f .gpu/bin/bench_train.gz ]; then
   # The extrapolation slope (closed form vs the d_S backward passes) at PolarAnt's shape on CUDA.

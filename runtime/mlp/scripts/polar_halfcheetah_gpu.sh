@@ -6,13 +6,8 @@
 # Without --fast-loss a seed ran past 240 s (session 20), so pass EXTRA="--fast-loss --train-parallel 4".
 # usage (repo root): [CAL_S=240] [EXTRA="more calibrate flags"] bash runtime/mlp/scripts/polar_halfcheetah_gpu.sh "SEEDS"
 SEEDS=${1:-3}
-export PYTHONNOUSERSITE=1
-mkdir -p /tmp/site /tmp/bin /tmp/phc
-[ -f /tmp/site/.done ] || { python3 -m pip install -q --no-deps --target /tmp/site .gpu/w/*.whl > /tmp/pip.log 2>&1 && touch /tmp/site/.done; }
-export PYTHONPATH=/tmp/site
-TL=$(python3 -c 'import torch,os;print(os.path.dirname(torch.__file__))')/lib
-export LD_LIBRARY_PATH=$TL
-gunzip -c .gpu/bin/lumos.gz > /tmp/bin/lumos && chmod +x /tmp/bin/lumos
+. "$(dirname "$0")/gpu_env.sh"
+mkdir -p /tmp/phc
 for s in $SEEDS; do
   m=$OUT/polar-halfcheetah_gpu_s$s.map.json.gz
   echo "seed $s $(date +%T)"

@@ -1725,16 +1725,28 @@ mod tests {
         (loss.double_value(&[]), grads)
     }
 
+    /// A residual network of two hidden layers whose branch reads inputs 1, 3 and writes
+    /// outputs 0, 2.
+    fn residual_branch() -> TrainerConfig {
+        let mut cfg = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
+        cfg.arch = Arch::Residual;
+        cfg.hidden = vec![16, 8];
+        cfg.branch_inputs = Some(vec![1, 3]);
+        cfg.branch_outputs = Some(vec![0, 2]);
+        cfg
+    }
+
+    /// A plain tanh network on raw (unnormalised) inputs.
+    fn tanh_raw() -> TrainerConfig {
+        let mut cfg = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
+        cfg.activation = Activation::Tanh;
+        cfg.input_norm = false;
+        cfg
+    }
+
     #[test]
     fn the_fast_loss_equals_the_per_rollout_loss_and_gradient() {
-        let mut residual = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
-        residual.arch = Arch::Residual;
-        residual.hidden = vec![16, 8];
-        residual.branch_inputs = Some(vec![1, 3]);
-        residual.branch_outputs = Some(vec![0, 2]);
-        let mut tanh = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
-        tanh.activation = Activation::Tanh;
-        tanh.input_norm = false;
+        let (residual, tanh) = (residual_branch(), tanh_raw());
         let mut all_in = residual.clone();
         all_in.branch_inputs = None;
         all_in.branch_outputs = None;
@@ -1759,14 +1771,8 @@ mod tests {
 
     #[test]
     fn the_closed_form_mean_jacobian_equals_the_backward_passes() {
-        let mut residual = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
-        residual.arch = Arch::Residual;
-        residual.hidden = vec![16, 8];
-        residual.branch_inputs = Some(vec![1, 3]);
-        residual.branch_outputs = Some(vec![0, 2]);
-        let mut tanh = TrainerConfig::paper(5, 4, 6, 7, 4, 16);
-        tanh.activation = Activation::Tanh;
-        tanh.input_norm = false;
+        let residual = residual_branch();
+        let mut tanh = tanh_raw();
         tanh.hidden = vec![12, 9];
         let mut one = residual.clone();
         one.hidden = vec![16];
