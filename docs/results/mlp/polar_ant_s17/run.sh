@@ -6,8 +6,9 @@
 # seed takes ~5 h here. Maps are written gzip-compressed (.map.json.gz, 1.3 MB against 6.6 MB as JSON, since
 # the branch's masked weights are zeros; session 19). Each map is deployed with the shipped Ant policy on deploy seeds 0, 1, 2 (10 episodes each).
 # usage: [LUMOS_BIN=...] [THREADS=2] [HEAD_THREADS=THREADS] [PARALLEL=1] [EPOCHS=400] [RESUME=1] run.sh TAG "SEEDS" [more flags]
-#   HEAD_THREADS: libtorch threads for the head network after sampling (--head-threads; session 19). Seed 1 ran (seed 2: the same)
-#   THREADS=1 HEAD_THREADS=2 PARALLEL=2 (seed 0 had its head at 2 threads to epoch 372, everything after at 1 x 2).
+#   HEAD_THREADS: libtorch threads for the head network after sampling (--head-threads; session 19). Seeds 1 and 2 ran
+#   THREADS=1 HEAD_THREADS=2 PARALLEL=2 (seed 0 had its head at 2 threads to epoch 372, everything after at 1 x 2);
+#   seed 2 (session 20) was stopped in its output search and resumed with RESUME=1 on the closed-form-slope binary.
 #   RESUME=1 continues each seed that has a checkpoint in runs/polar_ant_s17/ (nothing is sampled again, and
 #   the networks in its .nets/ folder are restored); a seed without one starts afresh.
 set -u
