@@ -466,6 +466,11 @@ def action_sequences(doc: Doc) -> None:
                 "each then `lumos deploy --task polar-halfcheetah --undo MAP --episodes 10 --worlds 10 --wait polite`.")
 
 
+def mlp_run_notes(r: dict) -> str:
+    """", fast loss" and ", CUDA" for an MLP report that ran so (the tables' method column)."""
+    return (", fast loss" if r.get("fast_loss") else "") + (", CUDA" if str(r.get("device", "")).startswith("cuda") else "")
+
+
 def lumos_polar(doc: Doc) -> None:
     doc.add("## 8. LUMOS on PolarHalfCheetah at the paper's budget: the branch's inputs and outputs, debiased and weighted losses")
     # by run (the tag between the task and the seed), then seed; session 12's runs, then session 13's
@@ -493,8 +498,7 @@ def lumos_polar(doc: Doc) -> None:
         if f in before:
             tag = "session 5 (all inputs)"
         flags = (f"{r['sequences']} x {r['rollouts']}" + (", debiased" if r.get("debias") else "")
-                 + (", noise weights" if (r.get("loss_weights") or {}).get("mode") == "noise" else "")
-                 + (", fast loss" if r.get("fast_loss") else "") + (", CUDA" if str(r.get("device", "")).startswith("cuda") else ""))
+                 + (", noise weights" if (r.get("loss_weights") or {}).get("mode") == "noise" else "") + mlp_run_notes(r))
         inputs = (r.get("branch_inputs") or {}).get("inputs")
         outputs = r.get("branch_outputs")  # a plain list in the first (out1112) reports, later {mode, outputs, ...}
         outputs = outputs.get("outputs") if isinstance(outputs, dict) else outputs
@@ -549,8 +553,7 @@ def polar_ant(doc: Doc) -> None:
             what = "LUMOS-LIN, " + ("default fit" if r["weights"] == "uniform" and not r.get("twin") else f"{r['weights']} weights, {ridge}")
             branch, verif = "-", "-"
         else:
-            what = (f"LUMOS, {r['ensemble']} members" + (", fast loss" if r.get("fast_loss") else "")
-                    + (", CUDA" if str(r.get("device", "")).startswith("cuda") else ""))
+            what = f"LUMOS, {r['ensemble']} members" + mlp_run_notes(r)
             bi = (r.get("branch_inputs") or {}).get("inputs")
             bo = (r.get("branch_outputs") or {}).get("outputs")
             branch = f"{'all' if bi is None else bi} / {'all' if bo is None else bo}"
@@ -567,8 +570,8 @@ def polar_ant(doc: Doc) -> None:
         if len(means) > 1:
             doc.add(f"Run `{tag}` over its {len(means)} calibration seeds: mean ratio {fmt(sum(means) / len(means))}, "
                     f"lowest seed {fmt(min(means))} (issue 5's bar: 0.9 on every seed).")
-    lumos = [m for tag, means in by_run.items() if tag in ("recipe", "gpu") for m in means]
     if "recipe" in by_run and "gpu" in by_run:
+        lumos = by_run["recipe"] + by_run["gpu"]
         doc.add(f"The recipe on both machines (`recipe` and `gpu`, {len(lumos)} calibration seeds): mean ratio "
                 f"{fmt(sum(lumos) / len(lumos))}, lowest seed {fmt(min(lumos))}.")
     doc.add("Files `docs/results/mlp/polar_ant_s17/polar-ant_<run>_s<S>.{report,deploy_ds0,deploy_ds1,deploy_ds2}.json` with `.map.json.gz` for the LUMOS maps and `.map.json` for the LIN ones. "

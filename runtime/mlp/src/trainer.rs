@@ -772,12 +772,7 @@ impl Trainer {
 
     /// `U` with the weights `params` (layout of [`params_host`](Self::params_host)).
     fn forward_with(&self, params: &[Tensor], x: &Tensor) -> Tensor {
-        let mut h = x.shallow_clone();
-        if let Some(n) = &self.norm_t {
-            if let (Some(m), Some(s)) = (&n.in_mean, &n.in_std) {
-                h = (h - m) / s;
-            }
-        }
+        let mut h = self.normalise_input(x.shallow_clone());
         let residual = self.cfg.arch == Arch::Residual;
         let h0 = if residual { Some(h.shallow_clone()) } else { None };
         let layers = (params.len() - usize::from(residual)) / 2;
@@ -796,6 +791,14 @@ impl Trainer {
             }
         }
         h
+    }
+
+    /// `(x - mean) / std` with the frozen input normalisation (`x` itself without one).
+    fn normalise_input(&self, x: Tensor) -> Tensor {
+        match self.norm_t.as_ref().and_then(|n| n.in_mean.as_ref().zip(n.in_std.as_ref())) {
+            Some((m, s)) => (x - m) / s,
+            None => x,
+        }
     }
 
     /// The hidden layers' activation (`TrainerConfig::activation`).
@@ -951,7 +954,8 @@ impl Trainer {
     /// `D_l(x)` the diagonal of the activation's derivative, so its mean needs only the
     /// means of `D_1` (one hidden layer) or of the outer products `d_2 d_1^T` (two): one
     /// forward pass instead of `d_s` backward passes. The pre-activations are computed by
-    /// the same f32 operations as [`forward_with`](Self::forward_with), so the ReLU's
+    /// the same f32 operations as [`forward_with`](Self::forward_with) (its
+    /// [`normalise_input`](Self::normalise_input) and layers), so the ReLU's
     /// active sets are the lift's own; the sums and products run in f64.
     fn mean_jacobian(&self, x: &Tensor) -> Result<Option<Vec<Vec<f64>>>, MlpError> {
         let params = self.export_params();
@@ -973,12 +977,7 @@ impl Trainer {
             let mut acc: Option<Tensor> = None;
             if layers > 1 {
                 for start in (0..n).step_by(CHUNK as usize) {
-                    let mut h = x.slice(0, start, (start + CHUNK).min(n), 1);
-                    if let Some(nt) = &self.norm_t {
-                        if let (Some(m), Some(s)) = (&nt.in_mean, &nt.in_std) {
-                            h = (h - m) / s;
-                        }
-                    }
+                    let h = self.normalise_input(x.slice(0, start, (start + CHUNK).min(n), 1));
                     let z1 = h.linear(&params[0], Some(&params[1]));
                     let d1 = deriv(&z1);
                     let part = if layers == 2 {
