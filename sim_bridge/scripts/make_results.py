@@ -531,6 +531,105 @@ def lumos_polar(doc: Doc) -> None:
             "(payload `.gpu/` as the script's header says), deployed there with the same `lumos deploy` command.")
 
 
+def deploy_means(stem: str, seeds: range = range(3)) -> tuple[list[float], int] | None:
+    """(b)/(a) of a map at each deploy seed, STEM.deploy_ds<D>.json for D in seeds (10 episodes each), and its
+    episodes below half the source; None while one is missing."""
+    paths = [Path(f"{stem}.deploy_ds{k}.json") for k in seeds]
+    if not all(p.exists() and p.stat().st_size > 0 for p in paths):
+        return None
+    ds = [json.loads(p.read_text()) for p in paths]
+    ratios = [x["ratio_lifted_over_source"] for x in ds]
+    low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in ds for v in x["rows"][1]["returns"])
+    return ratios, low
+
+
+def polar_seed_spread(doc: Doc) -> None:
+    doc.add("## 10. PolarHalfCheetah over many calibration seeds: the recipe's spread, and 100 source rollouts")
+    mlp = doc.results / "mlp"
+    # arm -> (machine, [(seed, stem)]): the session-13 recipe with the paper's 10 source rollouts per sequence,
+    # and the same with 100 (free samples), on the VM (exact loss) and on the GPU machine (fast loss, CUDA).
+    arms = {
+        ("GPU", 10): [(3, mlp / "gpu_s20" / "polar-halfcheetah_auto_out_m1_gpu_s3")]
+        + [(int(f.rsplit("_s", 1)[1].split(".")[0]), f[: -len(".report.json")])
+           for f in glob.glob(str(mlp / "gpu_s21" / "polar-halfcheetah_m1fl_s[0-9]*.report.json"))],
+        ("GPU", 100): [(int(f.rsplit("_s", 1)[1].split(".")[0]), f[: -len(".report.json")])
+                       for f in glob.glob(str(mlp / "gpu_s21" / "polar-halfcheetah_m1fl_src100_s[0-9]*.report.json"))],
+        ("VM", 10): [(k, mlp / "weights_s13" / f"polar-halfcheetah_auto_out_m1_s{k}") for k in range(3)],
+        ("VM", 100): [(k, mlp / "source100_s21" / f"polar-halfcheetah_auto_out_m1_src100_s{k}") for k in range(3)],
+    }
+    means: dict[tuple[str, int], dict[int, float]] = {}  # (machine, source rollouts) -> seed -> mean ratio, 30 episodes
+    means100: dict[tuple[str, int], dict[int, float]] = {}  # the same over deploy seeds 0-9 (100 episodes)
+    rows = []
+    for (machine, src), runs in arms.items():
+        for seed, stem in sorted((k, str(f)) for k, f in runs):
+            got = deploy_means(stem) if Path(f"{stem}.report.json").exists() else None
+            if got is None:
+                continue
+            ratios, low = got
+            more = deploy_means(stem, range(10))  # deploy seeds 0-9: 100 episodes
+            r = json.loads(Path(f"{stem}.report.json").read_text())
+            bi = (r.get("branch_inputs") or {}).get("inputs")
+            bo = (r.get("branch_outputs") or {}).get("outputs")
+            means.setdefault((machine, src), {})[seed] = sum(ratios) / 3
+            if more is not None:
+                means100.setdefault((machine, src), {})[seed] = sum(more[0]) / 10
+            rows.append([machine + mlp_run_notes(r), str(r["source_rollouts"]), str(seed), f"{r['target_samples']:,}",
+                         f"{r['source_samples']:,}", f"{'all' if bi is None else bi} / {'all' if bo is None else bo}",
+                         fmt(r["verification"]["relative_rms"]), fmt(r["holdout_loss"], 4),
+                         " / ".join(fmt(x) for x in ratios), fmt(sum(ratios) / 3), f"{low} / 30",
+                         "-" if more is None else fmt(sum(more[0]) / 10), "-" if more is None else f"{more[1]} / 100"])
+    if not rows:
+        doc.missing("mlp/gpu_s21/polar-halfcheetah_m1fl_s<S>.report.json",
+                    'bash runtime/mlp/scripts/polar_halfcheetah_gpu_ab.sh "m1fl:SEEDS:--fast-loss --train-parallel 4"')
+        return
+    doc.add(table(["machine", "source rollouts per sequence", "seed", "target samples", "source samples",
+                   "branch inputs / outputs", "verification rel. RMS", "held-out loss", "(b)/(a) at deploy seeds 0 / 1 / 2",
+                   "mean", "episodes below half the source", "mean over deploy seeds 0-9 (100 episodes)",
+                   "below half, 100 episodes"], rows))
+    for episodes, m_ in ((30, means), (100, means100)):
+        lines = []
+        for (machine, src), by_seed in m_.items():
+            v = list(by_seed.values())
+            lines.append(f"{machine}, {src} source rollouts: mean {fmt(sum(v) / len(v))} over {len(v)} seeds, lowest {fmt(min(v))}, "
+                         f"highest {fmt(max(v))}, {sum(x >= 0.9 for x in v)} of {len(v)} at or above 0.9")
+        for machine in ("GPU", "VM"):
+            a, b = m_.get((machine, 10), {}), m_.get((machine, 100), {})
+            common = sorted(set(a) & set(b))
+            if len(common) > 1:
+                d = [b[k] - a[k] for k in common]
+                m = sum(d) / len(d)
+                se_ = (sum((x - m) ** 2 for x in d) / (len(d) - 1) / len(d)) ** 0.5
+                lines.append(f"{machine}, 100 minus 10 source rollouts on the same {len(common)} seeds: {m:+.3f} "
+                             f"(standard error {se_:.3f})")
+        if lines:
+            doc.add(f"Per arm, each map scored on {episodes} episodes: " + "; ".join(lines) + ".")
+    fig, ax = plt.subplots(figsize=(6, 3))
+    for i, ((machine, src), by_seed) in enumerate((means100 or means).items()):
+        v = list(by_seed.values())
+        ax.scatter([i] * len(v), v, alpha=0.7)
+        ax.hlines(sum(v) / len(v), i - 0.25, i + 0.25, colors="k")
+    ax.axhline(0.9, ls="--", c="grey", lw=1)
+    ax.set_xticks(range(len(means100 or means)), [f"{m}, {s} src" for m, s in (means100 or means)])
+    ax.set_ylabel(f"(b)/(a), {100 if means100 else 30} episodes")
+    ax.set_title("PolarHalfCheetah LUMOS, 85,000 target samples: one point per calibration seed")
+    doc.figure(fig, "polar_halfcheetah_seed_spread.png", "PolarHalfCheetah per-seed return ratios")
+    doc.add("Files `docs/results/mlp/gpu_s21/polar-halfcheetah_{m1fl,m1fl_src100}_s<S>.{report,deploy_ds<D>}.json` and `.map.json.gz` "
+            "(the device run wrote deploy seeds 0-2 as one `.deploys.json` keyed by deploy seed, split into the three files "
+            "unchanged before the commit; the script now writes them so), `machine.txt` (one H100, "
+            "16 cores) and `gpu_util.csv`; the GPU rows with 10 source rollouts add session 20's seed 3 "
+            "(`docs/results/mlp/gpu_s20/`, the same flags). Commands (session 21, four device calls of 4-6 arms at once "
+            "on the one GPU): `CAL_S=560 bash runtime/mlp/scripts/polar_halfcheetah_gpu_ab.sh \"m1fl:S:--fast-loss "
+            "--train-parallel 4\" \"m1fl_src100:S:--fast-loss --train-parallel 4 --source-rollouts 100\" ...`, i.e. "
+            "`lumos calibrate --task polar-halfcheetah --method mlp --seed S --sims 8 --device cuda --ensemble 5 --branch-inputs "
+            "auto --branch-outputs auto --branch-margin 1 --epochs 400 --final-epochs 400 --batch-sequences 25 --fast-loss "
+            "--train-parallel 4 [--source-rollouts 100]`, then `lumos deploy --task polar-halfcheetah --undo MAP --episodes 10 "
+            "--worlds 10 --seed D --wait polite` for D = 0, 1, 2 on the same machine. Deploy seeds 3-9 of every map ran on the VM "
+            "(a map deploys on the VM exactly as on the GPU machine, DECISIONS.md session 20): `DEPLOY_SEEDS=\"3 4 5 6 7 8 9\" bash "
+            "docs/results/mlp/deploy_seeds.sh polar-halfcheetah STEM`. The VM rows (2 cores, exact loss) are "
+            "section 8's `auto_out_m1` and `OUT_DIR=docs/results/mlp/source100_s21 bash docs/results/mlp/branch_s12/run.sh "
+            "auto_out_m1_src100 \"0 1 2\" --branch-inputs auto --branch-outputs auto --branch-margin 1 --source-rollouts 100`.")
+
+
 def polar_ant(doc: Doc) -> None:
     doc.add("## 9. PolarAnt: LUMOS against LUMOS-LIN at the paper's budget")
     d = doc.results / "mlp" / "polar_ant_s17"
@@ -606,7 +705,7 @@ def main(argv: list[str] | None = None) -> None:
             "wrote its file and the machine it ran on. Discussion: docs/BENCHMARKS.md, "
             "docs/CALIBRATION.md, docs/DEPLOY.md, docs/MLP.md.")
     for section in (calibration_throughput, ingest, deploy_latency, fit_time, sample_efficiency, action_sequences,
-                    gpu_e2e, lumos_polar, polar_ant):
+                    gpu_e2e, lumos_polar, polar_ant, polar_seed_spread):
         section(doc)
     out.write_text("\n".join(doc.parts))
     print(f"wrote {out} and {len(list(doc.plots.glob('*.png')))} plots in {doc.plots}")

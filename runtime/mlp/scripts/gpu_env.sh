@@ -7,4 +7,5 @@ mkdir -p /tmp/site /tmp/bin
 export PYTHONPATH=/tmp/site
 TL=$(python3 -c 'import torch,os;print(os.path.dirname(torch.__file__))')/lib
 export LD_LIBRARY_PATH=$TL
-gunzip -c .gpu/bin/lumos.gz > /tmp/bin/lumos && chmod +x /tmp/bin/lumos
+# Through a rename: a script run beside another may unpack while the other's lumos runs ("text file busy").
+gunzip -c .gpu/bin/lumos.gz > /tmp/bin/lumos.$$ && chmod +x /tmp/bin/lumos.$$ && mv -f /tmp/bin/lumos.$$ /tmp/bin/lumos
