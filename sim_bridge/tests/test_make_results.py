@@ -86,3 +86,38 @@ def test_a_sweeps_command_names_its_budgets_and_actions_when_they_are_not_the_pr
     make_results.main(["--results", str(res), "--out", str(out)])
     assert ("sample_efficiency.py run --task rotated-swimmer --actions design --design-criterion snr "
             "--design-budget 512 --rollouts 2 5 --out docs/results/sample_efficiency") in out.read_text()
+
+
+def _polar_run(stem: Path, seed: int, source_rollouts: int, lifted: list[list[float]]) -> None:
+    """A PolarHalfCheetah MLP report and one deploy file per deploy seed (10 episodes of `lifted[d]`)."""
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    stem.with_name(stem.name + ".report.json").write_text(json.dumps({
+        "seed": seed, "source_rollouts": source_rollouts, "target_samples": 85000, "source_samples": 8500 * source_rollouts,
+        "branch_inputs": {"inputs": [11, 12]}, "branch_outputs": {"outputs": None}, "verification": {"relative_rms": 0.02},
+        "holdout_loss": 40.0, "fast_loss": True, "device": "cuda(0)"}))
+    for d, returns in enumerate(lifted):
+        src = [1000.0] * len(returns)
+        stem.with_name(f"{stem.name}.deploy_ds{d}.json").write_text(json.dumps({
+            "ratio_lifted_over_source": sum(returns) / sum(src),
+            "rows": [{"row": "source", "return_mean": 1000.0, "returns": src},
+                     {"row": "lifted", "return_mean": sum(returns) / len(returns), "returns": returns}]}))
+
+
+def test_the_seed_spread_pairs_the_two_source_rollout_arms_seed_by_seed(tmp_path: Path):
+    res = tmp_path / "results"
+    g = res / "mlp" / "gpu_s21"
+    # arm 10: seeds 4 and 5 at 0.9 and 0.8; arm 100: 0.95 and 0.9, so +0.075 on average; one fall (< 500) in arm 10
+    _polar_run(g / "polar-halfcheetah_m1fl_s4", 4, 10, [[900.0] * 10] * 3)
+    _polar_run(g / "polar-halfcheetah_m1fl_s5", 5, 10, [[800.0] * 10] * 2 + [[850.0] * 9 + [350.0]])
+    _polar_run(g / "polar-halfcheetah_m1fl_src100_s4", 4, 100, [[950.0] * 10] * 10)
+    _polar_run(g / "polar-halfcheetah_m1fl_src100_s5", 5, 100, [[900.0] * 10] * 3)
+    out = tmp_path / "RESULTS.md"
+    make_results.main(["--results", str(res), "--out", str(out)])
+    text = out.read_text()
+    assert "## 10. PolarHalfCheetah over many calibration seeds" in text
+    assert "| GPU, fast loss, CUDA | 10 | 5 | 85,000 | 85,000 | [11, 12] / all | 0.02 | 40 | 0.8 / 0.8 / 0.8 | 0.8 | 1 / 30 | - | - |" in text
+    # only the map with ten deploy seeds gets the 100-episode column
+    assert "| 0.95 | 0 / 30 | 0.95 | 0 / 100 |" in text
+    assert "GPU, 10 source rollouts: mean 0.85 over 2 seeds, lowest 0.8, highest 0.9, 1 of 2 at or above 0.9" in text
+    assert "GPU, 100 minus 10 source rollouts on the same 2 seeds: +0.075 (standard error 0.025)" in text
+    assert (res / "plots" / "polar_halfcheetah_seed_spread.png").stat().st_size > 1000
