@@ -54,6 +54,12 @@ def test_lifted_policy_matches_the_source_on_rotated_swimmer(tmp_path):
     assert by["lifted"]["undo"].startswith("linear 8x8")
     assert r["ratio_raw_over_source"] < r["ratio_lifted_over_source"]
     assert r["map_target_samples"] == 500 * 40
+    # the ratio's standard error over the paired episodes, as the report's own returns give it
+    for row, key in (("lifted", "ratio_lifted_over_source"), ("raw", "ratio_raw_over_source")):
+        a, b = by["source"]["returns"], by[row]["returns"]
+        ma, ratio = sum(a) / 4, sum(b) / sum(a)
+        want = (sum((y - ratio * x) ** 2 for x, y in zip(a, b)) / (4 * 3)) ** 0.5 / abs(ma)
+        assert r[key + "_se"] == pytest.approx(want, rel=1e-9, abs=1e-12), (key, r)
 
 
 def test_polite_mode_and_tch_engine_give_the_same_returns_as_spin_native():

@@ -290,6 +290,11 @@ pub struct DeployReport {
     pub ratio_lifted_over_source: Option<f64>,
     /// Mean return of (c) over mean return of (a), when both ran.
     pub ratio_raw_over_source: Option<f64>,
+    /// Standard error of `ratio_lifted_over_source` over the episodes
+    /// ([`paired_ratio_standard_error`]); `None` below 2 paired episodes.
+    pub ratio_lifted_over_source_se: Option<f64>,
+    /// Standard error of `ratio_raw_over_source`, the same way.
+    pub ratio_raw_over_source_se: Option<f64>,
     /// Why a requested row was skipped.
     pub skipped: Vec<String>,
     /// The drift monitor of the lifted row (with `--drift` only).
@@ -532,6 +537,11 @@ pub fn deploy(project: &Project, cfg: &DeployConfig) -> Result<DeployReport, Dep
         (Some(b), Some(a)) if a != 0.0 => Some(b / a),
         _ => None,
     };
+    let returns = |n: &str| rows.iter().find(|r| r.row == n).map(|r| r.returns.as_slice());
+    let ratio_se = |b: &str| match (returns("source"), returns(b)) {
+        (Some(a), Some(b)) => paired_ratio_standard_error(a, b),
+        _ => None,
+    };
     Ok(DeployReport {
         task: task.label.clone(),
         source: task.source.clone(),
@@ -546,10 +556,35 @@ pub fn deploy(project: &Project, cfg: &DeployConfig) -> Result<DeployReport, Dep
         engine: cfg.engine,
         ratio_lifted_over_source: ratio(find("lifted")),
         ratio_raw_over_source: ratio(find("raw")),
+        ratio_lifted_over_source_se: ratio_se("lifted"),
+        ratio_raw_over_source_se: ratio_se("raw"),
         rows,
         skipped,
         drift: drift_report,
     })
+}
+
+/// Standard error of the ratio of mean returns `mean(b) / mean(a)` over paired episodes:
+/// every row runs the same initial states in the same (episode, world) order, so episode
+/// i of `a` and of `b` start alike. By the delta method it is the standard error of the
+/// mean of `b_i - R a_i` divided by `mean(a)`, R the ratio. Pairing is why it is small
+/// when one initial state is hard for both rows (the source policy's own falls), and why
+/// a fall of the lifted row alone widens it. `None` when the rows differ in length, have
+/// fewer than 2 episodes, or `mean(a)` is 0. Why it is reported: one 10-episode ratio of
+/// PolarHalfCheetah moves by 0.07 between deploy seeds (docs/DECISIONS.md, session 21).
+pub fn paired_ratio_standard_error(a: &[f64], b: &[f64]) -> Option<f64> {
+    let n = a.len();
+    if n < 2 || b.len() != n {
+        return None;
+    }
+    let mean_a = a.iter().sum::<f64>() / n as f64;
+    if mean_a == 0.0 {
+        return None;
+    }
+    let r = b.iter().sum::<f64>() / n as f64 / mean_a;
+    // The residuals' mean is 0 by the choice of r.
+    let ss: f64 = a.iter().zip(b).map(|(a, b)| (b - r * a).powi(2)).sum();
+    Some((ss / (n * (n - 1)) as f64).sqrt() / mean_a.abs())
 }
 
 /// What the drift monitor does in a row: collect the reference (source row), check
@@ -732,4 +767,33 @@ fn run_row(session: &mut Session, ports: &Ports, policy: &mut PolicyProc, job: u
         whole_loop: LatencySummary::from_ns(&whole),
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::paired_ratio_standard_error as se;
+
+    #[test]
+    fn the_ratio_standard_error_is_the_delta_method_on_paired_episodes() {
+        // R = 0.7; residuals b - R a = +20, -20: sqrt(800 / (2 * 1)) / 100 = 0.2.
+        assert!((se(&[100.0, 100.0], &[90.0, 50.0]).unwrap() - 0.2).abs() < 1e-12);
+        // A lifted row proportional to the source, hard initial states included, has no spread.
+        assert!(se(&[100.0, 50.0, 80.0], &[80.0, 40.0, 64.0]).unwrap() < 1e-12);
+        // One fall of the lifted row alone widens it; a fall both rows share does not.
+        let shared = se(&[1000.0, 1000.0, 300.0, 1000.0], &[950.0, 960.0, 290.0, 940.0]).unwrap();
+        let alone = se(&[1000.0, 1000.0, 1000.0, 1000.0], &[950.0, 960.0, 290.0, 940.0]).unwrap();
+        assert!(shared < 0.02 && alone > 0.15, "{shared} {alone}");
+        // Scale-free: both rows times 7 give the same error.
+        let a = [10.0, 12.0, 9.0];
+        let b = [8.0, 11.0, 4.0];
+        let s7 = se(&a.map(|x| 7.0 * x), &b.map(|x| 7.0 * x)).unwrap();
+        assert!((se(&a, &b).unwrap() - s7).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_ratio_standard_error_needs_two_paired_episodes_and_a_nonzero_source() {
+        assert_eq!(se(&[1.0], &[1.0]), None);
+        assert_eq!(se(&[1.0, 2.0], &[1.0]), None);
+        assert_eq!(se(&[1.0, -1.0], &[1.0, 2.0]), None);
+    }
 }

@@ -102,11 +102,12 @@ pub fn print_table(r: &DeployReport) {
     for row in &r.rows {
         println!("{:<8} {:<44} {:>10.1} {:>9.1} {:>5}", row.row, row.label, row.return_mean, row.return_std, row.episodes);
     }
+    let se = |s: Option<f64>| s.map(|s| format!(" ± {s:.3} (standard error over the paired episodes)")).unwrap_or_default();
     if let Some(x) = r.ratio_lifted_over_source {
-        println!("ratio lifted/source {x:.3}");
+        println!("ratio lifted/source {x:.3}{}", se(r.ratio_lifted_over_source_se));
     }
     if let Some(x) = r.ratio_raw_over_source {
-        println!("ratio raw/source    {x:.3}");
+        println!("ratio raw/source    {x:.3}{}", se(r.ratio_raw_over_source_se));
     }
     for s in &r.skipped {
         println!("skipped {s}");
