@@ -16,6 +16,13 @@ import make_results  # noqa: E402
 import sample_efficiency as se  # noqa: E402
 
 
+def render(res: Path, tmp_path: Path) -> str:
+    """RESULTS.md as make_results writes it from the results folder `res`."""
+    out = tmp_path / "RESULTS.md"
+    make_results.main(["--results", str(res), "--out", str(out)])
+    return out.read_text()
+
+
 def test_results_from_a_synthetic_results_dir(tmp_path: Path):
     res = tmp_path / "results"
     task_dir = res / "sample_efficiency" / "rotated-swimmer"
@@ -34,9 +41,7 @@ def test_results_from_a_synthetic_results_dir(tmp_path: Path):
         "points": [{"steps": k * 1000, "return_mean": r} for k, r in enumerate([0.0, 100.0, 200.0, 250.0])]}))
     se.main(["summarize", "--lumos", str(res / "sample_efficiency"), "--scratch", str(res / "sample_efficiency" / "scratch"),
              "--out", str(res / "sample_efficiency" / "summary.json")])
-    out = tmp_path / "RESULTS.md"
-    make_results.main(["--results", str(res), "--out", str(out)])
-    text = out.read_text()
+    text = render(res, tmp_path)
     # the sample-efficiency row: LUMOS reaches at 200 (350.5 >= 342), PPO never within 3000 steps
     assert "| rotated-swimmer | lin | 360 | 342 | 200 | 1 | >3,000 |" in text
     assert ">15x" in text and "| 20 | 1 | 123.4 |" in text
@@ -57,9 +62,7 @@ def test_a_twin_sweep_gets_its_own_row_and_shares_the_plot(tmp_path: Path):
             "commands": {"calibrate": f"lumos calibrate --ridge {ridge}", "deploy": "lumos deploy --y"},
             "machine": {"cpu": "TestCPU", "cores": 2, "load_avg_1m": 1.0}}))
         se.main(["summarize", "--lumos", str(res / sub), "--out", str(res / sub / "summary.json")])
-    out = tmp_path / "RESULTS.md"
-    make_results.main(["--results", str(res), "--out", str(out)])
-    text = out.read_text()
+    text = render(res, tmp_path)
     # plain least squares misses the bar (300 < 342), the twin reaches it at 200
     assert "| rotated-swimmer | lin | 360 | 342 | >200 |" in text
     assert "| rotated-swimmer | lin, ridge twin | 360 | 342 | 200 |" in text
@@ -82,10 +85,8 @@ def test_a_sweeps_command_names_its_budgets_and_actions_when_they_are_not_the_pr
             "commands": {"calibrate": "lumos calibrate --x", "deploy": "lumos deploy --y"},
             "machine": {"cpu": "TestCPU", "cores": 2, "load_avg_1m": 1.0}}))
     se.main(["summarize", "--lumos", str(res / "sample_efficiency"), "--out", str(res / "sample_efficiency" / "summary.json")])
-    out = tmp_path / "RESULTS.md"
-    make_results.main(["--results", str(res), "--out", str(out)])
     assert ("sample_efficiency.py run --task rotated-swimmer --actions design --design-criterion snr "
-            "--design-budget 512 --rollouts 2 5 --out docs/results/sample_efficiency") in out.read_text()
+            "--design-budget 512 --rollouts 2 5 --out docs/results/sample_efficiency") in render(res, tmp_path)
 
 
 def _polar_run(stem: Path, seed: int, source_rollouts: int, lifted: list[list[float]]) -> None:
@@ -111,9 +112,7 @@ def test_the_seed_spread_pairs_the_two_source_rollout_arms_seed_by_seed(tmp_path
     _polar_run(g / "polar-halfcheetah_m1fl_s5", 5, 10, [[800.0] * 10] * 2 + [[850.0] * 9 + [350.0]])
     _polar_run(g / "polar-halfcheetah_m1fl_src100_s4", 4, 100, [[950.0] * 10] * 10)
     _polar_run(g / "polar-halfcheetah_m1fl_src100_s5", 5, 100, [[900.0] * 10] * 3)
-    out = tmp_path / "RESULTS.md"
-    make_results.main(["--results", str(res), "--out", str(out)])
-    text = out.read_text()
+    text = render(res, tmp_path)
     assert "## 10. PolarHalfCheetah over many calibration seeds" in text
     assert "| GPU, fast loss, CUDA | 10 | 5 | 85,000 | 85,000 | [11, 12] / all | 0.02 | 40 | 0.8 / 0.8 / 0.8 | 0.8 | 1 / 30 | - | - |" in text
     # only the map with ten deploy seeds gets the 100-episode column
