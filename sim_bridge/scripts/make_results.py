@@ -480,7 +480,7 @@ def lumos_polar(doc: Doc) -> None:
     if not reports:
         doc.missing("mlp/branch_s12/polar-halfcheetah_<TAG>_s<S>.report.json", "bash docs/results/mlp/branch_s12/run.sh TAG SEEDS FLAGS")
         return
-    rows, by_tag = [], {}
+    rows, by_tag, by_tag100 = [], {}, {}
     # The session-5 maps (all inputs), redeployed on the same three deploy seeds.
     base = doc.results / "mlp" / "ensemble_s5"
     before = [str(base / f"polar-halfcheetah_ens5_s{k}.report.json") for k in range(3)]
@@ -494,6 +494,7 @@ def lumos_polar(doc: Doc) -> None:
         ds = [json.loads(p.read_text()) for p in deps]
         ratios = [x["ratio_lifted_over_source"] for x in ds]
         low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in ds for v in x["rows"][1]["returns"])
+        more = deploy_means(stem, range(3, 10))  # deploy seeds 3-9 where they were run (session 21)
         tag = Path(stem).name[len("polar-halfcheetah_"):].rsplit("_s", 1)[0]
         if f in before:
             tag = "session 5 (all inputs)"
@@ -504,12 +505,21 @@ def lumos_polar(doc: Doc) -> None:
         outputs = outputs.get("outputs") if isinstance(outputs, dict) else outputs
         rows.append([tag, flags, str(r["seed"]), f"{r['target_samples']:,}", "all" if inputs is None else str(inputs),
                      "all" if outputs is None else str(outputs),
-                     fmt(r["verification"]["relative_rms"]), " / ".join(fmt(x) for x in ratios), fmt(sum(ratios) / 3), f"{low} / 30"])
+                     fmt(r["verification"]["relative_rms"]), " / ".join(fmt(x) for x in ratios), fmt(sum(ratios) / 3), f"{low} / 30",
+                     "-" if more is None else fmt((sum(ratios) + sum(more[0])) / 10),
+                     "-" if more is None else f"{low + more[1]} / 100"])
         by_tag.setdefault(tag, []).append(sum(ratios) / 3)
+        if more is not None:
+            by_tag100.setdefault(tag, []).append((sum(ratios) + sum(more[0])) / 10)
     doc.add(table(["run", "sequences x rollouts", "seed", "target samples", "branch inputs", "branch outputs", "verification rel. RMS",
-                   "(b)/(a) at deploy seeds 0 / 1 / 2", "mean", "episodes below half the source"], rows))
+                   "(b)/(a) at deploy seeds 0 / 1 / 2", "mean", "episodes below half the source",
+                   "mean over deploy seeds 0-9 (100 episodes)", "below half, 100 episodes"], rows))
     doc.add("Per run, the mean over seeds of the per-seed means: "
             + "; ".join(f"{t} {fmt(sum(v) / len(v))} ({len(v)} seed{'s' * (len(v) > 1)}, lowest {fmt(min(v))})" for t, v in by_tag.items()) + ".")
+    if by_tag100:
+        doc.add("The same on 100 episodes (deploy seeds 3-9 added in session 21 with `DEPLOY_SEEDS=\"3 4 5 6 7 8 9\" bash "
+                "docs/results/mlp/deploy_seeds.sh polar-halfcheetah STEM`, for the maps that have them): "
+                + "; ".join(f"{t} {fmt(sum(v) / len(v))} (lowest {fmt(min(v))})" for t, v in by_tag100.items()) + ".")
     doc.add("Files `docs/results/mlp/branch_s12/polar-halfcheetah_<run>_s<S>.{report,deploy_ds0,deploy_ds1,deploy_ds2}.json` and `.map.json.gz` (gzip, see DECISIONS.md session 19). "
             "Command: `bash docs/results/mlp/branch_s12/run.sh auto \"0 1 2\" --branch-inputs auto` (and `auto_debias ... "
             "--branch-inputs auto --debias`; `auto_debias_1000x5 ... --sequences 1000 --rollouts 5 --branch-inputs auto --debias`): "

@@ -184,6 +184,7 @@ def run(ns: argparse.Namespace) -> None:
                 "source_return": rows["source"]["return_mean"], "source_returns": rows["source"]["returns"],
                 "lifted_return": rows["lifted"]["return_mean"], "lifted_returns": rows["lifted"]["returns"],
                 "ratio": d.get("ratio_lifted_over_source"),
+                "ratio_se": d.get("ratio_lifted_over_source_se"),  # over the paired episodes (lumos deploy)
                 "deploy_seed": ns.deploy_seed, "episodes": ns.episodes,
                 "commands": {"calibrate": shlex.join(["lumos", *cal[1:]]).replace(str(maps), "$MAPS"),
                              "deploy": shlex.join(["lumos", *dep[1:]]).replace(str(maps), "$MAPS")},
@@ -195,7 +196,7 @@ def run(ns: argparse.Namespace) -> None:
                 die(f"calibrate reported {rec['target_samples']} target samples, expected {samples}")
             write_json_atomic(rec_path, rec)
             print(f"{ns.task} {samples:>8d} samples seed {seed}: lifted {rec['lifted_return']:9.1f} / source "
-                  f"{rec['source_return']:9.1f} = {rec['ratio']:.3f}  (err {report.get('undo_error_max')})"
+                  f"{rec['source_return']:9.1f} = {rec['ratio']:.3f} ± {rec['ratio_se'] or 0:.3f}  (err {report.get('undo_error_max')})"
                   f"  [{t_cal:.0f} s + {t_dep:.0f} s]", flush=True)
 
 

@@ -88,6 +88,9 @@ def test_one_real_budget_writes_a_record_and_skips_it_next_time(tmp_path: Path, 
     assert r["target_samples"] == 40 and r["rollouts"] == 2 and r["horizon"] == 20
     assert len(r["source_returns"]) == 2 and len(r["lifted_returns"]) == 2
     assert r["ratio"] == pytest.approx(r["lifted_return"] / r["source_return"], rel=1e-6)
+    a, b = r["source_returns"], r["lifted_returns"]
+    resid = [y - r["ratio"] * x for x, y in zip(a, b)]
+    assert r["ratio_se"] == pytest.approx((sum(e * e for e in resid) / 2) ** 0.5 / r["source_return"], rel=1e-6, abs=1e-9)
     assert "--rollouts 2" in r["commands"]["calibrate"] and "$MAPS" in r["commands"]["deploy"]
     se.main(argv)
     assert "exists, skipped" in capsys.readouterr().out
