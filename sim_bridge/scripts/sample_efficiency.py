@@ -196,7 +196,8 @@ def run(ns: argparse.Namespace) -> None:
                 die(f"calibrate reported {rec['target_samples']} target samples, expected {samples}")
             write_json_atomic(rec_path, rec)
             print(f"{ns.task} {samples:>8d} samples seed {seed}: lifted {rec['lifted_return']:9.1f} / source "
-                  f"{rec['source_return']:9.1f} = {rec['ratio']:.3f} ± {rec['ratio_se'] or 0:.3f}  (err {report.get('undo_error_max')})"
+                  f"{rec['source_return']:9.1f} = {rec['ratio']:.3f}"
+                  + (f" ± {rec['ratio_se']:.3f}" if rec["ratio_se"] is not None else "") + f"  (err {report.get('undo_error_max')})"
                   f"  [{t_cal:.0f} s + {t_dep:.0f} s]", flush=True)
 
 
