@@ -491,9 +491,7 @@ def lumos_polar(doc: Doc) -> None:
         if not all(p.exists() for p in deps):
             continue
         r = json.loads(Path(f).read_text())
-        ds = [json.loads(p.read_text()) for p in deps]
-        ratios = [x["ratio_lifted_over_source"] for x in ds]
-        low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in ds for v in x["rows"][1]["returns"])
+        ratios, low = deploy_scores([json.loads(p.read_text()) for p in deps])
         more = deploy_means(stem, range(3, 10))  # deploy seeds 3-9 where they were run (session 21)
         tag = Path(stem).name[len("polar-halfcheetah_"):].rsplit("_s", 1)[0]
         if f in before:
@@ -541,16 +539,24 @@ def lumos_polar(doc: Doc) -> None:
             "(payload `.gpu/` as the script's header says), deployed there with the same `lumos deploy` command.")
 
 
-def deploy_means(stem: str, seeds: range = range(3)) -> tuple[list[float], int] | None:
-    """(b)/(a) of a map at each deploy seed, STEM.deploy_ds<D>.json for D in seeds (10 episodes each), and its
-    episodes below half the source; None while one is missing."""
-    paths = [Path(f"{stem}.deploy_ds{k}.json") for k in seeds]
+def read_deploys(paths: list[Path]) -> list[dict] | None:
+    """The `lumos deploy --json` outputs at `paths`; None while one is missing or empty."""
     if not all(p.exists() and p.stat().st_size > 0 for p in paths):
         return None
-    ds = [json.loads(p.read_text()) for p in paths]
+    return [json.loads(p.read_text()) for p in paths]
+
+
+def deploy_scores(ds: list[dict]) -> tuple[list[float], int]:
+    """(b)/(a) of each deploy and the lifted episodes below half the source's mean return, summed over them."""
     ratios = [x["ratio_lifted_over_source"] for x in ds]
     low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in ds for v in x["rows"][1]["returns"])
     return ratios, low
+
+
+def deploy_means(stem: str, seeds: range = range(3)) -> tuple[list[float], int] | None:
+    """`deploy_scores` of a map's STEM.deploy_ds<D>.json for D in seeds (10 episodes each); None while one is missing."""
+    ds = read_deploys([Path(f"{stem}.deploy_ds{k}.json") for k in seeds])
+    return None if ds is None else deploy_scores(ds)
 
 
 def polar_seed_spread(doc: Doc) -> None:
@@ -558,12 +564,14 @@ def polar_seed_spread(doc: Doc) -> None:
     mlp = doc.results / "mlp"
     # arm -> (machine, [(seed, stem)]): the session-13 recipe with the paper's 10 source rollouts per sequence,
     # and the same with 100 (free samples), on the VM (exact loss) and on the GPU machine (fast loss, CUDA).
+    def seeded(tag: str) -> list[tuple[int, str]]:
+        """(seed, stem) of the session-21 device runs polar-halfcheetah_<tag>_s<S>."""
+        return [(int(f.rsplit("_s", 1)[1].split(".")[0]), f[: -len(".report.json")])
+                for f in glob.glob(str(mlp / "gpu_s21" / f"polar-halfcheetah_{tag}_s[0-9]*.report.json"))]
+
     arms = {
-        ("GPU", 10): [(3, mlp / "gpu_s20" / "polar-halfcheetah_auto_out_m1_gpu_s3")]
-        + [(int(f.rsplit("_s", 1)[1].split(".")[0]), f[: -len(".report.json")])
-           for f in glob.glob(str(mlp / "gpu_s21" / "polar-halfcheetah_m1fl_s[0-9]*.report.json"))],
-        ("GPU", 100): [(int(f.rsplit("_s", 1)[1].split(".")[0]), f[: -len(".report.json")])
-                       for f in glob.glob(str(mlp / "gpu_s21" / "polar-halfcheetah_m1fl_src100_s[0-9]*.report.json"))],
+        ("GPU", 10): [(3, mlp / "gpu_s20" / "polar-halfcheetah_auto_out_m1_gpu_s3")] + seeded("m1fl"),
+        ("GPU", 100): seeded("m1fl_src100"),
         ("VM", 10): [(k, mlp / "weights_s13" / f"polar-halfcheetah_auto_out_m1_s{k}") for k in range(3)],
         ("VM", 100): [(k, mlp / "source100_s21" / f"polar-halfcheetah_auto_out_m1_src100_s{k}") for k in range(3)],
     }
@@ -572,11 +580,15 @@ def polar_seed_spread(doc: Doc) -> None:
     rows = []
     for (machine, src), runs in arms.items():
         for seed, stem in sorted((k, str(f)) for k, f in runs):
-            got = deploy_means(stem) if Path(f"{stem}.report.json").exists() else None
-            if got is None:
+            if not Path(f"{stem}.report.json").exists():
                 continue
-            ratios, low = got
-            more = deploy_means(stem, range(10))  # deploy seeds 0-9: 100 episodes
+            # deploy seeds 0-9 (100 episodes) where they were run; their first three are the 30-episode score
+            ds10 = read_deploys([Path(f"{stem}.deploy_ds{k}.json") for k in range(10)])
+            ds = ds10[:3] if ds10 else read_deploys([Path(f"{stem}.deploy_ds{k}.json") for k in range(3)])
+            if ds is None:
+                continue
+            ratios, low = deploy_scores(ds)
+            more = None if ds10 is None else deploy_scores(ds10)
             r = json.loads(Path(f"{stem}.report.json").read_text())
             bi = (r.get("branch_inputs") or {}).get("inputs")
             bo = (r.get("branch_outputs") or {}).get("outputs")
@@ -614,12 +626,13 @@ def polar_seed_spread(doc: Doc) -> None:
         if lines:
             doc.add(f"Per arm, each map scored on {episodes} episodes: " + "; ".join(lines) + ".")
     fig, ax = plt.subplots(figsize=(6, 3))
-    for i, ((machine, src), by_seed) in enumerate((means100 or means).items()):
+    shown = means100 or means
+    for i, ((machine, src), by_seed) in enumerate(shown.items()):
         v = list(by_seed.values())
         ax.scatter([i] * len(v), v, alpha=0.7)
         ax.hlines(sum(v) / len(v), i - 0.25, i + 0.25, colors="k")
     ax.axhline(0.9, ls="--", c="grey", lw=1)
-    ax.set_xticks(range(len(means100 or means)), [f"{m}, {s} src" for m, s in (means100 or means)])
+    ax.set_xticks(range(len(shown)), [f"{m}, {s} src" for m, s in shown])
     ax.set_ylabel(f"(b)/(a), {100 if means100 else 30} episodes")
     ax.set_title("PolarHalfCheetah LUMOS, 85,000 target samples: one point per calibration seed")
     doc.figure(fig, "polar_halfcheetah_seed_spread.png", "PolarHalfCheetah per-seed return ratios")
@@ -648,14 +661,12 @@ def polar_ant(doc: Doc) -> None:
     by_run: dict[str, list[float]] = {}  # run -> each seed's mean ratio
     for f in reports:
         stem = f[: -len(".report.json")]
-        deps = [Path(f"{stem}.deploy_ds{k}.json") for k in range(3)]
-        if not all(p.exists() and p.stat().st_size > 0 for p in deps):
+        ds = read_deploys([Path(f"{stem}.deploy_ds{k}.json") for k in range(3)])
+        if ds is None:
             continue
         r = json.loads(Path(f).read_text())
-        ds = [json.loads(p.read_text()) for p in deps]
-        ratios = [x["ratio_lifted_over_source"] for x in ds]
+        ratios, low = deploy_scores(ds)
         raw = [x["rows"][2]["return_mean"] / x["rows"][0]["return_mean"] for x in ds]
-        low = sum(v < 0.5 * x["rows"][0]["return_mean"] for x in ds for v in x["rows"][1]["returns"])
         tag = Path(stem).name[len("polar-ant_"):].rsplit("_s", 1)[0]
         if r["method"] == "lin":
             ridge = f"ridge from the twin: {fmt(r['ridge'])}" if r.get("twin") else f"ridge {fmt(r['ridge'])}"

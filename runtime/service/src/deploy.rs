@@ -532,16 +532,12 @@ pub fn deploy(project: &Project, cfg: &DeployConfig) -> Result<DeployReport, Dep
     drop(policy);
     drop(session);
 
-    let find = |n: &str| rows.iter().find(|r| r.row == n).map(|r| r.return_mean);
-    let ratio = |b: Option<f64>| match (b, find("source")) {
-        (Some(b), Some(a)) if a != 0.0 => Some(b / a),
-        _ => None,
+    let row = |n: &str| rows.iter().find(|r| r.row == n);
+    let ratio = |b: &str| {
+        let (a, b) = (row("source")?.return_mean, row(b)?.return_mean);
+        (a != 0.0).then(|| b / a)
     };
-    let returns = |n: &str| rows.iter().find(|r| r.row == n).map(|r| r.returns.as_slice());
-    let ratio_se = |b: &str| match (returns("source"), returns(b)) {
-        (Some(a), Some(b)) => paired_ratio_standard_error(a, b),
-        _ => None,
-    };
+    let ratio_se = |b: &str| paired_ratio_standard_error(&row("source")?.returns, &row(b)?.returns);
     Ok(DeployReport {
         task: task.label.clone(),
         source: task.source.clone(),
@@ -554,8 +550,8 @@ pub fn deploy(project: &Project, cfg: &DeployConfig) -> Result<DeployReport, Dep
         wait: cfg.wait,
         pinned: pin,
         engine: cfg.engine,
-        ratio_lifted_over_source: ratio(find("lifted")),
-        ratio_raw_over_source: ratio(find("raw")),
+        ratio_lifted_over_source: ratio("lifted"),
+        ratio_raw_over_source: ratio("raw"),
         ratio_lifted_over_source_se: ratio_se("lifted"),
         ratio_raw_over_source_se: ratio_se("raw"),
         rows,
