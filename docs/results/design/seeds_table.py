@@ -1,0 +1,170 @@
+"""Tables of run_design_seeds.sh: designed against random sequences over many calibration seeds.
+
+usage: python3 docs/results/design/seeds_table.py OUT [--bar 0.95] [--boot 10000] [--json FILE]
+
+Each map's ratio is mean(lifted) / mean(source) over the same deploy episodes (OUT/source.deploy.json
+holds the source row, run once on the same initial states), with the paired delta-method standard
+error that `lumos deploy` reports. Per budget: the mean over calibration seeds and its standard
+error, how many seeds reach the bar, and the paired difference design - random on the seeds both
+have. Samples to the bar follow the sample-efficiency rule (the first budget whose mean over seeds
+reaches bar x source); a bootstrap over calibration seeds (resampled jointly for both choices, so
+the comparison stays paired) gives how often the design crosses with at least 2x fewer target
+samples than random. A choice that never crosses on the grid counts as crossing beyond it.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import math
+import os
+import random
+import re
+import statistics
+import sys
+
+NAME = re.compile(r"^(?P<name>.+)-r(?P<r>\d+)-s(?P<seed>\d+)\.deploy\.json$")
+
+
+def mean(xs):
+    return sum(xs) / len(xs)
+
+
+def paired_ratio(lifted, source):
+    """Ratio of means and its delta-method standard error on paired episodes."""
+    n = len(source)
+    if len(lifted) != n:
+        raise SystemExit(f"error: {n} source episodes but {len(lifted)} lifted ones")
+    r = mean(lifted) / mean(source)
+    d = [l - r * s for l, s in zip(lifted, source)]
+    se = statistics.stdev(d) / math.sqrt(n) / abs(mean(source)) if n > 1 else float("nan")
+    return r, se
+
+
+def load(out):
+    src_path = os.path.join(out, "source.deploy.json")
+    try:
+        src = json.load(open(src_path))
+    except (OSError, json.JSONDecodeError) as e:
+        raise SystemExit(f"error: {src_path}: {e}")
+    source = [row for row in src["rows"] if row["row"] == "source"][0]["returns"]
+    runs = {}
+    for path in sorted(glob.glob(os.path.join(out, "*.deploy.json"))):
+        m = NAME.match(os.path.basename(path))
+        if not m:
+            continue
+        d = json.load(open(path))
+        lifted = [row for row in d["rows"] if row["row"] == "lifted"][0]["returns"]
+        c = json.load(open(path.replace(".deploy.json", ".calibrate.json")))
+        r, se = paired_ratio(lifted, source)
+        runs[(m["name"], int(m["r"]), int(m["seed"]))] = {
+            "ratio": r, "se": se, "target_samples": c["target_samples"],
+            "error": c["undo_error_max"], "episodes": len(lifted)}
+    return source, runs
+
+
+def crossing(curve, budgets, bar):
+    """First budget whose mean reaches the bar, or None."""
+    for b in budgets:
+        if b in curve and curve[b] >= bar:
+            return b
+    return None
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("out")
+    ap.add_argument("--bar", type=float, default=0.95)
+    ap.add_argument("--boot", type=int, default=10000)
+    ap.add_argument("--json")
+    a = ap.parse_args()
+    source, runs = load(a.out)
+    names = sorted({k[0] for k in runs})
+    design = [n for n in names if n.startswith("design")]
+    rand = [n for n in names if n.startswith("random")]
+    if len(design) != 1 or len(rand) != 1:
+        raise SystemExit(f"error: {a.out}: expected one design and one random name, got {names}")
+    dn, rn = design[0], rand[0]
+    samples = {}
+    for (n, r, s), v in runs.items():
+        samples[r] = v["target_samples"]
+    budgets = sorted(samples, key=lambda r: samples[r])
+    seeds = sorted({k[2] for k in runs})
+    print(f"{a.out}: {len(runs)} maps, {len(source)} deploy episodes each, source return "
+          f"{mean(source):.1f}, calibration seeds {seeds[0]}-{seeds[-1]}\n")
+    print(f"| target samples | {dn}: mean ± se (seeds) | ≥ {a.bar} | median ‖Û−U*‖ | "
+          f"{rn}: mean ± se (seeds) | ≥ {a.bar} | median ‖Û−U*‖ | design − random (paired seeds) |")
+    print("|---|---|---|---|---|---|---|---|")
+    summary = {"out": a.out, "bar": a.bar, "episodes": len(source), "source_return": mean(source),
+               "budgets": []}
+    curves = {dn: {}, rn: {}}
+    for r in budgets:
+        cells = []
+        row = {"rollouts": r, "target_samples": samples[r]}
+        for n in (dn, rn):
+            vs = [runs[(n, r, s)] for s in seeds if (n, r, s) in runs]
+            if not vs:
+                cells += ["not run", "", ""]
+                continue
+            rs = [v["ratio"] for v in vs]
+            m = mean(rs)
+            se = statistics.stdev(rs) / math.sqrt(len(rs)) if len(rs) > 1 else float("nan")
+            curves[n][r] = m
+            cells += [f"{m:.3f} ± {se:.3f} ({len(rs)})", f"{sum(x >= a.bar for x in rs)} of {len(rs)}",
+                      f"{statistics.median(v['error'] for v in vs):.3g}"]
+            row[n] = {"mean": m, "se": se, "seeds": len(rs), "at_bar": sum(x >= a.bar for x in rs),
+                      "ratios": rs, "median_error": statistics.median(v["error"] for v in vs)}
+        both = [s for s in seeds if (dn, r, s) in runs and (rn, r, s) in runs]
+        if len(both) > 1:
+            d = [runs[(dn, r, s)]["ratio"] - runs[(rn, r, s)]["ratio"] for s in both]
+            cells.append(f"{mean(d):+.3f} ± {statistics.stdev(d) / math.sqrt(len(d)):.3f} ({len(d)})")
+            row["difference"] = {"mean": mean(d), "se": statistics.stdev(d) / math.sqrt(len(d)),
+                                 "seeds": len(d)}
+        else:
+            cells.append("")
+        print(f"| {samples[r]:,} | " + " | ".join(cells) + " |")
+        summary["budgets"].append(row)
+
+    def fmt(b):
+        return f"{samples[b]:,}" if b is not None else f">{samples[budgets[-1]]:,}"
+
+    cd, cr = crossing(curves[dn], budgets, a.bar), crossing(curves[rn], budgets, a.bar)
+    print(f"\nSamples to {a.bar:.0%} of the source return (mean over seeds): {dn} {fmt(cd)}, "
+          f"{rn} {fmt(cr)}")
+    # Bootstrap over calibration seeds, paired: a resample draws seeds, both curves use the same ones.
+    rng = random.Random(0)
+    full = [s for s in seeds if all((n, r, s) in runs for n in (dn, rn) for r in budgets
+                                    if any((n, r, t) in runs for t in seeds))]
+    factors = []
+    for _ in range(a.boot if len(full) > 1 else 0):
+        pick = [rng.choice(full) for _ in full]
+        cur = {}
+        for n in (dn, rn):
+            cur[n] = {r: mean([runs[(n, r, s)]["ratio"] for s in pick]) for r in budgets
+                      if (n, r, full[0]) in runs}
+        bd, br = crossing(cur[dn], budgets, a.bar), crossing(cur[rn], budgets, a.bar)
+        if bd is None:
+            factors.append(0.0 if br is not None else float("nan"))
+        elif br is None:
+            factors.append(float("inf"))
+        else:
+            factors.append(samples[br] / samples[bd])
+    if factors:
+        known = [f for f in factors if not math.isnan(f)]
+        share2 = sum(f >= 2 for f in known) / len(factors)
+        share1 = sum(f > 1 for f in known) / len(factors)
+        neither = sum(math.isnan(f) for f in factors) / len(factors)
+        med = statistics.median(known) if known else float("nan")
+        print(f"Bootstrap over the {len(full)} seeds with every budget ({len(factors)} resamples): the "
+              f"design needs ≥ 2x fewer target samples in {share2:.0%}, fewer in {share1:.0%}, neither "
+              f"crosses in {neither:.0%}; median factor {med:g} (inf: random never crosses on the grid)")
+        summary["bootstrap"] = {"seeds": full, "resamples": len(factors), "share_ge_2x": share2,
+                                "share_fewer": share1, "share_neither": neither, "median_factor": med}
+    summary["crossing"] = {dn: samples[cd] if cd else None, rn: samples[cr] if cr else None}
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(summary, f, indent=1, allow_nan=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
