@@ -24,6 +24,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402,F401
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -713,6 +714,72 @@ def polar_ant(doc: Doc) -> None:
             "(payload `.gpu/` as the script's header says), deployed there with the same `lumos deploy` command.")
 
 
+def design_seeds(doc: Doc) -> None:
+    doc.add("## 11. Designed against the paper's action sequences over 16 calibration seeds (issue 9)")
+    files = sorted(glob.glob(str(doc.results / "design_seeds" / "*" / "summary.json")))
+    if not files:
+        doc.missing("design_seeds/<task>/summary.json", "bash docs/results/design/run_design_seeds.sh TASK H SEQ "
+                    "\"DESIGN R\" \"RANDOM R\" \"SEEDS\" docs/results/design_seeds/TASK, then python3 "
+                    "docs/results/design/seeds_table.py docs/results/design_seeds/TASK --json .../summary.json")
+        return
+    doc.add("LUMOS-LIN with `--weights noise` at each budget; the rows differ only in the action sequences: "
+            "`--actions design --design-criterion snr --design-budget 2048` (searched on the source only), "
+            "`--actions random` and `--actions source` (the paper's two choices). Every map is deployed on the same 100 "
+            "episodes (10 worlds, deploy seed 0); a map's ratio is its lifted return over π_S's on the source on those "
+            "initial states. A cell is the mean over calibration seeds ± its standard error, with how many seeds reach "
+            "95 %. Samples to 95 %: the first budget whose mean reaches 0.95; the bootstrap resamples calibration "
+            "seeds (every choice on the same resample) and counts how often the design needs at least 2x fewer "
+            "target samples than the better paper choice.")
+    fig, axes = plt.subplots(1, len(files), figsize=(5.2 * len(files), 3.4), squeeze=False)
+    for ax, f in zip(axes[0], files):
+        s = json.loads(Path(f).read_text())
+        task = Path(f).parent.name
+        names = [n for n in s["crossing"]]
+        rows = []
+        for b in s["budgets"]:
+            row = [f"{b['target_samples']:,}"]
+            for n in names:
+                c = b.get(n)
+                row += ([f"{c['mean']:.3f} ± {c['se']:.3f} ({c['at_bar']} of {c['seeds']})", fmt(c["median_error"])]
+                        if c else ["not run", ""])
+            row += [f"{b[k]['mean']:+.3f} ± {b[k]['se']:.3f}" if k in b else "" for k in
+                    (f"difference_{n}" for n in names[1:])]
+            rows.append(row)
+        doc.add(f"### {task}")
+        head = ["target samples"]
+        for n in names:
+            head += [f"{n} (≥ 0.95)", "median ‖Û−U*‖"]
+        head += [f"design − {n}" for n in names[1:]]
+        doc.add(table(head, rows))
+        cross = ", ".join(f"{n} {v:,}" if v else f"{n} not on the grid" for n, v in s["crossing"].items())
+        bs = s.get("bootstrap")
+        doc.add(f"Samples to 95 % of the source return: {cross}." + (
+            f" Bootstrap over {len(bs['seeds'])} calibration seeds ({bs['resamples']} resamples): the design needs ≥ 2x "
+            f"fewer target samples than the better paper choice in {bs['share_ge_2x']:.0%} of them, fewer in "
+            f"{bs['share_fewer']:.0%}." if bs else ""))
+        for k, n in enumerate(names):
+            pts = [(b["target_samples"], b[n]) for b in s["budgets"] if n in b]
+            ax.errorbar([x for x, _ in pts], [c["mean"] for _, c in pts], yerr=[c["se"] for _, c in pts], fmt="o-",
+                        capsize=3, color=f"C{k}", label=n)
+        ax.axhline(s["bar"], color="0.4", lw=1, ls="--", label="95 %")
+        ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # minor labels overlap on a short log axis
+        ax.set_xlabel("target samples")
+        ax.set_ylabel("return ratio π_S∘Û / π_S")
+        ax.set_title(f"{task} ({s['episodes']} episodes per map)")
+        ax.legend(fontsize=8, loc="lower right")
+    doc.figure(fig, "design_seeds.png", "designed against the paper's sequences, mean over calibration seeds")
+    doc.add("Files `docs/results/design_seeds/<task>/` (`<choice>-r<R>-s<seed>.{calibrate,deploy}.json`, "
+            "`source.deploy.json`, `maps.tgz`, `summary.json`, `machine.txt`). Commands (session 22, on the GPU machine's "
+            "16 CPU cores, 14 jobs at a time): `bash docs/results/design/design_seeds_gpu.sh SECONDS rotated-halfcheetah 90 2 "
+            "\"10 25 50 100\" \"10 25 50 100 250\" \"0 ... 15\"` and `... fusion-halfcheetah 171 2 \"5 10 25 50\" \"5 10 25 50 "
+            "100\" ...` (source-anchored rows: `SOURCE_R=\"R ...\"`), which run `run_design_seeds.sh`: `lumos calibrate --task T "
+            "--actions A --rollouts R --source-rollouts 2000 --horizon H --sequences 2 --seed S --weights noise "
+            "[--design-budget 2048 --design-criterion snr]`, then `lumos deploy --task T --undo MAP --episodes 100 --worlds 10 "
+            "--seed 0 --wait polite --rows lifted` and once `--rows source`; tables from `python3 "
+            "docs/results/design/seeds_table.py docs/results/design_seeds/T --json docs/results/design_seeds/T/summary.json`.")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--results", default=str(REPO / "docs" / "results"))
@@ -726,7 +793,7 @@ def main(argv: list[str] | None = None) -> None:
             "wrote its file and the machine it ran on. Discussion: docs/BENCHMARKS.md, "
             "docs/CALIBRATION.md, docs/DEPLOY.md, docs/MLP.md.")
     for section in (calibration_throughput, ingest, deploy_latency, fit_time, sample_efficiency, action_sequences,
-                    gpu_e2e, lumos_polar, polar_ant, polar_seed_spread):
+                    gpu_e2e, lumos_polar, polar_ant, polar_seed_spread, design_seeds):
         section(doc)
     out.write_text("\n".join(doc.parts))
     print(f"wrote {out} and {len(list(doc.plots.glob('*.png')))} plots in {doc.plots}")

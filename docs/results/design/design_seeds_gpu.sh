@@ -4,7 +4,7 @@
 # copy of the tree and come back as one archive $OUT/design_seeds_TASK.tgz; copied back into the
 # checkout, they travel with the next call, and the sweep skips what is done, so calls chain.
 # usage (repo root, device): bash docs/results/design/design_seeds_gpu.sh SECONDS TASK H SEQ "DESIGN R" "RANDOM R" "SEEDS"
-S=$1; shift; TASK=$1
+S=$1; shift; TASK=$1   # env SOURCE_R passes through to run_design_seeds.sh
 . runtime/mlp/scripts/gpu_env.sh
 R=docs/results/design_seeds/$TASK; mkdir -p $R
 (lscpu | grep 'Model name'; nproc; uptime) > $R/machine.txt 2>&1

@@ -6,8 +6,11 @@
 #   bash docs/results/design/run_design_seeds.sh TASK HORIZON SEQUENCES "DESIGN R..." "RANDOM R..." "SEEDS" OUT
 #   e.g. bash docs/results/design/run_design_seeds.sh rotated-halfcheetah 90 2 "10 25 50 100" "10 25 50 100 250" "$(seq -s' ' 0 9)" docs/results/design_seeds/rotated-halfcheetah
 # Env: LUMOS_BIN, SRC (source rollouts, 2000), DB (design budget, 2048), CRIT (snr), WEIGHTS (noise),
-#   EPISODES (100), JOBS, MAPS (where maps go; default OUT/maps: LIN maps are a few kB).
-# Both choices are calibrated exactly as sample_efficiency.py / run_design_compare.sh do
+#   EPISODES (100), JOBS, MAPS (where maps go; default OUT/maps: LIN maps are a few kB),
+#   SOURCE_R (budgets R for source-anchored sequences, --actions source: the paper's other choice),
+#   EXTRA (more calibrate flags for every choice, e.g. "--ridge twin" for the Ants), DESIGN_EXTRA (for the
+#   design only, e.g. "--design-start source --design-spread 0.02"), SUFFIX (appended to every name).
+# Every choice is calibrated exactly as sample_efficiency.py / run_design_compare.sh do
 # (lumos calibrate --actions design|random --weights noise ...); only the sequences differ. The deploy
 # runs the lifted row only; OUT/source.deploy.json is pi_S on the source task on the same EPISODES
 # initial states (the same --seed and --worlds), run once, and seeds_table.py pairs the episodes.
@@ -17,17 +20,18 @@ TASK=$1; H=$2; SEQ=$3; RD=$4; RR=$5; SEEDS=$6; OUT=$7
 export TASK H SEQ OUT
 export BIN=${LUMOS_BIN:-target/release/lumos} SRC=${SRC:-2000} DB=${DB:-2048} CRIT=${CRIT:-snr}
 export WEIGHTS=${WEIGHTS:-noise} EPISODES=${EPISODES:-100} MAPS=${MAPS:-$OUT/maps}
+export EXTRA=${EXTRA:-} DESIGN_EXTRA=${DESIGN_EXTRA:-} SUFFIX=${SUFFIX:-}
 JOBS=${JOBS:-$(( $(nproc) > 3 ? $(nproc) - 2 : 1 ))}
 mkdir -p "$OUT" "$MAPS"
 
 job() {  # ACTIONS R SEED
   local actions=$1 r=$2 seed=$3 name base map
   name=$actions; [ "$actions" = design ] && name=design-$CRIT
-  name=$name-$WEIGHTS
+  name=$name-$WEIGHTS${SUFFIX:-}
   base=$OUT/$name-r$r-s$seed; map=$MAPS/$name-r$r-s$seed.json
   [ -s "$base.deploy.json" ] && return 0
-  local extra=(--weights "$WEIGHTS")
-  [ "$actions" = design ] && extra+=(--design-budget "$DB" --design-criterion "$CRIT")
+  local extra=(--weights "$WEIGHTS" ${EXTRA:-})
+  [ "$actions" = design ] && extra+=(--design-budget "$DB" --design-criterion "$CRIT" ${DESIGN_EXTRA:-})
   if ! "$BIN" calibrate --task "$TASK" --actions "$actions" --rollouts "$r" --source-rollouts "$SRC" \
       --horizon "$H" --sequences "$SEQ" --seed "$seed" "${extra[@]}" --out "$map" --json \
       > "$base.calibrate.json" 2> "$base.calibrate.err"; then
@@ -50,6 +54,7 @@ fi
   for seed in $SEEDS; do
     for r in $RD; do echo "design $r $seed"; done
     for r in $RR; do echo "random $r $seed"; done
+    for r in ${SOURCE_R:-}; do echo "source $r $seed"; done
   done
 } | xargs -P "$JOBS" -L 1 bash -c 'job "$@"' _
 wait

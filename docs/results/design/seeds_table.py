@@ -1,4 +1,4 @@
-"""Tables of run_design_seeds.sh: designed against random sequences over many calibration seeds.
+"""Tables of run_design_seeds.sh: designed against random (and source-anchored) sequences over many calibration seeds.
 
 usage: python3 docs/results/design/seeds_table.py OUT [--bar 0.95] [--boot 10000] [--json FILE]
 
@@ -7,9 +7,10 @@ holds the source row, run once on the same initial states), with the paired delt
 error that `lumos deploy` reports. Per budget: the mean over calibration seeds and its standard
 error, how many seeds reach the bar, and the paired difference design - random on the seeds both
 have. Samples to the bar follow the sample-efficiency rule (the first budget whose mean over seeds
-reaches bar x source); a bootstrap over calibration seeds (resampled jointly for both choices, so
+reaches bar x source); a bootstrap over calibration seeds (resampled jointly for every choice, so
 the comparison stays paired) gives how often the design crosses with at least 2x fewer target
-samples than random. A choice that never crosses on the grid counts as crossing beyond it.
+samples than the better of the paper's two choices (random, source-anchored: whichever of those
+was run). A choice that never crosses on the grid counts as crossing beyond it.
 """
 from __future__ import annotations
 
@@ -81,10 +82,11 @@ def main():
     source, runs = load(a.out)
     names = sorted({k[0] for k in runs})
     design = [n for n in names if n.startswith("design")]
-    rand = [n for n in names if n.startswith("random")]
-    if len(design) != 1 or len(rand) != 1:
-        raise SystemExit(f"error: {a.out}: expected one design and one random name, got {names}")
-    dn, rn = design[0], rand[0]
+    paper = [n for n in names if n.startswith(("random", "source"))]
+    if len(design) != 1 or not paper or len(names) != 1 + len(paper):
+        raise SystemExit(f"error: {a.out}: expected one design and random and/or source names, got {names}")
+    dn = design[0]
+    order = [dn] + paper
     samples = {}
     for (n, r, s), v in runs.items():
         samples[r] = v["target_samples"]
@@ -92,16 +94,19 @@ def main():
     seeds = sorted({k[2] for k in runs})
     print(f"{a.out}: {len(runs)} maps, {len(source)} deploy episodes each, source return "
           f"{mean(source):.1f}, calibration seeds {seeds[0]}-{seeds[-1]}\n")
-    print(f"| target samples | {dn}: mean ± se (seeds) | ≥ {a.bar} | median ‖Û−U*‖ | "
-          f"{rn}: mean ± se (seeds) | ≥ {a.bar} | median ‖Û−U*‖ | design − random (paired seeds) |")
-    print("|---|---|---|---|---|---|---|---|")
+    head = ["target samples"]
+    for n in order:
+        head += [f"{n}: mean ± se (seeds)", f"≥ {a.bar}", "median ‖Û−U*‖"]
+    head += [f"design − {n} (paired seeds)" for n in paper]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
     summary = {"out": a.out, "bar": a.bar, "episodes": len(source), "source_return": mean(source),
                "budgets": []}
-    curves = {dn: {}, rn: {}}
+    curves = {n: {} for n in order}
     for r in budgets:
         cells = []
         row = {"rollouts": r, "target_samples": samples[r]}
-        for n in (dn, rn):
+        for n in order:
             vs = [runs[(n, r, s)] for s in seeds if (n, r, s) in runs]
             if not vs:
                 cells += ["not run", "", ""]
@@ -110,39 +115,46 @@ def main():
             m = mean(rs)
             se = statistics.stdev(rs) / math.sqrt(len(rs)) if len(rs) > 1 else float("nan")
             curves[n][r] = m
+            med = statistics.median(v["error"] for v in vs)
             cells += [f"{m:.3f} ± {se:.3f} ({len(rs)})", f"{sum(x >= a.bar for x in rs)} of {len(rs)}",
-                      f"{statistics.median(v['error'] for v in vs):.3g}"]
+                      f"{med:.3g}"]
             row[n] = {"mean": m, "se": se, "seeds": len(rs), "at_bar": sum(x >= a.bar for x in rs),
-                      "ratios": rs, "median_error": statistics.median(v["error"] for v in vs)}
-        both = [s for s in seeds if (dn, r, s) in runs and (rn, r, s) in runs]
-        if len(both) > 1:
-            d = [runs[(dn, r, s)]["ratio"] - runs[(rn, r, s)]["ratio"] for s in both]
-            cells.append(f"{mean(d):+.3f} ± {statistics.stdev(d) / math.sqrt(len(d)):.3f} ({len(d)})")
-            row["difference"] = {"mean": mean(d), "se": statistics.stdev(d) / math.sqrt(len(d)),
-                                 "seeds": len(d)}
-        else:
-            cells.append("")
+                      "ratios": rs, "median_error": med}
+        for n in paper:
+            both = [s for s in seeds if (dn, r, s) in runs and (n, r, s) in runs]
+            if len(both) > 1:
+                d = [runs[(dn, r, s)]["ratio"] - runs[(n, r, s)]["ratio"] for s in both]
+                dse = statistics.stdev(d) / math.sqrt(len(d))
+                cells.append(f"{mean(d):+.3f} ± {dse:.3f} ({len(d)})")
+                row[f"difference_{n}"] = {"mean": mean(d), "se": dse, "seeds": len(d)}
+            else:
+                cells.append("")
         print(f"| {samples[r]:,} | " + " | ".join(cells) + " |")
         summary["budgets"].append(row)
 
-    def fmt(b):
-        return f"{samples[b]:,}" if b is not None else f">{samples[budgets[-1]]:,}"
+    def fmt(b, n):
+        ran = [r for r in budgets if r in curves[n]]
+        return f"{samples[b]:,}" if b is not None else f">{samples[ran[-1]]:,}"
 
-    cd, cr = crossing(curves[dn], budgets, a.bar), crossing(curves[rn], budgets, a.bar)
-    print(f"\nSamples to {a.bar:.0%} of the source return (mean over seeds): {dn} {fmt(cd)}, "
-          f"{rn} {fmt(cr)}")
-    # Bootstrap over calibration seeds, paired: a resample draws seeds, both curves use the same ones.
+    cross = {n: crossing(curves[n], budgets, a.bar) for n in order}
+    print(f"\nSamples to {a.bar:.0%} of the source return (mean over seeds): "
+          + ", ".join(f"{n} {fmt(cross[n], n)}" for n in order))
+    # Bootstrap over calibration seeds, paired: a resample draws seeds, and every curve uses the same
+    # ones. The paper's best choice in a resample is the one of random / source that crosses first.
+    # A choice run on fewer seeds (source-anchored, say) averages the picked seeds it has.
     rng = random.Random(0)
-    full = [s for s in seeds if all((n, r, s) in runs for n in (dn, rn) for r in budgets
-                                    if any((n, r, t) in runs for t in seeds))]
+    cells_run = {(n, r) for (n, r, s) in runs}
     factors = []
-    for _ in range(a.boot if len(full) > 1 else 0):
-        pick = [rng.choice(full) for _ in full]
-        cur = {}
-        for n in (dn, rn):
-            cur[n] = {r: mean([runs[(n, r, s)]["ratio"] for s in pick]) for r in budgets
-                      if (n, r, full[0]) in runs}
-        bd, br = crossing(cur[dn], budgets, a.bar), crossing(cur[rn], budgets, a.bar)
+    for _ in range(a.boot if len(seeds) > 1 else 0):
+        pick = [rng.choice(seeds) for _ in seeds]
+        cur = {n: {} for n in order}
+        for (n, r) in cells_run:
+            got = [runs[(n, r, s)]["ratio"] for s in pick if (n, r, s) in runs]
+            if got:
+                cur[n][r] = mean(got)
+        bd = crossing(cur[dn], budgets, a.bar)
+        bp = [b for b in (crossing(cur[n], budgets, a.bar) for n in paper) if b is not None]
+        br = min(bp, key=lambda b: samples[b]) if bp else None
         if bd is None:
             factors.append(0.0 if br is not None else float("nan"))
         elif br is None:
@@ -155,12 +167,13 @@ def main():
         share1 = sum(f > 1 for f in known) / len(factors)
         neither = sum(math.isnan(f) for f in factors) / len(factors)
         med = statistics.median(known) if known else float("nan")
-        print(f"Bootstrap over the {len(full)} seeds with every budget ({len(factors)} resamples): the "
-              f"design needs ≥ 2x fewer target samples in {share2:.0%}, fewer in {share1:.0%}, neither "
-              f"crosses in {neither:.0%}; median factor {med:g} (inf: random never crosses on the grid)")
-        summary["bootstrap"] = {"seeds": full, "resamples": len(factors), "share_ge_2x": share2,
+        print(f"Bootstrap over the {len(seeds)} calibration seeds ({len(factors)} resamples), the design "
+              f"against the first of {' / '.join(paper)} to cross: ≥ 2x fewer target samples in "
+              f"{share2:.0%}, fewer in {share1:.0%}, neither crosses in {neither:.0%}; median factor "
+              f"{med:g} (inf: no paper choice crosses on the grid)")
+        summary["bootstrap"] = {"seeds": seeds, "resamples": len(factors), "share_ge_2x": share2,
                                 "share_fewer": share1, "share_neither": neither, "median_factor": med}
-    summary["crossing"] = {dn: samples[cd] if cd else None, rn: samples[cr] if cr else None}
+    summary["crossing"] = {n: samples[cross[n]] if cross[n] else None for n in order}
     if a.json:
         with open(a.json, "w") as f:
             json.dump(summary, f, indent=1, allow_nan=True)
