@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Designed against random action sequences over many calibration seeds, every map scored on
+# Designed against random (and source-anchored) action sequences over many calibration seeds, every map scored on
 # EPISODES (default 100) deploy episodes (session 22). Jobs run JOBS at a time (default: the
 # machine's cores minus 2); a job whose deploy file exists is skipped, so a cut-off run resumes.
 # usage (repo root):
@@ -47,8 +47,10 @@ job() {  # ACTIONS R SEED
 export -f job
 
 if [ ! -s "$OUT/source.deploy.json" ]; then
-  "$BIN" deploy --task "$TASK" --episodes "$EPISODES" --worlds 10 --seed 0 --wait polite --rows source \
-    --json > "$OUT/source.deploy.tmp" && mv "$OUT/source.deploy.tmp" "$OUT/source.deploy.json" &
+  { if "$BIN" deploy --task "$TASK" --episodes "$EPISODES" --worlds 10 --seed 0 --wait polite --rows source \
+      --json > "$OUT/source.deploy.tmp" 2> "$OUT/source.deploy.err"; then
+      mv "$OUT/source.deploy.tmp" "$OUT/source.deploy.json"; rm -f "$OUT/source.deploy.err"
+    else echo "$OUT/source: deploy failed: $(tail -1 "$OUT/source.deploy.err")"; fi; } &
 fi
 {
   for seed in $SEEDS; do
