@@ -715,17 +715,17 @@ def polar_ant(doc: Doc) -> None:
 
 
 def design_seeds(doc: Doc) -> None:
-    doc.add("## 11. Designed against the paper's action sequences over 16 calibration seeds (issue 9)")
+    doc.add("## 11. Designed against the paper's action sequences over many calibration seeds (issue 9)")
     files = sorted(glob.glob(str(doc.results / "design_seeds" / "*" / "summary.json")))
     if not files:
         doc.missing("design_seeds/<task>/summary.json", "bash docs/results/design/run_design_seeds.sh TASK H SEQ "
                     "\"DESIGN R\" \"RANDOM R\" \"SEEDS\" docs/results/design_seeds/TASK, then python3 "
                     "docs/results/design/seeds_table.py docs/results/design_seeds/TASK --json .../summary.json")
         return
-    doc.add("LUMOS-LIN with `--weights noise` at each budget; the rows differ only in the action sequences: "
-            "`--actions design --design-criterion snr --design-budget 2048` (searched on the source only), "
-            "`--actions random` and `--actions source` (the paper's two choices). Every map is deployed on the same 100 "
-            "episodes (10 worlds, deploy seed 0); a map's ratio is its lifted return over π_S's on the source on those "
+    doc.add("LUMOS-LIN with one fit for every choice of a task; the choices differ only in the action sequences: "
+            "`--actions design` (searched on the source only) against `--actions random` and `--actions source` (the "
+            "paper's two choices); each task's line `Calibration` gives the flags. Every map of a task is deployed on "
+            "the same episodes (10 worlds, deploy seed 0); a map's ratio is its lifted return over π_S's on the source on those "
             "initial states. A cell is the mean over calibration seeds ± its standard error, with how many seeds reach "
             "95 %. Samples to 95 %: the first budget whose mean reaches 0.95; the bootstrap resamples calibration "
             "seeds (every choice on the same resample) and counts how often the design needs at least 2x fewer "
@@ -746,6 +746,8 @@ def design_seeds(doc: Doc) -> None:
                     (f"difference_{n}" for n in names[1:])]
             rows.append(row)
         doc.add(f"### {task}")
+        doc.add(f"{len(s['seeds'])} calibration seeds, {s['episodes']} deploy episodes per map, π_S's source return "
+                f"{s['source_return']:.1f}. Calibration: " + "; ".join(f"{n}: `{p}`" for n, p in s["protocol"].items()) + ".")
         head = ["target samples"]
         for n in names:
             head += [f"{n} (≥ 0.95)", "median ‖Û−U*‖"]
@@ -770,7 +772,7 @@ def design_seeds(doc: Doc) -> None:
         ax.legend(fontsize=8, loc="lower right")
     doc.figure(fig, "design_seeds.png", "designed against the paper's sequences, mean over calibration seeds")
     doc.add("Files `docs/results/design_seeds/<task>/` (`<choice>-r<R>-s<seed>.{calibrate,deploy}.json`, "
-            "`source.deploy.json`, `maps.tgz`, `summary.json`, `machine.txt`). Commands (session 22, on the GPU machine's "
+            "`source.deploy.json`, `summary.json`, `machine.txt`, and `maps.tgz` where the maps are small). Commands (session 22, on the GPU machine's "
             "16 CPU cores, 14 jobs at a time): `bash docs/results/design/design_seeds_gpu.sh SECONDS rotated-halfcheetah 90 2 "
             "\"10 25 50 100\" \"10 25 50 100 250\" \"0 ... 15\"` and `... fusion-halfcheetah 171 2 \"5 10 25 50\" \"5 10 25 50 "
             "100\" ...` (source-anchored rows: `SOURCE_R=\"R ...\"`), which run `run_design_seeds.sh`: `lumos calibrate --task T "

@@ -22,7 +22,8 @@ def write_run(out: Path, name: str, r: int, seed: int, lifted: list[float], samp
     (out / f"{name}-r{r}-s{seed}.deploy.json").write_text(json.dumps(
         {"rows": [{"row": "lifted", "returns": lifted, "return_mean": sum(lifted) / len(lifted)}]}))
     (out / f"{name}-r{r}-s{seed}.calibrate.json").write_text(json.dumps(
-        {"target_samples": samples, "undo_error_max": error}))
+        {"target_samples": samples, "undo_error_max": error, "actions": name.split("-")[0], "weights": "noise",
+         "horizon": 90, "sequences": 2, "source_samples": 2000 * 180}))
 
 
 def sweep(tmp_path: Path, design: dict, random: dict, source: dict | None = None) -> Path:
@@ -102,3 +103,11 @@ def test_make_results_renders_the_summary(tmp_path: Path):
     assert "| 900 | 0.910 ± 0.006 (0 of 3) | 0.1 | 0.600 ± 0.058 (0 of 3) | 0.1 | 0.200 ± 0.058 (0 of 3) | 0.1 | +0.310 ± 0.055 | +0.710 ± 0.055 |" in text
     assert "design-snr-noise 2,250, random-noise 9,000, source-noise not on the grid" in text
     assert "in 100% of them" in text and (res / "plots" / "design_seeds.png").stat().st_size > 1000
+
+
+def test_maps_of_one_choice_calibrated_two_ways_are_refused(tmp_path: Path):
+    out = sweep(tmp_path, design={10: [0.9, 0.95]}, random={10: [0.5, 0.6]})
+    c = out / "random-noise-r10-s1.calibrate.json"
+    c.write_text(json.dumps({**json.loads(c.read_text()), "weights": "uniform"}))
+    p = subprocess.run([sys.executable, str(SCRIPT), str(out)], capture_output=True, text=True)
+    assert p.returncode != 0 and "random-noise maps were calibrated in 2 ways" in p.stderr

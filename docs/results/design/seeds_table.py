@@ -60,8 +60,26 @@ def load(out):
         r, se = paired_ratio(lifted, source)
         runs[(m["name"], int(m["r"]), int(m["seed"]))] = {
             "ratio": r, "se": se, "target_samples": c["target_samples"],
-            "error": c["undo_error_max"], "episodes": len(lifted)}
+            "error": c["undo_error_max"], "episodes": len(lifted), "protocol": protocol(c)}
     return source, runs
+
+
+def protocol(c: dict) -> str:
+    """How a map was calibrated, from its report: what must agree across a choice's budgets and seeds."""
+    src = c["source_samples"] // (c["horizon"] * c["sequences"])
+    words = [f"--actions {c['actions']}", f"--weights {c['weights']}"]
+    if c.get("twin"):
+        words.append("--ridge twin")
+    elif c.get("ridge"):
+        words.append(f"--ridge {c['ridge']:g}")
+    words += [f"--horizon {c['horizon']}", f"--sequences {c['sequences']}", f"--source-rollouts {src}"]
+    d = c.get("design")
+    if d:
+        words += [f"--design-criterion {d['criterion']}", f"--design-budget {d['budget_rollouts']}",
+                  f"--design-search {d.get('search', 'cem')}"]
+        if d.get("start", "random") != "random":
+            words += [f"--design-start {d['start']}", f"--design-spread {d['spread']:g}"]
+    return " ".join(words)
 
 
 def crossing(curve, budgets, bar):
@@ -87,6 +105,12 @@ def main():
         raise SystemExit(f"error: {a.out}: expected one design and random and/or source names, got {names}")
     dn = design[0]
     order = [dn] + paper
+    protocols = {}
+    for (n, r, s), v in runs.items():
+        protocols.setdefault(n, set()).add(v["protocol"])
+    for n, ps in protocols.items():
+        if len(ps) != 1:
+            raise SystemExit(f"error: {a.out}: the {n} maps were calibrated in {len(ps)} ways: {sorted(ps)}")
     samples = {}
     for (n, r, s), v in runs.items():
         samples[r] = v["target_samples"]
@@ -101,7 +125,7 @@ def main():
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     summary = {"out": a.out, "bar": a.bar, "episodes": len(source), "source_return": mean(source),
-               "budgets": []}
+               "seeds": seeds, "protocol": {n: protocols[n].pop() for n in order}, "budgets": []}
     curves = {n: {} for n in order}
     for r in budgets:
         cells = []
