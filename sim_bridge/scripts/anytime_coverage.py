@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -39,34 +40,39 @@ def main() -> int:
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--sims", type=int, default=1)
     p.add_argument("--lumos", default=os.environ.get("LUMOS_BIN", str(ROOT / "target/release/lumos")))
+    p.add_argument("--extra", default="", help="more calibrate flags, one string, e.g. "
+                   "'--weights noise --sequences 2 --actions design --design-criterion snr'")
+    p.add_argument("--jobs", type=int, default=1, help="calibrations at a time")
     p.add_argument("--out", required=True)
     a = p.parse_args()
 
-    runs = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for seed in range(a.first_seed, a.first_seed + a.seeds):
-            cmd = [a.lumos, "calibrate", "--task", a.task, "--rollouts", str(a.rollouts),
-                   "--source-rollouts", str(a.source_rollouts), "--seed", str(seed),
-                   "--sims", str(a.sims), "--tolerance", str(a.tolerance),
-                   "--confidence", str(a.confidence), "--out", f"{tmp}/map.json", "--json"]
-            for flag, v in (("--horizon", a.horizon), ("--groups", a.groups),
-                            ("--check-every", a.check_every)):
-                if v is not None:
-                    cmd += [flag, str(v)]
-            t0 = time.time()
-            r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-            if r.returncode != 0:
-                print(r.stderr, file=sys.stderr)
-                return 1
-            rep = json.loads(r.stdout)
-            any_ = rep["anytime"]
-            runs.append({"seed": seed, "seconds": round(time.time() - t0, 1), **{
-                k: any_[k] for k in ("stopped_early", "target_samples_used", "target_samples_budget",
-                                     "bound", "true_error", "covered", "looks_made", "looks_planned",
-                                     "quantile", "looks")}})
-            print(f"seed {seed}: used {any_['target_samples_used']}/{any_['target_samples_budget']} "
-                  f"bound {any_['bound']:.4g} true {any_['true_error']:.4g} covered {any_['covered']}",
-                  file=sys.stderr)
+    def one(seed: int, tmp: str) -> dict:
+        cmd = [a.lumos, "calibrate", "--task", a.task, "--rollouts", str(a.rollouts),
+               "--source-rollouts", str(a.source_rollouts), "--seed", str(seed),
+               "--sims", str(a.sims), "--tolerance", str(a.tolerance),
+               "--confidence", str(a.confidence), "--out", f"{tmp}/map-{seed}.json", "--json"]
+        for flag, v in (("--horizon", a.horizon), ("--groups", a.groups),
+                        ("--check-every", a.check_every)):
+            if v is not None:
+                cmd += [flag, str(v)]
+        cmd += shlex.split(a.extra)
+        t0 = time.time()
+        r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise SystemExit(f"error: seed {seed}: {r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode}")
+        rep = json.loads(r.stdout)
+        any_ = rep["anytime"]
+        print(f"seed {seed}: used {any_['target_samples_used']}/{any_['target_samples_budget']} "
+              f"bound {any_['bound']:.4g} true {any_['true_error']:.4g} covered {any_['covered']}",
+              file=sys.stderr)
+        return {"seed": seed, "seconds": round(time.time() - t0, 1), **{
+            k: any_[k] for k in ("stopped_early", "target_samples_used", "target_samples_budget",
+                                 "bound", "true_error", "covered", "looks_made", "looks_planned",
+                                 "quantile", "looks")}}
+
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
+    with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(max(1, a.jobs)) as pool:
+        runs = list(pool.map(lambda s: one(s, tmp), seeds))
     looks = [look for run in runs for look in run["looks"]]
     summary = {
         "runs": len(runs),

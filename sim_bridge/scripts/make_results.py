@@ -759,10 +759,11 @@ def design_seeds(doc: Doc) -> None:
             f" Bootstrap over {len(bs['seeds'])} calibration seeds ({bs['resamples']} resamples): the design needs ≥ 2x "
             f"fewer target samples than the better paper choice in {bs['share_ge_2x']:.0%} of them, fewer in "
             f"{bs['share_fewer']:.0%}." if bs else ""))
-        for k, n in enumerate(names):
+        for n in names:
             pts = [(b["target_samples"], b[n]) for b in s["budgets"] if n in b]
+            colour = {"design": "C0", "random": "C1", "source": "C2"}[n.split("-")[0]]  # one colour per choice in every panel
             ax.errorbar([x for x, _ in pts], [c["mean"] for _, c in pts], yerr=[c["se"] for _, c in pts], fmt="o-",
-                        capsize=3, color=f"C{k}", label=n)
+                        capsize=3, color=colour, label=n)
         ax.axhline(s["bar"], color="0.4", lw=1, ls="--", label="95 %")
         ax.set_xscale("log")
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # minor labels overlap on a short log axis
@@ -779,7 +780,10 @@ def design_seeds(doc: Doc) -> None:
             "--actions A --rollouts R --source-rollouts 2000 --horizon H --sequences 2 --seed S --weights noise "
             "[--design-budget 2048 --design-criterion snr]`, then `lumos deploy --task T --undo MAP --episodes 100 --worlds 10 "
             "--seed 0 --wait polite --rows lifted` and once `--rows source`; tables from `python3 "
-            "docs/results/design/seeds_table.py docs/results/design_seeds/T --json docs/results/design_seeds/T/summary.json`.")
+            "docs/results/design/seeds_table.py docs/results/design_seeds/T --json docs/results/design_seeds/T/summary.json`. "
+            "RotatedAnt ran on the 2-core VM with the Ants' fit and the design anchored at the policy's sequence: `SRC=1000 "
+            "EXTRA=\"--ridge twin\" DESIGN_EXTRA=\"--design-start source --design-spread 0.02\" SUFFIX=-ridgetwin SOURCE_R=2 JOBS=2 "
+            "bash docs/results/design/run_design_seeds.sh rotated-ant 106 1 \"2\" \"\" \"0 1\" docs/results/design_seeds/rotated-ant`.")
 
 
 def main(argv: list[str] | None = None) -> None:
