@@ -65,11 +65,29 @@ def test_weights_in_a_config_file_are_the_flag(fits, tmp_path):
     assert r["undo_error_max"] == pytest.approx(fits["1", "noise"][0]["undo_error_max"], rel=1e-9)
 
 
+def test_anytime_with_noise_weights_refits_the_weighted_map_and_bounds_it(fits, tmp_path):
+    # --tolerance 0 looks twice and spends the budget: the map is the plain weighted fit of
+    # the same samples (rollout seeds do not depend on the chunking), now with a bound from
+    # the jackknife of the weighted fit, which re-weights every leave-one-group-out fit.
+    plain = fits["1", "noise"][0]
+    runs = {}
+    for w in ("uniform", "noise"):
+        runs[w] = calibrate_json(*COMMON, "--seed", "1", "--weights", w, "--tolerance", "0", "--groups", "10",
+                                 "--check-every", "50", "--out", str(tmp_path / f"{w}.json"))
+    r, a = runs["noise"], runs["noise"]["anytime"]
+    assert r["weights"] == "noise" and a["looks_made"] == 2 and a["stopped_early"] is False
+    assert r["target_samples"] == a["target_samples_used"] == plain["target_samples"]
+    assert r["undo_error_max"] == pytest.approx(plain["undo_error_max"], rel=1e-6)
+    assert a["covered"] is True and a["true_error"] == r["undo_error_max"], a
+    assert_balanced(r)
+    # the weighted fit is the closer one, and its bound says so
+    assert a["bound"] < runs["uniform"]["anytime"]["bound"], (a["bound"], runs["uniform"]["anytime"]["bound"])
+
+
 @pytest.mark.parametrize("flags, needle", [
     (["--regress", "target-on-source"], "--weights noise needs --regress source-on-target"),
     (["--free-bias", "--ridge", "1"], "--weights noise cannot be combined with --free-bias"),
-    (["--tolerance", "0.5"], "--weights noise cannot be combined with --tolerance or --prune"),
-    (["--prune"], "--weights noise cannot be combined with --tolerance or --prune"),
+    (["--prune"], "--weights noise cannot be combined with --prune"),
     (["--method", "mlp"], "--weights is for --method lin"),
 ])
 def test_unsupported_combinations_are_refused_before_sampling(flags, needle, tmp_path):

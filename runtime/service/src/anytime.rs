@@ -222,7 +222,12 @@ fn equations(sink: &GroupedSink, dims: &Dims, affine: bool, skip: Option<usize>)
         let t = sink.pooled(job, Role::Target, dims.horizon, dims.d_t, skip)?;
         let ps = s.feature_sums().map_err(|e| CalibrateError::Fit(format!("source job {job}{which}: {e}")))?;
         let pt = t.feature_sums().map_err(|e| CalibrateError::Fit(format!("target job {job}{which}: {e}")))?;
-        eq.push_job(&ps, &pt).map_err(|e| CalibrateError::Fit(e.to_string()))?;
+        // Each leave-one-group-out fit weighs its equations by the noise of its own rollouts, so
+        // with --weights noise the jackknife sees the weights' variability too (a uniform fit
+        // ignores them).
+        let vs = s.mean_variance().map_err(|e| CalibrateError::Fit(format!("source job {job}{which}: {e}")))?;
+        let vt = t.mean_variance().map_err(|e| CalibrateError::Fit(format!("target job {job}{which}: {e}")))?;
+        eq.push_job_with_noise(&ps, &pt, &vs, &vt).map_err(|e| CalibrateError::Fit(e.to_string()))?;
     }
     Ok(eq)
 }
@@ -301,7 +306,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let chunk_source = equal_chunks(cfg.source_rollouts, d_s);
     let mut sink = GroupedSink { groups: any.groups, chunk_target, chunk_source, acc: HashMap::new() };
     let dims = Dims { sequences: cfg.sequences, horizon, d_t, d_s };
-    let opts = LinFitOptions { affine: cfg.affine, ridge: cfg.ridge, regress: cfg.regress, free_bias: cfg.free_bias, ..LinFitOptions::default() };
+    let opts = LinFitOptions { affine: cfg.affine, ridge: cfg.ridge, regress: cfg.regress, free_bias: cfg.free_bias, weights: cfg.weights, ..LinFitOptions::default() };
     let delta_per_look = (1.0 - any.confidence) / looks_planned as f64;
     let task = session.task().clone();
 

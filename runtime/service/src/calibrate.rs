@@ -228,8 +228,8 @@ impl CalibrateConfig {
             if self.free_bias {
                 return bad("--weights noise cannot be combined with --free-bias".into());
             }
-            if self.anytime.is_some() || self.prune.is_some() {
-                return bad("--weights noise cannot be combined with --tolerance or --prune (their jackknife fits are unweighted)".into());
+            if self.prune.is_some() {
+                return bad("--weights noise cannot be combined with --prune (its noise test is of the unweighted design)".into());
             }
         }
         if self.actions == ActionPlan::Design {
