@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -420,6 +421,25 @@ def test_anytime_at_tolerance_zero_spends_the_budget_and_fits_the_same_map(tmp_p
     b = [l["bound"] for l in a["looks"]]
     assert b[-1] < b[0], b
     assert "anytime" not in plain
+
+
+def test_anytime_coverage_script_runs_seeds_side_by_side_with_extra_flags(tmp_path):
+    # sim_bridge/scripts/anytime_coverage.py with a tiny budget: two seeds at once, the noise-weighted fit.
+    out = tmp_path / "cov.json"
+    subprocess.run([sys.executable, str(ROOT / "sim_bridge/scripts/anytime_coverage.py"), "--task", "rotated-swimmer",
+                    "--rollouts", "100", "--source-rollouts", "400", "--horizon", "40", "--tolerance", "0",
+                    "--groups", "5", "--check-every", "50", "--seeds", "2", "--jobs", "2", "--extra", "--weights noise",
+                    "--lumos", str(BIN), "--out", str(out)], check=True, capture_output=True, text=True, timeout=600)
+    d = json.loads(out.read_text())
+    assert d["summary"]["runs"] == 2 and [r["seed"] for r in d["runs"]] == [0, 1]
+    assert all(r["looks_made"] == 2 and r["target_samples_used"] == 100 * 40 for r in d["runs"]), d["runs"]
+    assert "--weights noise" in d["command"]
+    # a calibrate error stops the script with that error's line
+    p = subprocess.run([sys.executable, str(ROOT / "sim_bridge/scripts/anytime_coverage.py"), "--task", "rotated-swimmer",
+                        "--rollouts", "100", "--source-rollouts", "400", "--tolerance", "0", "--seeds", "1",
+                        "--extra", "--weights noise --prune", "--lumos", str(BIN), "--out", str(tmp_path / "x.json")],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode != 0 and "--prune" in p.stderr and "Traceback" not in p.stderr, p.stderr
 
 
 @pytest.mark.parametrize("flags,needle", [
