@@ -111,3 +111,16 @@ def test_maps_of_one_choice_calibrated_two_ways_are_refused(tmp_path: Path):
     c.write_text(json.dumps({**json.loads(c.read_text()), "weights": "uniform"}))
     p = subprocess.run([sys.executable, str(SCRIPT), str(out)], capture_output=True, text=True)
     assert p.returncode != 0 and "random-noise maps were calibrated in 2 ways" in p.stderr
+
+
+def test_a_deploy_without_its_report_or_a_bad_file_is_a_one_line_error(tmp_path: Path):
+    out = sweep(tmp_path, design={10: [0.9]}, random={10: [0.5]})
+    (out / "random-noise-r10-s0.calibrate.json").unlink()
+    p = subprocess.run([sys.executable, str(SCRIPT), str(out)], capture_output=True, text=True)
+    assert p.returncode != 0 and "random-noise-r10-s0.calibrate.json" in p.stderr and "Traceback" not in p.stderr
+    (out / "random-noise-r10-s0.calibrate.json").write_text("{}")
+    p = subprocess.run([sys.executable, str(SCRIPT), str(out)], capture_output=True, text=True)
+    assert p.returncode != 0 and "missing target_samples" in p.stderr and "Traceback" not in p.stderr
+    (out / "design-snr-noise-r10-s0.deploy.json").write_text('{"rows": []}')
+    p = subprocess.run([sys.executable, str(SCRIPT), str(out)], capture_output=True, text=True)
+    assert p.returncode != 0 and "no 'lifted' row" in p.stderr and "Traceback" not in p.stderr

@@ -42,21 +42,39 @@ def paired_ratio(lifted, source):
     return r, se
 
 
-def load(out):
-    src_path = os.path.join(out, "source.deploy.json")
+def returns(path: str, row: str) -> list[float]:
+    """The episode returns of `row` in a `lumos deploy --json` file; a bad file is a one-line error."""
     try:
-        src = json.load(open(src_path))
+        d = json.load(open(path))
+        return [r for r in d["rows"] if r["row"] == row][0]["returns"]
     except (OSError, json.JSONDecodeError) as e:
-        raise SystemExit(f"error: {src_path}: {e}")
-    source = [row for row in src["rows"] if row["row"] == "source"][0]["returns"]
+        raise SystemExit(f"error: {path}: {e}")
+    except (KeyError, IndexError, TypeError):
+        raise SystemExit(f"error: {path}: no '{row}' row with per-episode 'returns' (a lumos deploy --json file?)")
+
+
+def report(path: str) -> dict:
+    """A `lumos calibrate --json` report with the fields the table reads; a bad one is a one-line error."""
+    try:
+        c = json.load(open(path))
+    except (OSError, json.JSONDecodeError) as e:
+        raise SystemExit(f"error: {path}: {e}")
+    missing = [k for k in ("target_samples", "undo_error_max", "actions", "weights", "horizon", "sequences",
+                           "source_samples") if k not in c]
+    if missing:
+        raise SystemExit(f"error: {path}: missing {', '.join(missing)} (a lumos calibrate --json report?)")
+    return c
+
+
+def load(out):
+    source = returns(os.path.join(out, "source.deploy.json"), "source")
     runs = {}
     for path in sorted(glob.glob(os.path.join(out, "*.deploy.json"))):
         m = NAME.match(os.path.basename(path))
         if not m:
             continue
-        d = json.load(open(path))
-        lifted = [row for row in d["rows"] if row["row"] == "lifted"][0]["returns"]
-        c = json.load(open(path.replace(".deploy.json", ".calibrate.json")))
+        lifted = returns(path, "lifted")
+        c = report(path.replace(".deploy.json", ".calibrate.json"))
         r, se = paired_ratio(lifted, source)
         runs[(m["name"], int(m["r"]), int(m["seed"]))] = {
             "ratio": r, "se": se, "target_samples": c["target_samples"],
