@@ -67,6 +67,8 @@ def test_crossings_and_the_bootstrap_factor(tmp_path: Path):
     assert s["bootstrap"]["share_ge_2x"] == 1.0
     row = [b for b in s["budgets"] if b["rollouts"] == 25][0]
     assert row["difference_random-noise"]["mean"] == pytest.approx(0.123333, abs=1e-5)
+    # each map's paired standard error is kept: 0 for a map that scales every episode alike
+    assert row["design-snr-noise"]["ratio_ses"] == pytest.approx([0.0, 0.0, 0.0], abs=1e-12)
 
 
 def test_the_better_paper_choice_is_the_yardstick_and_a_choice_off_the_grid_says_so(tmp_path: Path):

@@ -4,7 +4,7 @@ usage: python3 docs/results/design/seeds_table.py OUT [--bar 0.95] [--boot 10000
 
 Each map's ratio is mean(lifted) / mean(source) over the same deploy episodes (OUT/source.deploy.json
 holds the source row, run once on the same initial states), with the paired delta-method standard
-error that `lumos deploy` reports. Per budget: the mean over calibration seeds and its standard
+error that `lumos deploy` reports (the summary keeps it per map, `ratio_ses`). Per budget: the mean over calibration seeds and its standard
 error, how many seeds reach the bar, and the paired difference design - random on the seeds both
 have. Samples to the bar follow the sample-efficiency rule (the first budget whose mean over seeds
 reaches bar x source); a bootstrap over calibration seeds (resampled jointly for every choice, so
@@ -29,6 +29,11 @@ NAME = re.compile(r"^(?P<name>.+)-r(?P<r>\d+)-s(?P<seed>\d+)\.deploy\.json$")
 
 def mean(xs):
     return sum(xs) / len(xs)
+
+
+def mean_se(xs):
+    """Mean and its standard error (NaN for one value)."""
+    return mean(xs), (statistics.stdev(xs) / math.sqrt(len(xs)) if len(xs) > 1 else float("nan"))
 
 
 def paired_ratio(lifted, source):
@@ -154,21 +159,19 @@ def main():
                 cells += ["not run", "", ""]
                 continue
             rs = [v["ratio"] for v in vs]
-            m = mean(rs)
-            se = statistics.stdev(rs) / math.sqrt(len(rs)) if len(rs) > 1 else float("nan")
+            m, se = mean_se(rs)
             curves[n][r] = m
             med = statistics.median(v["error"] for v in vs)
             cells += [f"{m:.3f} ± {se:.3f} ({len(rs)})", f"{sum(x >= a.bar for x in rs)} of {len(rs)}",
                       f"{med:.3g}"]
             row[n] = {"mean": m, "se": se, "seeds": len(rs), "at_bar": sum(x >= a.bar for x in rs),
-                      "ratios": rs, "median_error": med}
+                      "ratios": rs, "ratio_ses": [v["se"] for v in vs], "median_error": med}
         for n in paper:
             both = [s for s in seeds if (dn, r, s) in runs and (n, r, s) in runs]
             if len(both) > 1:
-                d = [runs[(dn, r, s)]["ratio"] - runs[(n, r, s)]["ratio"] for s in both]
-                dse = statistics.stdev(d) / math.sqrt(len(d))
-                cells.append(f"{mean(d):+.3f} ± {dse:.3f} ({len(d)})")
-                row[f"difference_{n}"] = {"mean": mean(d), "se": dse, "seeds": len(d)}
+                dm, dse = mean_se([runs[(dn, r, s)]["ratio"] - runs[(n, r, s)]["ratio"] for s in both])
+                cells.append(f"{dm:+.3f} ± {dse:.3f} ({len(both)})")
+                row[f"difference_{n}"] = {"mean": dm, "se": dse, "seeds": len(both)}
             else:
                 cells.append("")
         print(f"| {samples[r]:,} | " + " | ".join(cells) + " |")
