@@ -701,6 +701,67 @@ pub fn design_sequences(
     Ok((chosen, report))
 }
 
+/// A usable pool candidate: its compressed design rows and its rows' noise moment.
+type PoolRow = Option<(CompressedDesign, Vec<f64>)>;
+
+/// The unpicked candidate that scores best stacked with `stack`, and its score: the first
+/// of the best in pool order, exactly what one scan in pool order finds, on `threads`
+/// threads. Why threads: the scores are independent, and on the Ant (106 unknowns) one
+/// costs a few ms, so a 500-sequence design is ~10^6 of them; the simulators are idle
+/// meanwhile. Each thread scans a contiguous block and the blocks are merged in order, so
+/// the pick (and the design) does not depend on the thread count.
+fn best_candidate(
+    rows: &[PoolRow],
+    taken: &[bool],
+    stack: &CompressedDesign,
+    omega_sum: &[f64],
+    crit: Criterion,
+    moment: Option<&[f64]>,
+    threads: usize,
+) -> Result<Option<(usize, Score)>, CalibrateError> {
+    let scan = |from: usize, to: usize| -> Result<Option<(usize, Score)>, CalibrateError> {
+        let mut best: Option<(usize, Score)> = None;
+        for i in from..to {
+            let Some((x, om)) = &rows[i] else { continue };
+            if taken[i] {
+                continue;
+            }
+            let cand = stack.stacked(x).map_err(design_err)?;
+            let omega: Vec<f64> = omega_sum.iter().zip(om).map(|(a, b)| a + b).collect();
+            let sc = score_stack(&cand, &omega, crit, moment)?;
+            if best.as_ref().is_none_or(|(_, b)| sc.cmp_better(b).is_gt()) {
+                best = Some((i, sc));
+            }
+        }
+        Ok(best)
+    };
+    let open = taken.iter().filter(|t| !**t).count();
+    // Below a few candidates per thread the spawns cost more than they save.
+    let threads = threads.clamp(1, open.div_ceil(8).max(1));
+    if threads == 1 {
+        return scan(0, rows.len());
+    }
+    let block = rows.len().div_ceil(threads);
+    let blocks: Vec<Result<Option<(usize, Score)>, CalibrateError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let (from, to) = ((t * block).min(rows.len()), ((t + 1) * block).min(rows.len()));
+                scope.spawn(move || scan(from, to))
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))).collect()
+    });
+    let mut best: Option<(usize, Score)> = None;
+    for b in blocks {
+        if let Some((i, sc)) = b? {
+            if best.as_ref().is_none_or(|(_, cur)| sc.cmp_better(cur).is_gt()) {
+                best = Some((i, sc));
+            }
+        }
+    }
+    Ok(best)
+}
+
 /// [`DesignSearch::Pool`]: evaluates a pool of seeded random sequences once on the source,
 /// then greedily stacks the candidate that scores best with those chosen so far. The
 /// stack is kept as a [`CompressedDesign`] (a `p x p` QR factor), so each of the
@@ -734,7 +795,7 @@ fn pool_design(
     };
     let random_idx: Vec<usize> = (0..count).collect();
     let random_score = stacked(&random_idx)?;
-    let rows: Vec<Option<(CompressedDesign, Vec<f64>)>> = sums.iter().map(|s| s.as_ref().map(|e| e.design(d_s, affine)).transpose()).collect::<Result<_, _>>()?;
+    let rows: Vec<PoolRow> = sums.iter().map(|s| s.as_ref().map(|e| e.design(d_s, affine)).transpose()).collect::<Result<_, _>>()?;
     let usable = rows.iter().filter(|r| r.is_some()).count();
     if usable < count {
         return Err(CalibrateError::Actions(format!(
@@ -747,25 +808,13 @@ fn pool_design(
     let mut stack = CompressedDesign::empty(p);
     let mut omega_sum = vec![0.0; p * p];
     let mut stopped_by = "budget";
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     while chosen.len() < count {
         if cfg.budget_secs.is_some_and(|s| t0.elapsed().as_secs_f64() > s) {
             stopped_by = "time";
             break;
         }
-        let mut best: Option<(usize, Score)> = None;
-        for (i, r) in rows.iter().enumerate() {
-            let Some((x, om)) = r else { continue };
-            if taken[i] {
-                continue;
-            }
-            let cand = stack.stacked(x).map_err(design_err)?;
-            let omega: Vec<f64> = omega_sum.iter().zip(om).map(|(a, b)| a + b).collect();
-            let sc = score_stack(&cand, &omega, crit, moment)?;
-            if best.as_ref().is_none_or(|(_, b)| sc.cmp_better(b).is_gt()) {
-                best = Some((i, sc));
-            }
-        }
-        let Some((i, _)) = best else { break };
+        let Some((i, _)) = best_candidate(&rows, &taken, &stack, &omega_sum, crit, moment, threads)? else { break };
         let (x, om) = rows[i].as_ref().expect("a usable candidate");
         stack = stack.stacked(x).map_err(design_err)?;
         stack.compress();
@@ -876,6 +925,59 @@ mod tests {
         assert_eq!(DesignSearch::parse("greedy"), None);
         let e = DesignConfig { budget_rollouts: 1 << 30, ..pool }.validate(10).unwrap_err().to_string();
         assert!(e.contains("at most 100000 are held"), "{e}");
+    }
+
+    #[test]
+    fn the_pool_pick_is_the_same_on_any_number_of_threads() {
+        // 61 seeded candidates (3 of them diverged, 5 already taken), 3-d sums over 4 steps;
+        // ties are built in, so "the first of the best" is what the block merge has to keep.
+        let (d_s, h, affine) = (3, 4, true);
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut sums: Vec<Sums> = (0..61)
+            .map(|i| {
+                (i % 20 != 3).then(|| {
+                    let v: Vec<f64> = (0..h * d_s).map(|_| rng.random_range(-1.0..1.0)).collect();
+                    let n: Vec<f64> = (0..d_s * d_s).map(|k| if k % (d_s + 1) == 0 { rng.random_range(0.01..0.2) } else { 0.0 }).collect();
+                    Evaluated { sums: v, noise: Some(n) }
+                })
+            })
+            .collect();
+        // Candidate 10, made strong, and its two copies: a pick among them is a three-way tie.
+        if let Some(e) = sums[10].as_mut() {
+            e.sums.iter_mut().for_each(|v| *v *= 10.0);
+        }
+        sums[40] = sums[10].clone();
+        sums[50] = sums[10].clone();
+        let rows: Vec<PoolRow> = sums.iter().map(|s| s.as_ref().map(|e| e.design(d_s, affine)).transpose()).collect::<Result<_, _>>().unwrap();
+        let p = d_s + 1;
+        for crit in [Criterion::MinEig, Criterion::LogDet, Criterion::Snr, Criterion::SnrLogDet] {
+            // A greedy of 12 picks from the same start, at 1, 2, 7 and 64 threads.
+            let picks = |threads: usize| -> Vec<usize> {
+                let mut taken = vec![false; rows.len()];
+                for t in [0, 13, 27, 44, 58] {
+                    taken[t] = true;
+                }
+                let (mut stack, mut omega) = (CompressedDesign::empty(p), vec![0.0; p * p]);
+                let mut out = Vec::new();
+                for _ in 0..12 {
+                    let (i, _) = best_candidate(&rows, &taken, &stack, &omega, crit, None, threads).unwrap().unwrap();
+                    let (x, om) = rows[i].as_ref().unwrap();
+                    stack = stack.stacked(x).unwrap();
+                    stack.compress();
+                    omega.iter_mut().zip(om).for_each(|(a, b)| *a += b);
+                    taken[i] = true;
+                    out.push(i);
+                }
+                out
+            };
+            let one = picks(1);
+            let at = |i: usize| one.iter().position(|&j| j == i);
+            assert!(at(10).is_some() && at(10) < at(40).or(Some(usize::MAX)), "{crit:?}: {one:?}");
+            assert!(one.iter().all(|i| rows[*i].is_some() && ![0, 13, 27, 44, 58].contains(i)), "{crit:?}: {one:?}");
+            for threads in [2, 7, 64] {
+                assert_eq!(picks(threads), one, "{crit:?} at {threads} threads");
+            }
+        }
     }
 
     #[test]
