@@ -13,11 +13,16 @@
 # A device call runs at most 10 min, so the calibration checkpoints to /tmp/pa (kept on a warm machine) and a
 # second call with the same SEEDS resumes it; the deploys run once the map exists. Session 20 ran seeds 3 and 4
 # (CAL_S=440 and 450), each in one call: calibration 4.1 and 5.4 min on one H100 with 16 cores.
-# usage (repo root): [CAL_S=480] bash runtime/mlp/scripts/polar_ant_gpu.sh "SEEDS" EPOCHS [slopes]
-SEEDS=${1:-0}; EP=${2:-400}; STEP=${3:-}
+# TAG names the files (default gpu: polar-ant_gpu_sS.*), RES is where they go (default $OUT), SIMS and TP set
+# --sims (8) and --train-parallel (4), and EXTRA adds calibrate flags (e.g. "--actions design --rollouts 1"),
+# so that several arms can share the machine (session 23: runtime/mlp/scripts/polar_ant_gpu_ab.sh).
+# usage (repo root): [CAL_S=480] [TAG=gpu] [RES=dir] [SIMS=8] [TP=4] [EXTRA=...] bash runtime/mlp/scripts/polar_ant_gpu.sh "SEEDS" EPOCHS [slopes]
+SEEDS=${1:-0}; EP=${2:-400}; STEP=${3:-}; TAG=${TAG:-gpu}; RES=${RES:-$OUT}
 . "$(dirname "$0")/gpu_env.sh"
-mkdir -p /tmp/pa
-(nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; nproc; python3 --version) > $OUT/machine.txt 2>&1
+# Session 20's runs (TAG gpu) kept their checkpoints in /tmp/pa itself.
+W=/tmp/pa; [ "$TAG" = gpu ] || W=/tmp/pa/$TAG
+mkdir -p $W $RES
+(nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; nproc; python3 --version) > $RES/machine.txt 2>&1
 if [ "$STEP" = slopes ] && [ -f .gpu/bin/bench_train.gz ]; then
   # The extrapolation slope (closed form vs the d_S backward passes) at PolarAnt's shape on CUDA.
   gunzip -c .gpu/bin/bench_train.gz > /tmp/bin/bench_train && chmod +x /tmp/bin/bench_train
@@ -25,21 +30,21 @@ if [ "$STEP" = slopes ] && [ -f .gpu/bin/bench_train.gz ]; then
     > $OUT/slopes_cuda.json 2> $OUT/slopes_cuda.err; cat $OUT/slopes_cuda.json; tail -c 300 $OUT/slopes_cuda.err
 fi
 for s in $SEEDS; do
-  m=/tmp/pa/polar-ant_gpu_s$s.map.json.gz
+  m=$W/polar-ant_${TAG}_s$s.map.json.gz
   if [ ! -s $m ]; then
     echo "seed $s $(date +%T)"
-    LD_PRELOAD=$TL/libtorch_cuda.so timeout ${CAL_S:-480} /tmp/bin/lumos calibrate --task polar-ant --method mlp --seed $s --sims 8 \
-      --device cuda --ensemble 5 --branch-inputs auto --branch-outputs auto --branch-margin 1 --epochs $EP --final-epochs $EP --batch-sequences 25 --fast-loss --train-parallel 4 \
-      --checkpoint /tmp/pa/s$s.ck $([ -f /tmp/pa/s$s.ck ] && echo --resume /tmp/pa/s$s.ck) --json \
-      --out $m > /tmp/pa/s$s.report.json 2>> /tmp/pa/s$s.err
-    echo "calibrate rc $? $(date +%T)"; tail -c 300 /tmp/pa/s$s.err; ls /tmp/pa/s$s.ck.nets 2>/dev/null | tr '\n' ' '; echo
+    LD_PRELOAD=$TL/libtorch_cuda.so timeout ${CAL_S:-480} /tmp/bin/lumos calibrate --task polar-ant --method mlp --seed $s --sims ${SIMS:-8} \
+      --device cuda --ensemble 5 --branch-inputs auto --branch-outputs auto --branch-margin 1 --epochs $EP --final-epochs $EP --batch-sequences 25 --fast-loss --train-parallel ${TP:-4} ${EXTRA:-} \
+      --checkpoint $W/s$s.ck $([ -f $W/s$s.ck ] && echo --resume $W/s$s.ck) --json \
+      --out $m > $W/s$s.report.json 2>> $W/s$s.err
+    echo "$TAG calibrate rc $? $(date +%T)"; tail -c 300 $W/s$s.err; ls $W/s$s.ck.nets 2>/dev/null | tr '\n' ' '; echo
   fi
   [ -s $m ] || continue
-  cp $m /tmp/pa/s$s.report.json $OUT/ 2>/dev/null; cp /tmp/pa/s$s.err $OUT/s$s.calibrate.err
+  cp $m $RES/ 2>/dev/null; cp $W/s$s.report.json $RES/polar-ant_${TAG}_s$s.report.json; cp $W/s$s.err $RES/polar-ant_${TAG}_s$s.calibrate.err
   for ds in 0 1 2; do
-    f=$OUT/polar-ant_gpu_s$s.deploy_ds$ds.json
+    f=$RES/polar-ant_${TAG}_s$s.deploy_ds$ds.json
     timeout 100 /tmp/bin/lumos deploy --task polar-ant --undo $m --episodes 10 --worlds 10 --seed $ds \
       --wait polite --json > $f 2> $f.err
-    python3 -c "import json;d=json.load(open('$f'));print('seed',$s,'ds',$ds,round(d['ratio_lifted_over_source'],3),{r['row']:round(r['return_mean']) for r in d['rows']})"
+    python3 -c "import json;d=json.load(open('$f'));print('$TAG seed',$s,'ds',$ds,round(d['ratio_lifted_over_source'],3),{r['row']:round(r['return_mean']) for r in d['rows']})"
   done
 done
