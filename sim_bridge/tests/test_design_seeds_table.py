@@ -18,12 +18,13 @@ import seeds_table  # noqa: E402
 SOURCE = [100.0, 200.0, 300.0, 400.0]
 
 
-def write_run(out: Path, name: str, r: int, seed: int, lifted: list[float], samples: int, error: float = 0.1):
+def write_run(out: Path, name: str, r: int, seed: int, lifted: list[float], samples: int, error: float = 0.1,
+              horizon: int = 90):
     (out / f"{name}-r{r}-s{seed}.deploy.json").write_text(json.dumps(
         {"rows": [{"row": "lifted", "returns": lifted, "return_mean": sum(lifted) / len(lifted)}]}))
     (out / f"{name}-r{r}-s{seed}.calibrate.json").write_text(json.dumps(
         {"target_samples": samples, "undo_error_max": error, "actions": name.split("-")[0], "weights": "noise",
-         "horizon": 90, "sequences": 2, "source_samples": 2000 * 180}))
+         "horizon": horizon, "sequences": 2, "source_samples": 2000 * 2 * horizon}))
 
 
 def sweep(tmp_path: Path, design: dict, random: dict, source: dict | None = None) -> Path:
@@ -65,7 +66,8 @@ def test_crossings_and_the_bootstrap_factor(tmp_path: Path):
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["crossing"] == {"design-snr-noise": 2250, "random-noise": 9000}
     assert s["bootstrap"]["share_ge_2x"] == 1.0
-    row = [b for b in s["budgets"] if b["rollouts"] == 25][0]
+    row = [b for b in s["budgets"] if b["target_samples"] == 2250][0]
+    assert (row["design-snr-noise"]["horizon"], row["design-snr-noise"]["rollouts"]) == (90, 25)
     assert row["difference_random-noise"]["mean"] == pytest.approx(0.123333, abs=1e-5)
     # each map's paired standard error is kept: 0 for a map that scales every episode alike
     assert row["design-snr-noise"]["ratio_ses"] == pytest.approx([0.0, 0.0, 0.0], abs=1e-12)
@@ -126,3 +128,22 @@ def test_a_deploy_without_its_report_or_a_bad_file_is_a_one_line_error(tmp_path:
     (out / "design-snr-noise-r10-s0.deploy.json").write_text('{"rows": []}')
     p = subprocess.run([sys.executable, str(SCRIPT), str(out)], capture_output=True, text=True)
     assert p.returncode != 0 and "no 'lifted' row" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_horizon_suffix_is_another_budget_of_the_same_choice(tmp_path: Path):
+    # RotatedAnt's way below one full-horizon rollout pair: the same two choices at H = 45 (suffix -h45)
+    out = sweep(tmp_path, design={10: [0.97, 0.99]}, random={10: [0.96, 0.98]})
+    for name, f in (("design-snr-noise-h45", 0.96), ("random-noise-h45", 0.5)):
+        for seed in (0, 1):
+            write_run(out, name, 10, seed, [f * s for s in SOURCE], samples=45 * 10, horizon=45)
+    text = run(out, "--boot", "100", "--json", str(tmp_path / "s.json"))
+    assert "| 450 | 0.960 ± 0.000 (2) |" in text and "| 900 | 0.980 ± 0.010 (2) |" in text
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["crossing"] == {"design-snr-noise": 450, "random-noise": 900}
+    assert "--horizon 45|90" in s["protocol"]["design-snr-noise"]
+    assert [b["random-noise"]["horizon"] for b in s["budgets"]] == [45, 90]
+    # a second map of one choice and seed at the same target samples (H = 45 x 20 = H = 90 x 10) is refused
+    write_run(out, "random-noise-h45", 20, 0, SOURCE, samples=900, horizon=45)
+    p = subprocess.run([sys.executable, str(SCRIPT), str(out)], capture_output=True, text=True)
+    assert p.returncode != 0 and "two random-noise maps of seed 0 at 900 target samples" in p.stderr
+    assert "Traceback" not in p.stderr

@@ -11,6 +11,10 @@ reaches bar x source); a bootstrap over calibration seeds (resampled jointly for
 the comparison stays paired) gives how often the design crosses with at least 2x fewer target
 samples than the better of the paper's two choices (random, source-anchored: whichever of those
 was run). A choice that never crosses on the grid counts as crossing beyond it.
+
+Budgets are target samples. A name's horizon suffix (`-h53`, run_design_seeds.sh's SUFFIX) marks the
+same choice calibrated at another horizon: RotatedAnt's 106 target samples are 2 rollouts of H = 53,
+its 212 two of H = 106. Two maps of one choice and seed at the same target samples are refused.
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ import statistics
 import sys
 
 NAME = re.compile(r"^(?P<name>.+)-r(?P<r>\d+)-s(?P<seed>\d+)\.deploy\.json$")
+HORIZON_SUFFIX = re.compile(r"-h\d+$")
 
 
 def mean(xs):
@@ -81,21 +86,27 @@ def load(out):
         lifted = returns(path, "lifted")
         c = report(path.replace(".deploy.json", ".calibrate.json"))
         r, se = paired_ratio(lifted, source)
-        runs[(m["name"], int(m["r"]), int(m["seed"]))] = {
-            "ratio": r, "se": se, "target_samples": c["target_samples"],
-            "error": c["undo_error_max"], "episodes": len(lifted), "protocol": protocol(c)}
+        key = (HORIZON_SUFFIX.sub("", m["name"]), c["target_samples"], int(m["seed"]))
+        if key in runs:
+            raise SystemExit(f"error: {out}: two {key[0]} maps of seed {key[2]} at {key[1]:,} target samples: "
+                             f"{os.path.basename(runs[key]['path'])} and {os.path.basename(path)}")
+        runs[key] = {
+            "ratio": r, "se": se, "target_samples": c["target_samples"], "rollouts": int(m["r"]),
+            "horizon": c["horizon"], "error": c["undo_error_max"], "episodes": len(lifted),
+            "protocol": protocol(c, horizon="H"), "path": path}
     return source, runs
 
 
-def protocol(c: dict) -> str:
-    """How a map was calibrated, from its report: what must agree across a choice's budgets and seeds."""
+def protocol(c: dict, horizon: str | None = None) -> str:
+    """How a map was calibrated, from its report: what must agree across a choice's budgets and seeds
+    (with `horizon` in place of the report's, which may differ between budgets)."""
     src = c["source_samples"] // (c["horizon"] * c["sequences"])
     words = [f"--actions {c['actions']}", f"--weights {c['weights']}"]
     if c.get("twin"):
         words.append("--ridge twin")
     elif c.get("ridge"):
         words.append(f"--ridge {c['ridge']:g}")
-    words += [f"--horizon {c['horizon']}", f"--sequences {c['sequences']}", f"--source-rollouts {src}"]
+    words += [f"--horizon {c['horizon'] if horizon is None else horizon}", f"--sequences {c['sequences']}", f"--source-rollouts {src}"]
     d = c.get("design")
     if d:
         words += [f"--design-criterion {d['criterion']}", f"--design-budget {d['budget_rollouts']}",
@@ -134,10 +145,17 @@ def main():
     for n, ps in protocols.items():
         if len(ps) != 1:
             raise SystemExit(f"error: {a.out}: the {n} maps were calibrated in {len(ps)} ways: {sorted(ps)}")
-    samples = {}
+    # A budget is its target samples; within one, every map of a choice has the same horizon and rollouts.
+    samples = {r: r for (_, r, _) in runs}
+    budgets = sorted(samples)
+    shape = {}
     for (n, r, s), v in runs.items():
-        samples[r] = v["target_samples"]
-    budgets = sorted(samples, key=lambda r: samples[r])
+        shape.setdefault((n, r), set()).add((v["horizon"], v["rollouts"]))
+    for (n, r), hs in shape.items():
+        if len(hs) != 1:
+            raise SystemExit(f"error: {a.out}: the {n} maps at {r:,} target samples mix (horizon, rollouts) "
+                             f"{sorted(hs)}")
+    horizons = {n: sorted({v["horizon"] for (m, _, _), v in runs.items() if m == n}) for n in names}
     seeds = sorted({k[2] for k in runs})
     print(f"{a.out}: {len(runs)} maps, {len(source)} deploy episodes each, source return "
           f"{mean(source):.1f}, calibration seeds {seeds[0]}-{seeds[-1]}\n")
@@ -148,11 +166,13 @@ def main():
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     summary = {"out": a.out, "bar": a.bar, "episodes": len(source), "source_return": mean(source),
-               "seeds": seeds, "protocol": {n: protocols[n].pop() for n in order}, "budgets": []}
+               "seeds": seeds, "budgets": [],
+               "protocol": {n: protocols[n].pop().replace("--horizon H", "--horizon " + "|".join(map(str, horizons[n])))
+                            for n in order}}
     curves = {n: {} for n in order}
     for r in budgets:
         cells = []
-        row = {"rollouts": r, "target_samples": samples[r]}
+        row = {"target_samples": samples[r]}
         for n in order:
             vs = [runs[(n, r, s)] for s in seeds if (n, r, s) in runs]
             if not vs:
@@ -164,7 +184,8 @@ def main():
             med = statistics.median(v["error"] for v in vs)
             cells += [f"{m:.3f} ± {se:.3f} ({len(rs)})", f"{sum(x >= a.bar for x in rs)} of {len(rs)}",
                       f"{med:.3g}"]
-            row[n] = {"mean": m, "se": se, "seeds": len(rs), "at_bar": sum(x >= a.bar for x in rs),
+            (h, rr), = shape[(n, r)]
+            row[n] = {"horizon": h, "rollouts": rr, "mean": m, "se": se, "seeds": len(rs), "at_bar": sum(x >= a.bar for x in rs),
                       "ratios": rs, "ratio_ses": [v["se"] for v in vs], "median_error": med}
         for n in paper:
             both = [s for s in seeds if (dn, r, s) in runs and (n, r, s) in runs]

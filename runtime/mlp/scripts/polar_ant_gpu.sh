@@ -15,7 +15,9 @@
 # (CAL_S=440 and 450), each in one call: calibration 4.1 and 5.4 min on one H100 with 16 cores.
 # TAG names the files (default gpu: polar-ant_gpu_sS.*), RES is where they go (default $OUT), SIMS and TP set
 # --sims (8) and --train-parallel (4), and EXTRA adds calibrate flags (e.g. "--actions design --rollouts 1"),
-# so that several arms can share the machine (session 23: runtime/mlp/scripts/polar_ant_gpu_ab.sh).
+# so that several arms can share the machine (session 23: runtime/mlp/scripts/polar_ant_gpu_ab.sh). DEPLOY_SEEDS
+# (default "0 1 2") are the deploy seeds run here; DEPLOY_SEEDS="" leaves the deploys to another machine (a map
+# deploys the same on the VM), docs/results/mlp/deploy_seeds.sh.
 # usage (repo root): [CAL_S=480] [TAG=gpu] [RES=dir] [SIMS=8] [TP=4] [EXTRA=...] bash runtime/mlp/scripts/polar_ant_gpu.sh "SEEDS" EPOCHS [slopes]
 SEEDS=${1:-0}; EP=${2:-400}; STEP=${3:-}; TAG=${TAG:-gpu}; RES=${RES:-$OUT}
 . "$(dirname "$0")/gpu_env.sh"
@@ -41,7 +43,7 @@ for s in $SEEDS; do
   fi
   [ -s $m ] || continue
   cp $m $RES/ 2>/dev/null; cp $W/s$s.report.json $RES/polar-ant_${TAG}_s$s.report.json; cp $W/s$s.err $RES/polar-ant_${TAG}_s$s.calibrate.err
-  for ds in 0 1 2; do
+  for ds in ${DEPLOY_SEEDS-0 1 2}; do
     f=$RES/polar-ant_${TAG}_s$s.deploy_ds$ds.json
     timeout 100 /tmp/bin/lumos deploy --task polar-ant --undo $m --episodes 10 --worlds 10 --seed $ds \
       --wait polite --json > $f 2> $f.err

@@ -8,7 +8,7 @@
 #   bash runtime/mlp/scripts/polar_ant_gpu_ab.sh "r1_random:0 1:--rollouts 1" \
 #        "r1_design:0 1:--rollouts 1 --actions design --design-criterion snr --design-budget 8000"
 D=$(dirname "$0")
-export CAL_S=${CAL_S:-480} SIMS=${SIMS:-2} TP=${TP:-2}
+export CAL_S=${CAL_S:-480} SIMS=${SIMS:-2} TP=${TP:-2} DEPLOY_SEEDS
 . $D/gpu_env.sh   # once here, before the arms: they would race on the wheels' first install
 R=/tmp/pa_res; mkdir -p $R
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader -l 10 > $R/gpu_util.csv 2>&1 &
