@@ -781,9 +781,12 @@ def design_seeds(doc: Doc) -> None:
             "[--design-budget 2048 --design-criterion snr]`, then `lumos deploy --task T --undo MAP --episodes 100 --worlds 10 "
             "--seed 0 --wait polite --rows lifted` and once `--rows source`; tables from `python3 "
             "docs/results/design/seeds_table.py docs/results/design_seeds/T --json docs/results/design_seeds/T/summary.json`. "
-            "RotatedAnt ran on the 2-core VM with the Ants' fit and the design anchored at the policy's sequence: `SRC=1000 "
-            "EXTRA=\"--ridge twin\" DESIGN_EXTRA=\"--design-start source --design-spread 0.02\" SUFFIX=-ridgetwin SOURCE_R=2 JOBS=2 "
-            "bash docs/results/design/run_design_seeds.sh rotated-ant 106 1 \"2\" \"\" \"0 1\" docs/results/design_seeds/rotated-ant`.")
+            "RotatedAnt ran on the 2-core VM (sessions 22-23) with the Ants' fit and the design anchored at the policy's "
+            "sequence, at two horizons (2 rollouts of H = 53: 106 target samples; of H = 106: 212): `SRC=1000 "
+            "EXTRA=\"--ridge twin\" DESIGN_EXTRA=\"--design-start source --design-spread 0.02\" SOURCE_R=2 JOBS=2 "
+            "SUFFIX=-ridgetwin[-h53] bash docs/results/design/run_design_seeds.sh rotated-ant 106|53 1 \"2\" \"\" \"SEEDS\" "
+            "docs/results/design_seeds/rotated-ant` (a name's `-h53` marks the horizon; `seeds_table.py` takes it as "
+            "another budget of the same choice).")
 
 
 def main(argv: list[str] | None = None) -> None:
