@@ -782,9 +782,10 @@ def design_seeds(doc: Doc) -> None:
             "--seed 0 --wait polite --rows lifted` and once `--rows source`; tables from `python3 "
             "docs/results/design/seeds_table.py docs/results/design_seeds/T --json docs/results/design_seeds/T/summary.json`. "
             "RotatedAnt ran on the 2-core VM (sessions 22-23) with the Ants' fit and the design anchored at the policy's "
-            "sequence, at two horizons (2 rollouts of H = 53: 106 target samples; of H = 106: 212): `SRC=1000 "
-            "EXTRA=\"--ridge twin\" DESIGN_EXTRA=\"--design-start source --design-spread 0.02\" SOURCE_R=2 JOBS=2 "
-            "SUFFIX=-ridgetwin[-h53] bash docs/results/design/run_design_seeds.sh rotated-ant 106|53 1 \"2\" \"\" \"SEEDS\" "
+            "sequence, at two horizons (2 rollouts of H = 53: 106 target samples; 2 and 5 rollouts of H = 106: 212 and "
+            "530): `SRC=1000 EXTRA=\"--ridge twin\" DESIGN_EXTRA=\"--design-start source --design-spread 0.02\" "
+            "SOURCE_R=R JOBS=2 SUFFIX=-ridgetwin[-h53] bash docs/results/design/run_design_seeds.sh rotated-ant 106|53 1 "
+            "\"R\" \"\" \"SEEDS\" "
             "docs/results/design_seeds/rotated-ant` (a name's `-h53` marks the horizon; `seeds_table.py` takes it as "
             "another budget of the same choice).")
 
