@@ -146,8 +146,7 @@ def main():
         if len(ps) != 1:
             raise SystemExit(f"error: {a.out}: the {n} maps were calibrated in {len(ps)} ways: {sorted(ps)}")
     # A budget is its target samples; within one, every map of a choice has the same horizon and rollouts.
-    samples = {r: r for (_, r, _) in runs}
-    budgets = sorted(samples)
+    budgets = sorted({r for (_, r, _) in runs})
     shape = {}
     for (n, r, s), v in runs.items():
         shape.setdefault((n, r), set()).add((v["horizon"], v["rollouts"]))
@@ -155,7 +154,7 @@ def main():
         if len(hs) != 1:
             raise SystemExit(f"error: {a.out}: the {n} maps at {r:,} target samples mix (horizon, rollouts) "
                              f"{sorted(hs)}")
-    horizons = {n: sorted({v["horizon"] for (m, _, _), v in runs.items() if m == n}) for n in names}
+    horizons = {n: sorted({h for (m, _), hs in shape.items() if m == n for h, _ in hs}) for n in names}
     seeds = sorted({k[2] for k in runs})
     print(f"{a.out}: {len(runs)} maps, {len(source)} deploy episodes each, source return "
           f"{mean(source):.1f}, calibration seeds {seeds[0]}-{seeds[-1]}\n")
@@ -172,7 +171,7 @@ def main():
     curves = {n: {} for n in order}
     for r in budgets:
         cells = []
-        row = {"target_samples": samples[r]}
+        row = {"target_samples": r}
         for n in order:
             vs = [runs[(n, r, s)] for s in seeds if (n, r, s) in runs]
             if not vs:
@@ -195,12 +194,12 @@ def main():
                 row[f"difference_{n}"] = {"mean": dm, "se": dse, "seeds": len(both)}
             else:
                 cells.append("")
-        print(f"| {samples[r]:,} | " + " | ".join(cells) + " |")
+        print(f"| {r:,} | " + " | ".join(cells) + " |")
         summary["budgets"].append(row)
 
     def fmt(b, n):
         ran = [r for r in budgets if r in curves[n]]
-        return f"{samples[b]:,}" if b is not None else f">{samples[ran[-1]]:,}"
+        return f"{b:,}" if b is not None else f">{ran[-1]:,}"
 
     cross = {n: crossing(curves[n], budgets, a.bar) for n in order}
     print(f"\nSamples to {a.bar:.0%} of the source return (mean over seeds): "
@@ -220,13 +219,13 @@ def main():
                 cur[n][r] = mean(got)
         bd = crossing(cur[dn], budgets, a.bar)
         bp = [b for b in (crossing(cur[n], budgets, a.bar) for n in paper) if b is not None]
-        br = min(bp, key=lambda b: samples[b]) if bp else None
+        br = min(bp) if bp else None
         if bd is None:
             factors.append(0.0 if br is not None else float("nan"))
         elif br is None:
             factors.append(float("inf"))
         else:
-            factors.append(samples[br] / samples[bd])
+            factors.append(br / bd)
     if factors:
         known = [f for f in factors if not math.isnan(f)]
         share2 = sum(f >= 2 for f in known) / len(factors)
@@ -239,7 +238,7 @@ def main():
               f"{med:g} (inf: no paper choice crosses on the grid)")
         summary["bootstrap"] = {"seeds": seeds, "resamples": len(factors), "share_ge_2x": share2,
                                 "share_fewer": share1, "share_neither": neither, "median_factor": med}
-    summary["crossing"] = {n: samples[cross[n]] if cross[n] else None for n in order}
+    summary["crossing"] = {n: cross[n] for n in order}
     if a.json:
         with open(a.json, "w") as f:
             json.dump(summary, f, indent=1, allow_nan=True)
