@@ -23,6 +23,9 @@ pub enum ActionPlan {
     /// Searched on the source task for a well-conditioned LUMOS-LIN design
     /// ([`crate::design`]); LUMOS-LIN only.
     Design,
+    /// Read from an action-plan file (`--actions-from PATH`, [`crate::actions_file`]), e.g.
+    /// a design saved by an earlier run with `--save-actions`.
+    File,
 }
 
 impl ActionPlan {
@@ -34,11 +37,12 @@ impl ActionPlan {
             ActionPlan::Mixed => "mixed",
             ActionPlan::Source => "source",
             ActionPlan::Design => "design",
+            ActionPlan::File => "file",
         }
     }
 
     /// Every plan, in the order the command line lists them.
-    pub const ALL: [ActionPlan; 5] = [ActionPlan::Random, ActionPlan::Extreme, ActionPlan::Mixed, ActionPlan::Source, ActionPlan::Design];
+    pub const ALL: [ActionPlan; 6] = [ActionPlan::Random, ActionPlan::Extreme, ActionPlan::Mixed, ActionPlan::Source, ActionPlan::Design, ActionPlan::File];
 
     /// The plan of a command-line or config name.
     pub fn parse(name: &str) -> Option<ActionPlan> {

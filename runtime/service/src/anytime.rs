@@ -285,7 +285,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
     let run_id = session.run_id().to_string();
     let stale = session.stale_cleanup();
     let horizon = cfg.horizon.unwrap_or(d_t + usize::from(cfg.affine));
-    let (sequences, design) = fresh_sequences(project, &mut session, cfg, horizon, progress)?;
+    let crate::calibrate::ChosenSequences { sequences, design, file: actions_file } = fresh_sequences(project, &mut session, cfg, horizon, progress)?;
     let k = any.groups as u64;
     // Equal groups: the fewest whole rounds of K chunks that respect the chunk cap.
     let equal_chunks = |rollouts: u64, dim: usize| {
@@ -388,6 +388,7 @@ pub fn calibrate_anytime(project: &Project, cfg: &CalibrateConfig, progress: &dy
         run_id,
         stale_nodes_cleaned: stale.dead_nodes_cleaned,
         design,
+        actions_file,
     });
     report.anytime = cfg.anytime.is_some().then_some(anytime);
     report.prune = prune;

@@ -55,6 +55,11 @@ pub struct CalibrateConfig {
     pub actions: ActionPlan,
     /// The design search of `ActionPlan::Design` (checked only for that plan).
     pub design: crate::design::DesignConfig,
+    /// The action-plan file of `ActionPlan::File` (`--actions-from`).
+    pub actions_from: Option<PathBuf>,
+    /// Write the run's sequences to this action-plan file once they are chosen
+    /// (`--save-actions`; [`crate::actions_file`]), before any target sample.
+    pub save_actions: Option<PathBuf>,
     /// Fit φ_S = Aφ_T + b instead of φ_S = Aφ_T.
     pub affine: bool,
     /// Ridge penalty (0 = plain least squares, minimum-norm where rank-deficient).
@@ -235,6 +240,18 @@ impl CalibrateConfig {
         if self.actions == ActionPlan::Design {
             self.design.validate(self.sequences)?;
         }
+        match (self.actions, &self.actions_from) {
+            (ActionPlan::File, None) => return bad("--actions file needs --actions-from PATH (an action-plan file written by --save-actions)".into()),
+            (ActionPlan::File, Some(p)) if !p.is_file() => return bad(format!("--actions-from {}: no such file", p.display())),
+            (a, Some(_)) if a != ActionPlan::File => return bad(format!("--actions-from reads the sequences from a file; it cannot be combined with --actions {}", a.name())),
+            _ => {}
+        }
+        if let Some(p) = &self.save_actions {
+            let taken = [Some(&self.out), self.checkpoint.as_ref(), self.resume.as_ref(), self.actions_from.as_ref()];
+            if taken.into_iter().flatten().any(|q| q == p) {
+                return bad(format!("--save-actions {} is also the map, checkpoint or --actions-from path", p.display()));
+            }
+        }
         if let (Some(c), Some(r)) = (&self.checkpoint, &self.resume) {
             if c == &self.out || r == &self.out {
                 return bad(format!("--checkpoint/--resume {} is the map's --out path", c.display()));
@@ -362,6 +379,9 @@ pub struct CalibrationReport {
     /// not in `source_samples`); absent for other plans and on a resume.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub design: Option<crate::design::DesignReport>,
+    /// The action-plan file the sequences came from (`--actions-from`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub actions_file: Option<crate::actions_file::ActionsFileInfo>,
     /// The source twin that chose the ridge (`--ridge twin` only; its source rollouts
     /// and episodes are counted there, not in `source_samples`).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -397,6 +417,8 @@ pub(crate) struct LinRun<'a> {
     pub stale_nodes_cleaned: u64,
     /// The design search of `--actions design`.
     pub design: Option<crate::design::DesignReport>,
+    /// The action-plan file the sequences came from.
+    pub actions_file: Option<crate::actions_file::ActionsFileInfo>,
 }
 
 impl CalibrationReport {
@@ -404,7 +426,7 @@ impl CalibrationReport {
     /// nor was anytime: the callers set `resumed_from`, `carried_over`, `checkpoint`,
     /// `checkpoints_written` and `anytime` where theirs differ.
     pub(crate) fn lin(cfg: &CalibrateConfig, run: LinRun) -> Self {
-        let LinRun { task, d_t, d_s, horizon, fit, fit_s, error, sampled, fresh, run_id, stale_nodes_cleaned, design } = run;
+        let LinRun { task, d_t, d_s, horizon, fit, fit_s, error, sampled, fresh, run_id, stale_nodes_cleaned, design, actions_file } = run;
         let SamplingOutcome { target, source, sampling_s, dead } = sampled;
         let per_s = |samples: u64| if sampling_s > 0.0 { samples as f64 / sampling_s } else { 0.0 };
         let d = &fit.diagnostics;
@@ -455,6 +477,7 @@ impl CalibrationReport {
             stale_nodes_cleaned,
             anytime: None,
             design,
+            actions_file,
             twin: None,
         }
     }
@@ -656,6 +679,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
         act_dim: session.act_dim(),
     };
     let mut design = None;
+    let mut actions_file = None;
     let sequences = match (&resumed, cfg.actions) {
         (Some((p, ck)), actions) => {
             ck.check_matches(p, &fingerprint)?;
@@ -665,12 +689,14 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
                     return Err(CheckpointError::Mismatch { path: p.clone(), field: "action sequences", checkpoint: "stored sequences".into(), run: "other sequences from the same seed (action bounds differ?)".into() }.into());
                 }
             }
+            save_actions(cfg, &session, horizon, &ck.sequences, serde_json::Value::Null)?;
             ck.sequences.clone()
         }
         (None, _) => {
-            let (seqs, report) = fresh_sequences(project, &mut session, cfg, horizon, progress)?;
-            design = report;
-            seqs
+            let chosen = fresh_sequences(project, &mut session, cfg, horizon, progress)?;
+            design = chosen.design;
+            actions_file = chosen.file;
+            chosen.sequences
         }
     };
     let per_sim = (cfg.rollouts.max(cfg.source_rollouts) as usize).div_ceil(cfg.sims);
@@ -772,6 +798,7 @@ pub fn calibrate_probed(project: &Project, cfg: &CalibrateConfig, progress: &dyn
         run_id,
         stale_nodes_cleaned: stale.dead_nodes_cleaned,
         design,
+        actions_file,
     });
     report.resumed_from = carried.as_ref().map(|(p, _)| p.display().to_string());
     report.carried_over = carried.map(|(_, c)| c);
@@ -797,17 +824,27 @@ fn source_task(project: &Project, cfg: &CalibrateConfig) -> Result<String, Calib
     })
 }
 
-/// The action sequences of a run that starts fresh (no checkpoint), by `cfg.actions`, and
-/// the design search's report for `ActionPlan::Design`. Shared by the fixed-budget and the
-/// anytime calibration.
-pub(crate) fn fresh_sequences(project: &Project, session: &mut Session, cfg: &CalibrateConfig, horizon: usize, progress: &dyn Progress) -> Result<(Vec<Vec<f32>>, Option<crate::design::DesignReport>), CalibrateError> {
-    Ok(match cfg.actions {
+/// The action sequences of a run, where they came from, and the design search's report.
+pub(crate) struct ChosenSequences {
+    /// One per sequence, `horizon × act_dim` actions each.
+    pub sequences: Vec<Vec<f32>>,
+    /// The design search of `ActionPlan::Design`.
+    pub design: Option<crate::design::DesignReport>,
+    /// The file of `ActionPlan::File`.
+    pub file: Option<crate::actions_file::ActionsFileInfo>,
+}
+
+/// The action sequences of a run that starts fresh (no checkpoint), by `cfg.actions`, saved
+/// to `--save-actions` when asked. Shared by the fixed-budget, the anytime and the MLP
+/// calibration.
+pub(crate) fn fresh_sequences(project: &Project, session: &mut Session, cfg: &CalibrateConfig, horizon: usize, progress: &dyn Progress) -> Result<ChosenSequences, CalibrateError> {
+    let (sequences, design, file) = match cfg.actions {
         plan @ (ActionPlan::Random | ActionPlan::Extreme | ActionPlan::Mixed) => {
-            (seeded_sequences(plan, cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()).expect("a seeded plan"), None)
+            (seeded_sequences(plan, cfg.seed, cfg.sequences, horizon, session.act_low(), session.act_high()).expect("a seeded plan"), None, None)
         }
         ActionPlan::Source => {
             progress.phase("source policy rollouts");
-            (session.policy_sequences(cfg.sequences, horizon)?, None)
+            (session.policy_sequences(cfg.sequences, horizon)?, None, None)
         }
         ActionPlan::Design => {
             let policy = match cfg.design.criterion {
@@ -815,9 +852,38 @@ pub(crate) fn fresh_sequences(project: &Project, session: &mut Session, cfg: &Ca
                 _ => None,
             };
             let (seqs, report) = crate::design::design_sequences(session, &cfg.design, cfg.seed, cfg.sequences, horizon, cfg.affine, policy, progress)?;
-            (seqs, Some(report))
+            (seqs, Some(report), None)
         }
-    })
+        ActionPlan::File => {
+            let path = cfg.actions_from.as_deref().ok_or_else(|| CalibrateError::Config("--actions file needs --actions-from PATH".into()))?;
+            let f = crate::actions_file::ActionsFile::load(path).map_err(|e| CalibrateError::Actions(e.to_string()))?;
+            let seqs = f.sequences_for(path, &session.task().source, horizon, cfg.sequences, session.act_low(), session.act_high()).map_err(|e| CalibrateError::Actions(e.to_string()))?;
+            (seqs, None, Some(f.info(path)))
+        }
+    };
+    let chosen = ChosenSequences { sequences, design, file };
+    save_actions(cfg, session, horizon, &chosen.sequences, chosen.design_value())?;
+    Ok(chosen)
+}
+
+impl ChosenSequences {
+    /// The design report an action-plan file of these sequences carries: this run's
+    /// search, or the one its file carried, or null.
+    pub(crate) fn design_value(&self) -> serde_json::Value {
+        match (&self.design, &self.file) {
+            (Some(d), _) => serde_json::to_value(d).unwrap_or_default(),
+            (None, Some(f)) => f.design.clone(),
+            _ => serde_json::Value::Null,
+        }
+    }
+}
+
+/// Writes `--save-actions` (`design`: the design report the file carries, or null).
+pub(crate) fn save_actions(cfg: &CalibrateConfig, session: &Session, horizon: usize, sequences: &[Vec<f32>], design: serde_json::Value) -> Result<(), CalibrateError> {
+    let Some(path) = &cfg.save_actions else { return Ok(()) };
+    let t = session.task();
+    let f = crate::actions_file::ActionsFile::new(&t.source, &t.label, horizon, session.act_low(), session.act_high(), cfg.actions.name(), cfg.seed, design, sequences.to_vec());
+    f.save(path).map_err(|e| CalibrateError::Actions(format!("--save-actions: {e}")))
 }
 
 pub(crate) fn actions_name(a: ActionPlan) -> &'static str {

@@ -353,6 +353,10 @@ pub struct MlpCalibrationReport {
     /// not in `source_samples`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub design: Option<crate::design::DesignReport>,
+    /// The action-plan file the sequences came from: `--actions-from`, or on a resume of a
+    /// plan that is not seeded the checkpoint's `<checkpoint>.actions.json.gz`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub actions_file: Option<crate::actions_file::ActionsFileInfo>,
     /// Target rollouts planned per sequence.
     pub rollouts: u64,
     /// Source rollouts planned per sequence.
@@ -645,19 +649,6 @@ impl ChunkSink for VerifySink {
         }
         Ok(())
     }
-}
-
-/// A cheap fingerprint of the action sequences, so a resume can check it regenerated the
-/// very sequences the checkpoint was sampled with.
-fn fingerprint(seqs: &[Vec<f32>]) -> String {
-    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
-    for s in seqs {
-        for x in s {
-            h = (h ^ u64::from(x.to_bits())).wrapping_mul(0x0000_0100_0000_01B3);
-        }
-        h = h.rotate_left(7) ^ s.len() as u64;
-    }
-    format!("{h:016x}")
 }
 
 fn covered(ranges: &[(u64, u64)], begin: u64, end: u64) -> bool {
@@ -1047,7 +1038,27 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     let horizon = base.horizon.unwrap_or(if task.spec.as_ref().is_some_and(|s| s.family == "pixel") { 5 } else { d_t });
     // A design scores the feature-sum equations of the network's affine skip (LUMOS-LIN's
     // design matrix of the source), the part of the map every component goes through.
-    let (sequences, design) = crate::calibrate::fresh_sequences(project, &mut session, base, horizon, progress)?;
+    // A plan the seed cannot regenerate (source policy, design, file) is kept beside the
+    // checkpoint, so a resume neither searches again nor reruns the source policy.
+    let seeded = base.actions.is_seeded();
+    let kept_at = cfg.resume.as_ref().filter(|_| !seeded).map(|p| crate::actions_file::checkpoint_sidecar(p)).filter(|p| p.is_file());
+    let keep_at = cfg.checkpoint.as_ref().or(cfg.resume.as_ref()).filter(|_| !seeded).map(|p| crate::actions_file::checkpoint_sidecar(p));
+    let chosen = match &kept_at {
+        Some(sc) => {
+            let f = crate::actions_file::ActionsFile::load(sc).map_err(|e| CalibrateError::Actions(format!("--resume: {e}")))?;
+            let seqs = f.sequences_for(sc, &task.source, horizon, base.sequences, session.act_low(), session.act_high()).map_err(|e| CalibrateError::Actions(format!("--resume: {e}")))?;
+            crate::calibrate::save_actions(base, &session, horizon, &seqs, f.design.clone())?;
+            crate::calibrate::ChosenSequences { sequences: seqs, design: None, file: Some(f.info(sc)) }
+        }
+        None => crate::calibrate::fresh_sequences(project, &mut session, base, horizon, progress)?,
+    };
+    if let Some(sc) = keep_at.as_ref().filter(|sc| Some(*sc) != kept_at.as_ref()) {
+        let t = session.task();
+        crate::actions_file::ActionsFile::new(&t.source, &t.label, horizon, session.act_low(), session.act_high(), base.actions.name(), base.seed, chosen.design_value(), chosen.sequences.clone())
+            .save(sc)
+            .map_err(|e| CalibrateError::Actions(format!("--checkpoint: {e}")))?;
+    }
+    let crate::calibrate::ChosenSequences { sequences, design, file: actions_file } = chosen;
     let per_sim = (base.rollouts.max(base.source_rollouts) as usize).div_ceil(base.sims);
     let plan = SamplingPlan {
         sequences,
@@ -1066,7 +1077,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         "rollouts": base.rollouts,
         "source_rollouts": base.source_rollouts,
         "chunk_worlds": plan.chunk_worlds,
-        "sequences_fingerprint": fingerprint(&plan.sequences),
+        "sequences_fingerprint": crate::actions_file::fingerprint(&plan.sequences),
     });
     let mut trainer = match resumed {
         Some(t) => {
@@ -1263,6 +1274,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         sequences: base.sequences,
         actions: base.actions.name().into(),
         design,
+        actions_file,
         rollouts: base.rollouts,
         source_rollouts: base.source_rollouts,
         target_samples: trainer.target_samples(),

@@ -22,6 +22,8 @@
 //!   against itself (`--ridge twin`), whose undo map is the identity by construction.
 //! - [`design::design_sequences`]: action sequences searched on the source task for a
 //!   well-conditioned LUMOS-LIN design (`--actions design`).
+//! - [`actions_file::ActionsFile`]: the sequences of a run saved (`--save-actions`) and
+//!   spent again (`--actions-from`), so a design is searched once for every budget.
 //! - [`checkpoint::LinCheckpoint`]: the crash-safe checkpoint of a calibration's completed
 //!   chunks that `--resume` continues from.
 //! - [`stress::stress`]: calibrations back to back under load, with sample accounting,
@@ -29,6 +31,7 @@
 #![deny(missing_docs)]
 
 pub mod actions;
+pub mod actions_file;
 pub mod anytime;
 pub mod calibrate;
 pub mod deploy;

@@ -346,6 +346,8 @@ pub fn stress(project: &Project, cfg: &StressConfig, progress: &dyn Fn(&str)) ->
             seed: cfg.seed + round,
             actions: ActionPlan::Random,
             design: crate::design::DesignConfig::default(),
+            actions_from: None,
+            save_actions: None,
             affine: true,
             ridge: 0.0,
             twin: None,

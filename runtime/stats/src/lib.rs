@@ -29,6 +29,7 @@ pub mod accumulate;
 pub mod bound;
 pub mod criterion;
 pub mod fit;
+pub mod json_file;
 pub mod map_file;
 pub mod prune;
 pub mod twin;

@@ -12,16 +12,15 @@
 //! PolarAnt's 6.6 MB map becomes 1.3 MB); loading detects gzip by its magic bytes, not the
 //! name.
 
-use std::fs::{self, OpenOptions};
-use std::io::{self, Read, Write};
+use std::io;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use crate::fit::{FitDiagnostics, LinFit};
+use crate::json_file::JsonFileError;
 
 /// Value of the `format` field.
 pub const FORMAT: &str = "lumos-undo-map";
@@ -209,8 +208,6 @@ fn decode(value: Value) -> Result<UndoMap, Problem> {
 fn first_non_finite(v: &[f64]) -> Option<usize> {
     v.iter().position(|x| !x.is_finite())
 }
-
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
 
 impl UndoMap {
     /// A map from a fit, stamped with the current time.
@@ -857,68 +854,25 @@ impl MlpUndoMap {
     }
 }
 
-/// A file that starts with these bytes is gzip: [`read_json`] decompresses it whatever its
-/// name, so a renamed map still loads.
-const GZIP_MAGIC: [u8; 2] = [0x1f, 0x8b];
-
 /// The file's JSON value, decompressed first when the file is gzip.
 fn read_json(path: &Path) -> Result<Value, MapFileError> {
-    let mut bytes = fs::read(path).map_err(|source| MapFileError::Read { path: path.to_path_buf(), source })?;
-    if bytes.starts_with(&GZIP_MAGIC) {
-        let mut json = Vec::new();
-        flate2::read::MultiGzDecoder::new(bytes.as_slice())
-            .read_to_end(&mut json)
-            .map_err(|source| MapFileError::Gzip { path: path.to_path_buf(), source })?;
-        bytes = json;
-    }
-    serde_json::from_slice(&bytes).map_err(|source| MapFileError::Parse { path: path.to_path_buf(), source })
+    crate::json_file::read(path).map_err(MapFileError::from)
 }
 
-/// Writes `map` as pretty JSON (plus a newline; gzip-compressed when `path` ends in `.gz`)
-/// to `path` through a fsynced temporary sibling and a rename.
+/// Writes `map` atomically ([`crate::json_file::write_atomic`]).
 fn write_atomic(path: &Path, map: &impl Serialize) -> Result<(), MapFileError> {
-    let write_err = |source| MapFileError::Write { path: path.to_path_buf(), source };
-    let mut json = serde_json::to_vec_pretty(map).map_err(|e| write_err(io::Error::other(e)))?;
-    json.push(b'\n');
-    if path.extension().is_some_and(|e| e == "gz") {
-        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
-        gz.write_all(&json).map_err(write_err)?;
-        json = gz.finish().map_err(write_err)?;
+    crate::json_file::write_atomic(path, map).map_err(MapFileError::from)
+}
+
+impl From<JsonFileError> for MapFileError {
+    fn from(e: JsonFileError) -> Self {
+        match e {
+            JsonFileError::Read { path, source } => MapFileError::Read { path, source },
+            JsonFileError::Write { path, source } => MapFileError::Write { path, source },
+            JsonFileError::Gzip { path, source } => MapFileError::Gzip { path, source },
+            JsonFileError::Parse { path, source } => MapFileError::Parse { path, source },
+        }
     }
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| write_err(io::Error::new(io::ErrorKind::InvalidInput, "path has no file name")))?;
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    // A user naming a new directory for their maps expects it to be created.
-    fs::create_dir_all(dir).map_err(write_err)?;
-    // Same directory, so the rename cannot cross filesystems; pid and counter keep
-    // concurrent writers from sharing a temporary file.
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}-{}",
-        file_name.to_string_lossy(),
-        std::process::id(),
-        TEMP_COUNTER.fetch_add(1, Ordering::Relaxed)
-    ));
-    let result = (|| {
-        let mut f = OpenOptions::new().write(true).create_new(true).open(&tmp)?;
-        f.write_all(&json)?;
-        f.sync_all()?;
-        drop(f);
-        fs::rename(&tmp, path)
-    })();
-    if let Err(source) = result {
-        let _ = fs::remove_file(&tmp);
-        return Err(write_err(source));
-    }
-    // Makes the rename itself durable; some filesystems refuse to sync a directory,
-    // and the map is already in place, so a failure here is not worth reporting.
-    if let Ok(d) = fs::File::open(dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
 }
 
 /// What every undo map offers a consumer (`lumos deploy`): identity, dimensions, and the

@@ -59,9 +59,18 @@ pub struct Args {
     /// action box, bang-bang: reaches the speeds a trained policy does), `mixed` (random
     /// and extreme alternating), `source` (a rollout of the source policy) or `design`
     /// (searched on the source task for a well-conditioned design; with --method mlp
-    /// only by --design-search pool).
+    /// only by --design-search pool), or `file` (--actions-from).
     #[arg(long, value_parser = ActionPlan::ALL.map(ActionPlan::name))]
     actions: Option<String>,
+    /// Read the action sequences from an action-plan file written by --save-actions (e.g.
+    /// a design searched once, spent at every budget); implies --actions file. The file
+    /// must match the run's source task, action bounds, horizon and --sequences.
+    #[arg(long, value_name = "PATH")]
+    actions_from: Option<PathBuf>,
+    /// Write the run's action sequences (and a design's report) to this action-plan file
+    /// once they are chosen, before any target sample (gzip when it ends in .gz).
+    #[arg(long, value_name = "PATH")]
+    save_actions: Option<PathBuf>,
     /// [design] What the search maximises: `min-eig` (λ_min of Σ), `logdet` (ln det Σ),
     /// `snr` (λ_min of Σ against the per-rollout noise of the feature sums), `snr-logdet`
     /// (Σ ln(1 + g) over those signal-to-noise eigenvalues g: no one direction below the
@@ -207,6 +216,8 @@ struct FileConfig {
     seed: Option<u64>,
     backend: Option<String>,
     actions: Option<String>,
+    actions_from: Option<PathBuf>,
+    save_actions: Option<PathBuf>,
     design_criterion: Option<String>,
     design_budget: Option<u64>,
     design_secs: Option<f64>,
@@ -311,7 +322,9 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let mlp = (args.method == "mlp").then(|| super::calibrate_mlp::paper_plan(&task));
     let rollouts = args.rollouts.or(file.rollouts).unwrap_or(mlp.map_or(5000, |p| p.rollouts));
+    let actions_from = args.actions_from.clone().or(file.actions_from.take());
     let actions = match args.actions.clone().or(file.actions.clone()).as_deref() {
+        None if actions_from.is_some() => ActionPlan::File,
         None => mlp.map_or(ActionPlan::Random, |p| p.actions),
         Some(name) => ActionPlan::parse(name).ok_or_else(|| {
             let known: Vec<String> = ActionPlan::ALL.iter().map(|p| format!("\"{}\"", p.name())).collect();
@@ -371,6 +384,8 @@ fn build_config(args: &Args, project: &Project) -> anyhow::Result<CalibrateConfi
         backend: args.backend.clone().or(file.backend).unwrap_or_else(|| "cpu".to_string()),
         actions,
         design,
+        actions_from,
+        save_actions: args.save_actions.clone().or(file.save_actions.take()),
         affine: if args.no_affine { false } else { file.affine.unwrap_or(true) },
         ridge,
         twin,
