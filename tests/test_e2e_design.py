@@ -4,10 +4,13 @@ MuJoCo, real iceoryx2, real faer), then a normal LUMOS-LIN calibration of the ta
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import subprocess
 
 import pytest
 
-from _helpers import assert_balanced, calibrate_json, lumos, one_line_error
+from _helpers import BIN, assert_balanced, calibrate_json, lumos, one_line_error
 
 # rotated-swimmer: d = 8, H = 40; small enough for the 2-core test machine.
 BUDGET = ["--task", "rotated-swimmer", "--rollouts", "200", "--source-rollouts", "1000",
@@ -212,3 +215,26 @@ def test_pool_design_for_lumos_counts_its_source_rollouts_apart(tmp_path):
     assert r["target_samples"] == 20 * 2 * 17 and r["target_rollouts"] == 40
     assert r["source_samples"] == 20 * 2 * 17
     assert (tmp_path / "m.json").exists()
+
+
+def test_a_pool_design_is_the_same_on_one_core_as_on_all(tmp_path):
+    # faer runs each score on one thread during a design (the search parallelises over
+    # candidates), so the rounding, and with it every near-tie of the greedy, does not depend
+    # on the core count. The Ant's 107 unknowns are large enough for faer to have
+    # parallelised each score, and a design of this size differed between 1 and 2 cores
+    # before (session 24: random plan's snr 0.0020023383947627 on one core, ...7359 on two).
+    if shutil.which("taskset") is None or (os.cpu_count() or 1) < 2:
+        pytest.skip("needs taskset and at least 2 cores")
+    args = ["--task", "rotated-ant", "--actions", "design", "--design-search", "pool", "--design-criterion", "snr",
+            "--design-budget", "120", "--design-rollouts", "4", "--sequences", "10", "--rollouts", "2",
+            "--source-rollouts", "2", "--seed", "0", "--sims", "1", "--json"]
+    plans = []
+    for pin in (["taskset", "-c", "0"], []):
+        plan = tmp_path / f"plan{len(plans)}.json"
+        res = subprocess.run([*pin, str(BIN), "calibrate", *args, "--save-actions", str(plan),
+                              "--out", str(tmp_path / "m.json")], capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr
+        plans.append((json.loads(res.stdout)["design"], json.loads(plan.read_text())))
+    (d1, p1), (d2, p2) = plans
+    assert p1["fingerprint"] == p2["fingerprint"] and p1["sequences"] == p2["sequences"]
+    assert d1["designed"] == d2["designed"] and d1["random"] == d2["random"]

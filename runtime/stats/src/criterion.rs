@@ -48,6 +48,35 @@ use serde::{Deserialize, Serialize};
 
 use crate::fit::{Equations, FitError};
 
+/// While alive, faer runs on the calling thread only (`Par::Seq`); dropping it restores the
+/// parallelism it found. A design search scores ~10^5-10^6 small problems: faer's own
+/// rayon threads inside each of them contend with the caller's threads (which score
+/// candidates side by side) and make each score's rounding depend on the core count, so
+/// the same seed would design differently on another machine. Process-wide: hold it only
+/// while nothing else uses faer (a design runs before any fit).
+pub struct SequentialLinalg(faer::Par);
+
+impl SequentialLinalg {
+    /// Switches faer to sequential until the guard is dropped.
+    pub fn new() -> SequentialLinalg {
+        let before = faer::get_global_parallelism();
+        faer::set_global_parallelism(faer::Par::Seq);
+        SequentialLinalg(before)
+    }
+}
+
+impl Default for SequentialLinalg {
+    fn default() -> Self {
+        SequentialLinalg::new()
+    }
+}
+
+impl Drop for SequentialLinalg {
+    fn drop(&mut self) {
+        faer::set_global_parallelism(self.0);
+    }
+}
+
 /// What a design search maximises.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
