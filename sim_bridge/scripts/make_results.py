@@ -790,6 +790,63 @@ def design_seeds(doc: Doc) -> None:
             "another budget of the same choice).")
 
 
+def design_polar_ant(doc: Doc) -> None:
+    doc.add("## 12. PolarAnt: random, designed and source-anchored sequences below the paper's budget (issue 9, a Polar task)")
+    d = doc.results / "design_polar_ant"
+    cells: dict[tuple[int, str], dict[int, tuple[float, float]]] = {}  # (target samples, choice) -> seed -> (ratio, verif)
+    shapes: dict[int, set[str]] = {}  # target samples -> "sequences x rollouts x H"
+    for f in sorted(glob.glob(str(d / "polar-ant_*_s[0-9].report.json"))):
+        stem = f[: -len(".report.json")]
+        m = deploy_means(stem)
+        if m is None:
+            continue
+        r = json.loads(Path(f).read_text())
+        choice = r["actions_file"]["plan"] if r["actions"] == "file" else r["actions"]  # a saved design spent again
+        ratios, _ = m
+        cells.setdefault((r["target_samples"], choice), {})[r["seed"]] = (sum(ratios) / len(ratios), r["verification"]["relative_rms"])
+        shapes.setdefault(r["target_samples"], set()).add(f"{r['sequences']} x {r['rollouts']} x {r['horizon']}")
+    if not cells:
+        doc.missing("design_polar_ant/polar-ant_<TAG>_s<S>.report.json", "bash docs/results/design_polar_ant/run_vm.sh ARM...")
+        return
+    # The paper's budget: the LUMOS recipe of section 9 (random sequences, 10 rollouts each).
+    for run in ("recipe", "gpu"):
+        for f in sorted(glob.glob(str(doc.results / "mlp" / "polar_ant_s17" / f"polar-ant_{run}_s[0-9].report.json"))):
+            r, m = json.loads(Path(f).read_text()), deploy_means(f[: -len(".report.json")])
+            if m is not None:
+                cells.setdefault((r["target_samples"], "random"), {})[100 + r["seed"]] = (sum(m[0]) / 3, r["verification"]["relative_rms"])
+                shapes.setdefault(r["target_samples"], set()).add(f"{r['sequences']} x {r['rollouts']} x {r['horizon']}")
+    choices = ["random", "design", "source"]
+    rows = []
+    for budget in sorted({b for b, _ in cells}):
+        row = [f"{budget:,}", ", ".join(sorted(shapes[budget]))]
+        for c in choices:
+            got = cells.get((budget, c))
+            if not got:
+                row += ["", ""]
+                continue
+            seeds = sorted(got)
+            per = " / ".join(fmt(got[k][0]) for k in seeds) + f" (seed{'s' if len(seeds) > 1 else ''} {', '.join(str(k % 100) for k in seeds)})"
+            mean = sum(got[k][0] for k in seeds) / len(seeds)
+            row += [f"{per}, mean **{fmt(mean)}**" if len(seeds) > 1 else per, fmt(sum(got[k][1] for k in seeds) / len(seeds))]
+        rows.append(row)
+    head = ["target samples", "sequences x rollouts x H"]
+    for c in choices:
+        head += [f"{c}: (b)/(a) per calibration seed", "verification rel. RMS"]
+    doc.add("LUMOS (the PolarAnt recipe of section 9: 5 members, 400 + 400 epochs, the branch's inputs and outputs chosen from "
+            "the data) with the action sequences as the only difference; each map deployed on deploy seeds 0, 1 and 2, 10 "
+            "episodes each, a cell is a calibration seed's mean of the three ratios (b)/(a). No undo at all scores 0.69. "
+            "Rows at 525,000 are section 9's recipe (random sequences, calibration seeds 0-4).")
+    doc.add(table(head, rows))
+    doc.add("Files `docs/results/design_polar_ant/polar-ant_<tag>_s<S>.{report,deploy_ds0,deploy_ds1,deploy_ds2}.json` (tag "
+            "`r<R>_<choice>`: 500 sequences x R rollouts; `q<N>_r1_<choice>` or `q<N>_<choice>`: N sequences x 1 rollout). "
+            "Commands: on the GPU machine (one H100, 16 cores, 5-6 arms side by side, `--device cuda --sims 2 "
+            "--train-parallel 2`) `DEPLOY_SEEDS=\"\" CAL_S=500 bash runtime/mlp/scripts/polar_ant_gpu_ab.sh \"TAG:SEED:FLAGS\" ...` "
+            "with FLAGS `--sequences N --rollouts R [--actions source | --actions design --design-criterion snr "
+            "--design-budget 16N]`, a second call resuming the arms that ran past CAL_S; on the 2-core VM `bash "
+            "docs/results/design_polar_ant/run_vm.sh \"TAG:SEED:FLAGS\" ...` (the same recipe on the CPU); every map then "
+            "`bash docs/results/mlp/deploy_seeds.sh polar-ant STEM` on the VM.")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--results", default=str(REPO / "docs" / "results"))
@@ -803,7 +860,7 @@ def main(argv: list[str] | None = None) -> None:
             "wrote its file and the machine it ran on. Discussion: docs/BENCHMARKS.md, "
             "docs/CALIBRATION.md, docs/DEPLOY.md, docs/MLP.md.")
     for section in (calibration_throughput, ingest, deploy_latency, fit_time, sample_efficiency, action_sequences,
-                    gpu_e2e, lumos_polar, polar_ant, polar_seed_spread, design_seeds):
+                    gpu_e2e, lumos_polar, polar_ant, polar_seed_spread, design_seeds, design_polar_ant):
         section(doc)
     out.write_text("\n".join(doc.parts))
     print(f"wrote {out} and {len(list(doc.plots.glob('*.png')))} plots in {doc.plots}")
