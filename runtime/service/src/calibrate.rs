@@ -880,10 +880,18 @@ impl ChosenSequences {
 
 /// Writes `--save-actions` (`design`: the design report the file carries, or null).
 pub(crate) fn save_actions(cfg: &CalibrateConfig, session: &Session, horizon: usize, sequences: &[Vec<f32>], design: serde_json::Value) -> Result<(), CalibrateError> {
-    let Some(path) = &cfg.save_actions else { return Ok(()) };
+    match &cfg.save_actions {
+        Some(path) => write_actions(path, "--save-actions", cfg, session, horizon, sequences, design),
+        None => Ok(()),
+    }
+}
+
+/// Writes the action-plan file of this run's `sequences` to `path` (`flag` names the
+/// setting that asked for it in an error).
+pub(crate) fn write_actions(path: &Path, flag: &str, cfg: &CalibrateConfig, session: &Session, horizon: usize, sequences: &[Vec<f32>], design: serde_json::Value) -> Result<(), CalibrateError> {
     let t = session.task();
     let f = crate::actions_file::ActionsFile::new(&t.source, &t.label, horizon, session.act_low(), session.act_high(), cfg.actions.name(), cfg.seed, design, sequences.to_vec());
-    f.save(path).map_err(|e| CalibrateError::Actions(format!("--save-actions: {e}")))
+    f.save(path).map_err(|e| CalibrateError::Actions(format!("{flag}: {e}")))
 }
 
 pub(crate) fn actions_name(a: ActionPlan) -> &'static str {

@@ -1053,10 +1053,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
         None => crate::calibrate::fresh_sequences(project, &mut session, base, horizon, progress)?,
     };
     if let Some(sc) = keep_at.as_ref().filter(|sc| Some(*sc) != kept_at.as_ref()) {
-        let t = session.task();
-        crate::actions_file::ActionsFile::new(&t.source, &t.label, horizon, session.act_low(), session.act_high(), base.actions.name(), base.seed, chosen.design_value(), chosen.sequences.clone())
-            .save(sc)
-            .map_err(|e| CalibrateError::Actions(format!("--checkpoint: {e}")))?;
+        crate::calibrate::write_actions(sc, "--checkpoint", base, &session, horizon, &chosen.sequences, chosen.design_value())?;
     }
     let crate::calibrate::ChosenSequences { sequences, design, file: actions_file } = chosen;
     let per_sim = (base.rollouts.max(base.source_rollouts) as usize).div_ceil(base.sims);
