@@ -93,8 +93,9 @@ def test_design_from_the_source_policy_searches_around_its_sequences(tmp_path):
      "--design-criterion snr-logdet estimates noise from the spread over rollouts"),
     (["--actions", "design", "--method", "mlp", "--rollouts", "2", "--design-search", "cem"],
      "--actions design with --method mlp needs --design-search pool"),
-    (["--actions", "design", "--design-search", "pool", "--design-start", "source"],
-     "--design-start source is for --design-search cem"),
+    (["--actions", "design", "--design-search", "pool", "--design-start", "source", "--sequences", "3",
+      "--design-budget", "48", "--design-rollouts", "8"],
+     "a pool of 3 candidates, which leaves nothing to choose for 3 sequence(s): give a budget above 55"),
     (["--actions", "design", "--design-search", "pool", "--design-spread", "0.1"],
      "--design-spread is for --design-search cem"),
     (["--actions", "design", "--design-search", "pool", "--sequences", "3", "--design-budget", "24",
@@ -238,3 +239,29 @@ def test_a_pool_design_is_the_same_on_one_core_as_on_all(tmp_path):
     (d1, p1), (d2, p2) = plans
     assert p1["fingerprint"] == p2["fingerprint"] and p1["sequences"] == p2["sequences"]
     assert d1["designed"] == d2["designed"] and d1["random"] == d2["random"]
+
+
+def test_a_pool_of_source_policy_sequences_keeps_the_policys_plan_as_its_incumbent(tmp_path):
+    # --design-start source with a pool: the candidates are the source policy's own
+    # sequences (those of --actions source, from more initial states); the greedy picks by
+    # the criterion and never falls below --actions source's plan on its own evaluations.
+    # The random plan is scored too, as the CEM's source start does.
+    common = [*BUDGET, "--sequences", "3"]
+    src_plan = tmp_path / "source.json"
+    calibrate_json(*common, "--actions", "source", "--save-actions", str(src_plan), "--out", str(tmp_path / "s.json"))
+    plan = tmp_path / "design.json"
+    r = calibrate_json(*common, "--actions", "design", "--design-search", "pool", "--design-start", "source",
+                       "--design-criterion", "logdet", "--design-budget", "60", "--design-rollouts", "4",
+                       "--save-actions", str(plan), "--out", str(tmp_path / "d.json"))
+    d = r["design"]
+    # 60 / 4 = 15 evaluations: 12 policy candidates and the 3 random plan's sequences.
+    assert d["search"] == "pool" and d["start"] == "source" and d["candidates"] == 12
+    assert d["source_rollouts"] == 60 and d["target_samples"] == 0
+    assert d["designed"]["value"] >= d["source"]["value"], d
+    assert "value" in d["random"] and 0 <= d["kept_random"] <= 3
+    assert r["target_samples"] == 3 * 200 * 40
+    assert_balanced(r)
+    # The pool's first 3 are --actions source's plan: kept ones are those very sequences.
+    chosen, anchors = json.loads(plan.read_text())["sequences"], json.loads(src_plan.read_text())["sequences"]
+    assert sum(s in anchors for s in chosen) == d["kept_random"]
+    assert d["kept_random"] < 3 or d["designed"] == d["source"]

@@ -184,9 +184,14 @@ impl DesignConfig {
         self.rollouts_per_candidate * self.baseline_candidates()
     }
 
-    /// Candidates of a pool search: as many as the budget evaluates.
-    pub fn pool_size(&self) -> u64 {
-        self.budget_rollouts / self.rollouts_per_candidate.max(1)
+    /// Candidates of a pool search of `sequences` slots: as many as the budget evaluates,
+    /// less the seeded random plan that a pool of policy sequences also scores as a baseline.
+    pub fn pool_size(&self, sequences: usize) -> u64 {
+        let all = self.budget_rollouts / self.rollouts_per_candidate.max(1);
+        match self.start {
+            DesignStart::Random => all,
+            DesignStart::Source => all.saturating_sub(sequences as u64),
+        }
     }
 
     /// The initial spread in effect.
@@ -218,13 +223,10 @@ impl DesignConfig {
             }
         }
         if self.search == DesignSearch::Pool {
-            if self.start != DesignStart::Random {
-                return bad(format!("--design-search pool draws its pool from the seeded random sequences: --design-start {} is for --design-search cem", self.start.name()));
-            }
             if self.spread.is_some() {
-                return bad("--design-spread is for --design-search cem (a pool search draws uniform random sequences)".into());
+                return bad("--design-spread is for --design-search cem (a pool search draws whole sequences: uniform random ones, or the source policy's with --design-start source)".into());
             }
-            let pool = self.pool_size();
+            let pool = self.pool_size(sequences);
             if pool > MAX_POOL {
                 return bad(format!(
                     "--design-budget {} source rollouts at {} per candidate is a pool of {pool} candidates; at most {MAX_POOL} are held and scored",
@@ -232,11 +234,13 @@ impl DesignConfig {
                 ));
             }
             if pool <= sequences as u64 {
+                // A pool of policy sequences also evaluates the random plan, `sequences` more candidates.
+                let baseline = if self.start == DesignStart::Source { sequences as u64 } else { 0 };
                 return bad(format!(
                     "--design-budget {} source rollouts at {} per candidate is a pool of {pool} candidates, which leaves nothing to choose for {sequences} sequence(s): give a budget above {}",
                     self.budget_rollouts,
                     self.rollouts_per_candidate,
-                    (sequences as u64 + 1) * self.rollouts_per_candidate - 1
+                    (sequences as u64 + 1 + baseline) * self.rollouts_per_candidate - 1
                 ));
             }
             return Ok(());
@@ -278,7 +282,8 @@ pub struct DesignReport {
     /// Candidate sequences scored, baseline included (a pool search: the pool's size).
     pub candidates: usize,
     /// A pool search: how many of the chosen sequences are among the first `--sequences`
-    /// of the pool, i.e. also in `--actions random`'s plan.
+    /// of the pool, i.e. also in `--actions random`'s plan (from a source start, in
+    /// `--actions source`'s).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub kept_random: Option<usize>,
     /// Candidates per generation.
@@ -787,17 +792,33 @@ fn pool_design(
     let p = d_s + usize::from(affine);
     let crit = cfg.criterion;
     // Sequence j of the pool depends on (seed, j) only: its first `count` are the plan of
-    // `--actions random` with this seed.
-    let pool = random_sequences(seed, cfg.pool_size() as usize, ev.horizon, &low, &high);
+    // `--actions random` with this seed, or from a source start the policy's sequences,
+    // whose first `count` are the plan of `--actions source`. Either way that plan is the
+    // incumbent the design must beat on its own evaluations.
+    let size = cfg.pool_size(count) as usize;
+    let pool = match cfg.start {
+        DesignStart::Random => random_sequences(seed, size, ev.horizon, &low, &high),
+        DesignStart::Source => ev.session.policy_sequences(size, ev.horizon)?,
+    };
     let sums = ev.eval(&pool)?;
-    let stacked = |idx: &[usize]| -> Result<Score, CalibrateError> {
+    let score_of = |sums: &[Sums], idx: &[usize]| -> Result<Score, CalibrateError> {
         match idx.iter().map(|&i| sums[i].clone()).collect::<Option<Vec<_>>>() {
             Some(all) => stack_score(&all, None, d_s, affine, crit, moment),
             None => Ok(Score::worst(p)),
         }
     };
+    let stacked = |idx: &[usize]| score_of(&sums, idx);
     let random_idx: Vec<usize> = (0..count).collect();
-    let random_score = stacked(&random_idx)?;
+    let incumbent = stacked(&random_idx)?;
+    // A pool of policy sequences reports the random plan's score too, as the CEM's source start does.
+    let (random_score, source_score) = match cfg.start {
+        DesignStart::Random => (incumbent, None),
+        DesignStart::Source => {
+            let plan = random_sequences(seed, count, ev.horizon, &low, &high);
+            let plan_sums = ev.eval(&plan)?;
+            (score_of(&plan_sums, &random_idx)?, Some(incumbent))
+        }
+    };
     let rows: Vec<PoolRow> = sums.iter().map(|s| s.as_ref().map(|e| e.design(d_s, affine)).transpose()).collect::<Result<_, _>>()?;
     let usable = rows.iter().filter(|r| r.is_some()).count();
     if usable < count {
@@ -838,9 +859,9 @@ fn pool_design(
     // Pool order, not pick order: a hold-out split by position then sees no ranking.
     chosen.sort_unstable();
     let mut designed = stacked(&chosen)?;
-    if random_score.cmp_better(&designed).is_gt() {
+    if incumbent.cmp_better(&designed).is_gt() {
         chosen = random_idx;
-        designed = random_score;
+        designed = incumbent;
     }
     let kept_random = chosen.iter().filter(|&&i| i < count).count();
     let report = DesignReport {
@@ -861,7 +882,7 @@ fn pool_design(
         start: cfg.start.name().into(),
         spread: 1.0,
         random: random_score,
-        source: None,
+        source: source_score,
         designed,
         dead_simulators: std::mem::take(&mut ev.dead),
         policy_statistics,
@@ -911,16 +932,21 @@ mod tests {
     }
 
     #[test]
-    fn a_pool_needs_more_candidates_than_sequences_and_a_random_start() {
+    fn a_pool_needs_more_candidates_than_sequences() {
         let pool = DesignConfig { search: DesignSearch::Pool, budget_rollouts: 2000, rollouts_per_candidate: 4, ..DesignConfig::default() };
-        assert_eq!(pool.pool_size(), 500);
+        assert_eq!(pool.pool_size(10), 500);
         assert!(pool.validate(499).is_ok());
         // A CEM's per-slot generation is not needed: 499 sequences of LUMOS fit a pool of 500.
         assert!(DesignConfig { search: DesignSearch::Cem, ..pool.clone() }.validate(499).is_err());
         let e = pool.validate(500).unwrap_err().to_string();
         assert!(e.contains("a pool of 500 candidates") && e.contains("give a budget above 2003"), "{e}");
-        let e = DesignConfig { start: DesignStart::Source, ..pool.clone() }.validate(10).unwrap_err().to_string();
-        assert!(e.contains("--design-start source is for --design-search cem"), "{e}");
+        // A pool of policy sequences spends `sequences` candidates' rollouts on the random
+        // plan's baseline: 500 - 10 = 490 candidates, and a pool of 490 cannot serve 490.
+        let src = DesignConfig { start: DesignStart::Source, ..pool.clone() };
+        assert_eq!(src.pool_size(10), 490);
+        assert!(src.validate(10).is_ok() && src.validate(249).is_ok());
+        let e = src.validate(250).unwrap_err().to_string();
+        assert!(e.contains("a pool of 250 candidates") && e.contains("give a budget above 2003"), "{e}");
         let e = DesignConfig { spread: Some(0.1), ..pool.clone() }.validate(10).unwrap_err().to_string();
         assert!(e.contains("--design-spread is for --design-search cem"), "{e}");
         assert_eq!(DesignSearch::parse("pool"), Some(DesignSearch::Pool));
