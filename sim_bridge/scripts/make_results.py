@@ -802,6 +802,9 @@ def design_polar_ant(doc: Doc) -> None:
             continue
         r = json.loads(Path(f).read_text())
         choice = r["actions_file"]["plan"] if r["actions"] == "file" else r["actions"]  # a saved design spent again
+        design = r.get("design") or (r.get("actions_file") or {}).get("design") or {}
+        if choice == "design" and design.get("start") == "source":
+            choice = "design from the policy's sequences"
         ratios, _ = m
         cells.setdefault((r["target_samples"], choice), {})[r["seed"]] = (sum(ratios) / len(ratios), r["verification"]["relative_rms"])
         shapes.setdefault(r["target_samples"], set()).add(f"{r['sequences']} x {r['rollouts']} x {r['horizon']}")
@@ -815,8 +818,9 @@ def design_polar_ant(doc: Doc) -> None:
             if m is not None:
                 cells.setdefault((r["target_samples"], "random"), {})[100 + r["seed"]] = (sum(m[0]) / 3, r["verification"]["relative_rms"])
                 shapes.setdefault(r["target_samples"], set()).add(f"{r['sequences']} x {r['rollouts']} x {r['horizon']}")
-    choices = ["random", "design", "source"]
+    choices = ["random", "design", "source", "design from the policy's sequences"]
     rows = []
+    first: dict[str, int] = {}  # choice -> the first budget whose mean over 2+ seeds reaches 0.95
     for budget in sorted({b for b, _ in cells}):
         row = [f"{budget:,}", ", ".join(sorted(shapes[budget]))]
         for c in choices:
@@ -826,8 +830,12 @@ def design_polar_ant(doc: Doc) -> None:
                 continue
             seeds = sorted(got)
             per = " / ".join(fmt(got[k][0]) for k in seeds) + f" (seed{'s' if len(seeds) > 1 else ''} {', '.join(str(k % 100) for k in seeds)})"
-            mean = sum(got[k][0] for k in seeds) / len(seeds)
-            row += [f"{per}, mean **{fmt(mean)}**" if len(seeds) > 1 else per, fmt(sum(got[k][1] for k in seeds) / len(seeds))]
+            vals = [got[k][0] for k in seeds]
+            mean = sum(vals) / len(vals)
+            se = (sum((v - mean) ** 2 for v in vals) / (len(vals) - 1) / len(vals)) ** 0.5 if len(vals) > 1 else 0.0
+            row += [f"{per}, mean **{mean:.3f} ± {se:.3f}**" if len(seeds) > 1 else per, fmt(sum(got[k][1] for k in seeds) / len(seeds))]
+            if len(seeds) > 1 and mean >= 0.95:
+                first.setdefault(c, budget)
         rows.append(row)
     head = ["target samples", "sequences x rollouts x H"]
     for c in choices:
@@ -837,14 +845,30 @@ def design_polar_ant(doc: Doc) -> None:
             "episodes each, a cell is a calibration seed's mean of the three ratios (b)/(a). No undo at all scores 0.69. "
             "Rows at 525,000 are section 9's recipe (random sequences, calibration seeds 0-4).")
     doc.add(table(head, rows))
+    doc.add("First budget whose mean over two or more calibration seeds reaches 95 % of the source return: "
+            + ", ".join(f"{c} {first[c]:,}" if c in first else f"{c} none measured" for c in choices) + ".")
+    pair = "design from the policy's sequences"
+    for budget in sorted({b for b, c in cells if c == pair}):
+        a, b = cells.get((budget, pair), {}), cells.get((budget, "source"), {})
+        common = sorted(set(a) & set(b))
+        if len(common) > 1:
+            d = [a[k][0] - b[k][0] for k in common]
+            m = sum(d) / len(d)
+            se = (sum((x - m) ** 2 for x in d) / (len(d) - 1) / len(d)) ** 0.5
+            doc.add(f"At {budget:,} target samples, the design from the policy's sequences minus source-anchored, paired over "
+                    f"calibration seeds {', '.join(map(str, common))}: {m:+.3f} ± {se:.3f}.")
     doc.add("Files `docs/results/design_polar_ant/polar-ant_<tag>_s<S>.{report,deploy_ds0,deploy_ds1,deploy_ds2}.json` (tag "
-            "`r<R>_<choice>`: 500 sequences x R rollouts; `q<N>_r1_<choice>` or `q<N>_<choice>`: N sequences x 1 rollout). "
-            "Commands: on the GPU machine (one H100, 16 cores, 5-6 arms side by side, `--device cuda --sims 2 "
-            "--train-parallel 2`) `DEPLOY_SEEDS=\"\" CAL_S=500 bash runtime/mlp/scripts/polar_ant_gpu_ab.sh \"TAG:SEED:FLAGS\" ...` "
-            "with FLAGS `--sequences N --rollouts R [--actions source | --actions design --design-criterion snr "
-            "--design-budget 16N]`, a second call resuming the arms that ran past CAL_S; on the 2-core VM `bash "
-            "docs/results/design_polar_ant/run_vm.sh \"TAG:SEED:FLAGS\" ...` (the same recipe on the CPU); every map then "
-            "`bash docs/results/mlp/deploy_seeds.sh polar-ant STEM` on the VM.")
+            "`r<R>_<choice>`: 500 sequences x R rollouts; `q<N>_r1_<choice>` or `q<N>_<choice>`: N sequences x 1 rollout; "
+            "`sdesign`: the design from the policy's sequences). Flags per choice: random (none), `--actions source`, "
+            "`--actions design --design-criterion snr --design-budget 16N` (a pool of 2N seeded random sequences, 8 source "
+            "rollouts each) and `--actions design --design-search pool --design-start source --design-criterion snr "
+            "--design-budget 40N` (a pool of 4N policy sequences, and the random plan scored beside them). The `r1`, `r2`, "
+            "`q250` arms and `q100` seed 0 of source and design calibrated on the GPU machine (one H100, 16 cores; "
+            "`machine_gpu.txt`), 5-6 arms side by side with `--device cuda --sims 2 --train-parallel 2`: `DEPLOY_SEEDS=\"\" "
+            "CAL_S=500 bash runtime/mlp/scripts/polar_ant_gpu_ab.sh \"TAG:SEED:FLAGS\" ...`, a second call resuming the arms that "
+            "ran past CAL_S. The others calibrated on the 2-core VM with the same recipe on the CPU, `bash "
+            "docs/results/design_polar_ant/run_vm.sh \"TAG:SEED:FLAGS\" ...`. Every map was deployed on the VM by "
+            "`bash docs/results/mlp/deploy_seeds.sh polar-ant STEM` (a map deploys the same on either machine, section 9).")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -120,3 +120,39 @@ def test_the_seed_spread_pairs_the_two_source_rollout_arms_seed_by_seed(tmp_path
     assert "GPU, 10 source rollouts: mean 0.85 over 2 seeds, lowest 0.8, highest 0.9, 1 of 2 at or above 0.9" in text
     assert "GPU, 100 minus 10 source rollouts on the same 2 seeds: +0.075 (standard error 0.025)" in text
     assert (res / "plots" / "polar_halfcheetah_seed_spread.png").stat().st_size > 1000
+
+
+def _polar_ant_arm(d: Path, tag: str, seed: int, actions: str, sequences: int, ratio: float, start: str | None = None,
+                   from_file: bool = False) -> None:
+    """A PolarAnt LUMOS report (N sequences x 1 rollout x H 105) and three deploys at `ratio`."""
+    d.mkdir(parents=True, exist_ok=True)
+    design = {"start": start} if start else None
+    r = {"seed": seed, "actions": "file" if from_file else actions, "target_samples": sequences * 105,
+         "sequences": sequences, "rollouts": 1, "horizon": 105, "verification": {"relative_rms": 0.3}}
+    if from_file:
+        r["actions_file"] = {"plan": actions, "design": design}
+    elif design:
+        r["design"] = design
+    (d / f"polar-ant_{tag}_s{seed}.report.json").write_text(json.dumps(r))
+    for k in range(3):
+        (d / f"polar-ant_{tag}_s{seed}.deploy_ds{k}.json").write_text(json.dumps({
+            "ratio_lifted_over_source": ratio,
+            "rows": [{"row": "source", "return_mean": 1000.0, "returns": [1000.0] * 10},
+                     {"row": "lifted", "return_mean": 1000.0 * ratio, "returns": [1000.0 * ratio] * 10}]}))
+
+
+def test_the_polar_ant_comparison_reads_each_choice_and_its_first_budget_at_the_bar(tmp_path: Path):
+    res = tmp_path / "results"
+    d = res / "design_polar_ant"
+    # source: 0.8 / 0.9 at 1,050 (mean 0.85), 1.0 / 1.1 at 2,625; the policy-pool design 1.0 / 1.2 at 1,050
+    for seed, (lo, hi) in enumerate([(0.8, 1.0), (0.9, 1.1)]):
+        _polar_ant_arm(d, "q10_source", seed, "source", 10, lo)
+        _polar_ant_arm(d, "q25_source", seed, "source", 25, hi)
+    _polar_ant_arm(d, "q10_sdesign", 0, "design", 10, 1.0, start="source")
+    _polar_ant_arm(d, "q10_sdesign", 1, "design", 10, 1.2, start="source", from_file=True)  # a saved design spent again
+    _polar_ant_arm(d, "q10_design", 0, "design", 10, 0.7, start="random")
+    text = render(res, tmp_path)
+    assert "## 12. PolarAnt" in text
+    assert "| 1,050 | 10 x 1 x 105 |  |  | 0.7 (seed 0) | 0.3 | 0.8 / 0.9 (seeds 0, 1), mean **0.850 ± 0.050** | 0.3 | 1 / 1.2 (seeds 0, 1), mean **1.100 ± 0.100** | 0.3 |" in text
+    assert "source 2,625, design from the policy's sequences 1,050." in text
+    assert "At 1,050 target samples, the design from the policy's sequences minus source-anchored, paired over calibration seeds 0, 1: +0.250 ± 0.050." in text
