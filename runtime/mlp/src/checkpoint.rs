@@ -15,8 +15,7 @@
 //! checksum disagrees as corrupt; either way in one line naming the file. [`save`] writes
 //! a temporary sibling, fsyncs it and renames it over the destination.
 
-use std::fs::{self, OpenOptions};
-use std::io::Write;
+use std::fs;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -148,27 +147,7 @@ fn write_atomic(path: &Path, header: &impl Serialize, f32_blobs: &[(String, Vec<
     let sum = checksum(&out);
     out.extend_from_slice(&sum.to_le_bytes());
 
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    fs::create_dir_all(dir).map_err(werr)?;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
-    let tmp = dir.join(format!(".{name}.tmp-{}-{:?}", std::process::id(), std::thread::current().id()));
-    let result = (|| {
-        let mut f = OpenOptions::new().write(true).create(true).truncate(true).open(&tmp)?;
-        f.write_all(&out)?;
-        f.sync_all()?;
-        drop(f);
-        fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = fs::remove_file(&tmp);
-        return Err(werr(e));
-    }
-    if let Ok(d) = fs::File::open(dir) {
-        let _ = d.sync_all();
-    }
+    lumos_stats::json_file::write_bytes_atomic(path, &out).map_err(werr)?;
     Ok(())
 }
 

@@ -18,10 +18,8 @@
 //! the checksum, before any field is trusted.
 
 use std::collections::BTreeMap;
-use std::fs::{self, OpenOptions};
-use std::io::Write;
+use std::fs;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use lumos_stats::accumulate::StepAccumulator;
@@ -221,8 +219,6 @@ fn fnv1a64(bytes: &[u8]) -> u64 {
     h
 }
 
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
 impl LinCheckpoint {
     /// Writes the checkpoint to `path` atomically.
     pub fn save(&self, path: &Path) -> Result<(), CheckpointError> {
@@ -232,29 +228,7 @@ impl LinCheckpoint {
         let mut bytes = serde_json::to_vec(&header).map_err(|e| werr(std::io::Error::other(e)))?;
         bytes.push(b'\n');
         bytes.extend_from_slice(&body);
-        let name = path.file_name().ok_or_else(|| werr(std::io::Error::new(std::io::ErrorKind::InvalidInput, "path has no file name")))?;
-        let dir = match path.parent() {
-            Some(d) if !d.as_os_str().is_empty() => d,
-            _ => Path::new("."),
-        };
-        fs::create_dir_all(dir).map_err(werr)?;
-        // Same directory, so the rename cannot cross filesystems.
-        let tmp = dir.join(format!(".{}.tmp-{}-{}", name.to_string_lossy(), std::process::id(), TEMP_COUNTER.fetch_add(1, Ordering::Relaxed)));
-        let result = (|| {
-            let mut f = OpenOptions::new().write(true).create_new(true).open(&tmp)?;
-            f.write_all(&bytes)?;
-            f.sync_all()?;
-            drop(f);
-            fs::rename(&tmp, path)
-        })();
-        if let Err(e) = result {
-            let _ = fs::remove_file(&tmp);
-            return Err(werr(e));
-        }
-        // The rename itself becomes durable with the directory; some filesystems refuse.
-        if let Ok(d) = fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
+        lumos_stats::json_file::write_bytes_atomic(path, &bytes).map_err(werr)?;
         Ok(())
     }
 

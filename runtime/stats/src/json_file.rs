@@ -79,15 +79,20 @@ pub fn write_atomic(path: &Path, value: &impl Serialize) -> Result<(), JsonFileE
         gz.write_all(&json).map_err(write_err)?;
         json = gz.finish().map_err(write_err)?;
     }
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| write_err(io::Error::new(io::ErrorKind::InvalidInput, "path has no file name")))?;
+    write_bytes_atomic(path, &json).map_err(write_err)
+}
+
+/// Writes `bytes` to `path` through a fsynced temporary sibling and a rename, so a reader
+/// sees the old file or the new one, never a part; a missing parent directory is created.
+/// Shared by every artifact the runtime writes (maps, action plans, both checkpoints).
+pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    let file_name = path.file_name().ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "path has no file name"))?;
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
     };
     // A user naming a new directory for their files expects it to be created.
-    fs::create_dir_all(dir).map_err(write_err)?;
+    fs::create_dir_all(dir)?;
     // Same directory, so the rename cannot cross filesystems; pid and counter keep
     // concurrent writers from sharing a temporary file.
     let tmp = dir.join(format!(
@@ -98,14 +103,14 @@ pub fn write_atomic(path: &Path, value: &impl Serialize) -> Result<(), JsonFileE
     ));
     let result = (|| {
         let mut f = OpenOptions::new().write(true).create_new(true).open(&tmp)?;
-        f.write_all(&json)?;
+        f.write_all(bytes)?;
         f.sync_all()?;
         drop(f);
         fs::rename(&tmp, path)
     })();
     if let Err(source) = result {
         let _ = fs::remove_file(&tmp);
-        return Err(write_err(source));
+        return Err(source);
     }
     // Makes the rename itself durable; some filesystems refuse to sync a directory,
     // and the file is already in place, so a failure here is not worth reporting.
