@@ -255,7 +255,7 @@ def test_a_pool_of_source_policy_sequences_keeps_the_policys_plan_as_its_incumbe
                        "--save-actions", str(plan), "--out", str(tmp_path / "d.json"))
     d = r["design"]
     # 60 / 4 = 15 evaluations: 12 policy candidates and the 3 random plan's sequences.
-    assert d["search"] == "pool" and d["start"] == "source" and d["candidates"] == 12
+    assert d["search"] == "pool" and d["start"] == "source" and d["candidates"] == 12 and d["spread"] == 0
     assert d["source_rollouts"] == 60 and d["target_samples"] == 0
     assert d["designed"]["value"] >= d["source"]["value"], d
     assert "value" in d["random"] and 0 <= d["kept_random"] <= 3

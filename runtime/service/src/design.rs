@@ -808,15 +808,15 @@ fn pool_design(
         }
     };
     let stacked = |idx: &[usize]| score_of(&sums, idx);
-    let random_idx: Vec<usize> = (0..count).collect();
-    let incumbent = stacked(&random_idx)?;
+    let plan_idx: Vec<usize> = (0..count).collect();
+    let incumbent = stacked(&plan_idx)?;
     // A pool of policy sequences reports the random plan's score too, as the CEM's source start does.
     let (random_score, source_score) = match cfg.start {
         DesignStart::Random => (incumbent, None),
         DesignStart::Source => {
             let plan = random_sequences(seed, count, ev.horizon, &low, &high);
             let plan_sums = ev.eval(&plan)?;
-            (score_of(&plan_sums, &random_idx)?, Some(incumbent))
+            (score_of(&plan_sums, &plan_idx)?, Some(incumbent))
         }
     };
     let rows: Vec<PoolRow> = sums.iter().map(|s| s.as_ref().map(|e| e.design(d_s, affine)).transpose()).collect::<Result<_, _>>()?;
@@ -860,7 +860,7 @@ fn pool_design(
     chosen.sort_unstable();
     let mut designed = stacked(&chosen)?;
     if incumbent.cmp_better(&designed).is_gt() {
-        chosen = random_idx;
+        chosen = plan_idx;
         designed = incumbent;
     }
     let kept_random = chosen.iter().filter(|&&i| i < count).count();
@@ -880,7 +880,8 @@ fn pool_design(
         stopped_by: stopped_by.into(),
         seconds: t0.elapsed().as_secs_f64(),
         start: cfg.start.name().into(),
-        spread: 1.0,
+        // A policy pool has no spread; a random one draws over the whole range.
+        spread: if cfg.start == DesignStart::Source { 0.0 } else { 1.0 },
         random: random_score,
         source: source_score,
         designed,
