@@ -75,6 +75,14 @@ def fmt(x: float | str | None, digits: int = 3) -> str:
     return f"{x:.{digits}g}"
 
 
+def mean_se(values: list[float]) -> tuple[float, float]:
+    """Mean and standard error of the mean (0 for a single value)."""
+    m = sum(values) / len(values)
+    if len(values) < 2:
+        return m, 0.0
+    return m, (sum((x - m) ** 2 for x in values) / (len(values) - 1) / len(values)) ** 0.5
+
+
 def table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -619,9 +627,7 @@ def polar_seed_spread(doc: Doc) -> None:
             a, b = m_.get((machine, 10), {}), m_.get((machine, 100), {})
             common = sorted(set(a) & set(b))
             if len(common) > 1:
-                d = [b[k] - a[k] for k in common]
-                m = sum(d) / len(d)
-                se_ = (sum((x - m) ** 2 for x in d) / (len(d) - 1) / len(d)) ** 0.5
+                m, se_ = mean_se([b[k] - a[k] for k in common])
                 lines.append(f"{machine}, 100 minus 10 source rollouts on the same {len(common)} seeds: {m:+.3f} "
                              f"(standard error {se_:.3f})")
         if lines:
@@ -830,9 +836,7 @@ def design_polar_ant(doc: Doc) -> None:
                 continue
             seeds = sorted(got)
             per = " / ".join(fmt(got[k][0]) for k in seeds) + f" (seed{'s' if len(seeds) > 1 else ''} {', '.join(str(k % 100) for k in seeds)})"
-            vals = [got[k][0] for k in seeds]
-            mean = sum(vals) / len(vals)
-            se = (sum((v - mean) ** 2 for v in vals) / (len(vals) - 1) / len(vals)) ** 0.5 if len(vals) > 1 else 0.0
+            mean, se = mean_se([got[k][0] for k in seeds])
             row += [f"{per}, mean **{mean:.3f} ± {se:.3f}**" if len(seeds) > 1 else per, fmt(sum(got[k][1] for k in seeds) / len(seeds))]
             if len(seeds) > 1 and mean >= 0.95:
                 first.setdefault(c, budget)
@@ -852,9 +856,7 @@ def design_polar_ant(doc: Doc) -> None:
         a, b = cells.get((budget, pair), {}), cells.get((budget, "source"), {})
         common = sorted(set(a) & set(b))
         if len(common) > 1:
-            d = [a[k][0] - b[k][0] for k in common]
-            m = sum(d) / len(d)
-            se = (sum((x - m) ** 2 for x in d) / (len(d) - 1) / len(d)) ** 0.5
+            m, se = mean_se([a[k][0] - b[k][0] for k in common])
             doc.add(f"At {budget:,} target samples, the design from the policy's sequences minus source-anchored, paired over "
                     f"calibration seeds {', '.join(map(str, common))}: {m:+.3f} ± {se:.3f}.")
     doc.add("Files `docs/results/design_polar_ant/polar-ant_<tag>_s<S>.{report,deploy_ds0,deploy_ds1,deploy_ds2}.json` (tag "

@@ -856,8 +856,7 @@ pub(crate) fn fresh_sequences(project: &Project, session: &mut Session, cfg: &Ca
         }
         ActionPlan::File => {
             let path = cfg.actions_from.as_deref().ok_or_else(|| CalibrateError::Config("--actions file needs --actions-from PATH".into()))?;
-            let f = crate::actions_file::ActionsFile::load(path).map_err(|e| CalibrateError::Actions(e.to_string()))?;
-            let seqs = f.sequences_for(path, &session.task().source, horizon, cfg.sequences, session.act_low(), session.act_high()).map_err(|e| CalibrateError::Actions(e.to_string()))?;
+            let (seqs, f) = sequences_from_file(path, "--actions-from", cfg, session, horizon)?;
             (seqs, None, Some(f.info(path)))
         }
     };
@@ -876,6 +875,16 @@ impl ChosenSequences {
             _ => serde_json::Value::Null,
         }
     }
+}
+
+/// The sequences of the action-plan file at `path`, checked against this run (its source
+/// task, horizon, `--sequences` and action bounds), and the file; `flag` names the setting
+/// that gave the path in an error.
+pub(crate) fn sequences_from_file(path: &Path, flag: &str, cfg: &CalibrateConfig, session: &Session, horizon: usize) -> Result<(Vec<Vec<f32>>, crate::actions_file::ActionsFile), CalibrateError> {
+    let err = |e: crate::actions_file::ActionsFileError| CalibrateError::Actions(format!("{flag}: {e}"));
+    let f = crate::actions_file::ActionsFile::load(path).map_err(err)?;
+    let seqs = f.sequences_for(path, &session.task().source, horizon, cfg.sequences, session.act_low(), session.act_high()).map_err(err)?;
+    Ok((seqs, f))
 }
 
 /// Writes `--save-actions` (`design`: the design report the file carries, or null).

@@ -1045,8 +1045,7 @@ pub fn calibrate_mlp(project: &Project, cfg: &MlpCalibrateConfig, progress: &dyn
     let keep_at = cfg.checkpoint.as_ref().or(cfg.resume.as_ref()).filter(|_| !seeded).map(|p| crate::actions_file::checkpoint_sidecar(p));
     let chosen = match &kept_at {
         Some(sc) => {
-            let f = crate::actions_file::ActionsFile::load(sc).map_err(|e| CalibrateError::Actions(format!("--resume: {e}")))?;
-            let seqs = f.sequences_for(sc, &task.source, horizon, base.sequences, session.act_low(), session.act_high()).map_err(|e| CalibrateError::Actions(format!("--resume: {e}")))?;
+            let (seqs, f) = crate::calibrate::sequences_from_file(sc, "--resume", base, &session, horizon)?;
             crate::calibrate::save_actions(base, &session, horizon, &seqs, f.design.clone())?;
             crate::calibrate::ChosenSequences { sequences: seqs, design: None, file: Some(f.info(sc)) }
         }

@@ -568,7 +568,7 @@ pub fn design_sequences(
     cfg.validate(count)?;
     // Every score on one thread: the search's own threads do the parallel part, and a
     // design then does not depend on the core count (lumos_stats::criterion::SequentialLinalg).
-    let _sequential = lumos_stats::criterion::SequentialLinalg::new();
+    let _sequential = lumos_stats::criterion::SequentialLinalg::enter();
     let (moment, policy_statistics) = match (cfg.criterion, policy) {
         (Criterion::Policy, Some((c, from))) => (Some(c), Some(from)),
         (Criterion::Policy, None) => return Err(missing_policy_statistics()),

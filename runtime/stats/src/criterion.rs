@@ -58,16 +58,11 @@ pub struct SequentialLinalg(faer::Par);
 
 impl SequentialLinalg {
     /// Switches faer to sequential until the guard is dropped.
-    pub fn new() -> SequentialLinalg {
+    #[must_use = "faer is sequential only while the guard lives"]
+    pub fn enter() -> SequentialLinalg {
         let before = faer::get_global_parallelism();
         faer::set_global_parallelism(faer::Par::Seq);
         SequentialLinalg(before)
-    }
-}
-
-impl Default for SequentialLinalg {
-    fn default() -> Self {
-        SequentialLinalg::new()
     }
 }
 
