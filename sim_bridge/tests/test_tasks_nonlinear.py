@@ -337,6 +337,10 @@ def test_lumos_calibrate_drives_the_new_targets(name, tmp_path):
      "same frames: True"),
     ("pixel_upper_bound.py", ["--worlds", "2", "--steps", "3", "--epochs", "1", "--seeds", "0",
                               "--episodes", "1", "--max-steps", "3"], "held-out R2"),
+    ("pixel_upper_bound.py", ["--worlds", "2", "--steps", "4", "--epochs", "1", "--seeds", "0",
+                              "--hidden", "3;4,2", "--sizes", "4,8", "--dagger", "1",
+                              "--dagger-steps", "2", "--episodes", "1", "--max-steps", "3"],
+     "round 1"),
 ])
 def test_script_smoke(script, args, words, tmp_path):
     import subprocess
