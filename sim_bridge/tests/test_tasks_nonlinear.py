@@ -353,3 +353,42 @@ def test_script_smoke(script, args, words, tmp_path):
                           "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert words in res.stdout and json.loads(out.read_text())
+
+
+def test_pixel_map_error_measures_a_calibrated_pixel_map(tmp_path):
+    # a tiny LUMOS pixel map from the real runtime, then the verification script on it: both
+    # drives run, and the truth drive's true angle spread is the balanced pole's (small)
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    binary = Path(os.environ.get("LUMOS_BIN", root / "target/release/lumos"))
+    if not binary.exists():
+        pytest.skip(f"{binary} not built (make build)")
+    m = tmp_path / "pixel.map.json.gz"
+    res = subprocess.run([str(binary), "calibrate", "--task", "pixelcartpole", "--method", "mlp",
+                          "--sequences", "6", "--rollouts", "3", "--source-rollouts", "2",
+                          "--epochs", "5", "--sims", "1", "--device", "cpu", "--out", str(m)],
+                         capture_output=True, text=True, timeout=300, cwd=root)
+    assert res.returncode == 0, res.stderr
+    for drive in ("truth", "lifted"):
+        out = tmp_path / f"{drive}.json"
+        res = subprocess.run([sys.executable, str(root / "sim_bridge/scripts/pixel_map_error.py"),
+                              "--undo", str(m), "--drive", drive, "--worlds", "2", "--steps", "20",
+                              "--out", str(out)], capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr
+        rep = json.loads(out.read_text())
+        assert rep["samples"] == sum(rep["steps"]) > 0
+        assert set(rep["components"]) == {"angle", "angvel"}
+        if drive == "truth":
+            assert rep["steps"] == [20, 20]
+            assert rep["components"]["angle"]["true_std"] < 0.05
+    # a map of another task is refused with a one-line error naming the file
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"task": "polar-ant"}))
+    res = subprocess.run([sys.executable, str(root / "sim_bridge/scripts/pixel_map_error.py"),
+                          "--undo", str(other)], capture_output=True, text=True, timeout=120)
+    assert res.returncode != 0 and "expected pixelcartpole" in res.stderr
+    assert "Traceback" not in res.stderr
