@@ -300,7 +300,26 @@ SE_PLANS = [("sample_efficiency", ""), ("sample_efficiency_twin", ", ridge twin"
             ("sample_efficiency_noise", ", weights noise"),
             ("sample_efficiency_design_snr", ", weights noise, design snr"),
             ("sample_efficiency_branch", ", branch in/out auto"),
-            ("sample_efficiency_design_pool", ", branch in/out auto, design pool snr")]
+            ("sample_efficiency_design_pool", ", branch in/out auto, design pool snr"),
+            ("sample_efficiency_pixel", ", plain, no input norm")]
+
+
+def matched_budgets(plans: list, task: str, scratch_curve: list[dict]) -> list[str]:
+    """Per LUMOS budget of `task` (every plan), PPO's seed-mean return at its first evaluation
+    at or after that many steps: 'B samples: PPO R at step S (LUMOS L)'."""
+    budgets: dict[int, list[float]] = {}
+    for _, _, d in plans:
+        r = d["tasks"].get(task)
+        for p in (r or {}).get("lumos", {}).get("curve", []):
+            budgets.setdefault(p["samples"], []).append(p["lifted_mean"])
+    out = []
+    for b in sorted(budgets):
+        at = next((p for p in sorted(scratch_curve, key=lambda p: p["steps"]) if p["steps"] >= b), None)
+        if at is None:
+            continue
+        lum = " / ".join(fmt(x, 4) for x in budgets[b])
+        out.append(f"{b:,} samples: PPO {fmt(at['return_mean'], 4)} at step {at['steps']:,} (LUMOS {lum})")
+    return out
 
 
 def sample_efficiency(doc: Doc) -> None:
@@ -327,7 +346,10 @@ def sample_efficiency(doc: Doc) -> None:
             "--branch-margin 1` (the non-linear branch reads and writes only the components chosen from the data, "
             "docs/MLP.md); 'mlp, branch in/out auto, design pool snr' adds `--actions design --design-criterion snr "
             "--design-budget 16000` (`--design-search pool`: 500 of 2,000 seeded random sequences chosen greedily on the "
-            "source, docs/DESIGN_ACTIONS.md session 16).")
+            "source, docs/DESIGN_ACTIONS.md session 16); 'mlp, plain, no input norm' is `--mlp-arch plain "
+            "--no-input-norm` on source-anchored sequences (PixelCartPole, docs/MLP.md session 25). Under each "
+            "task's tables, 'matched budgets' gives PPO's return at its first evaluation at or after each LUMOS "
+            "budget, so PPO has had at least as many target samples there (LUMOS values in the order of the tables above).")
     rows = []
     for _, label, d in plans:
         for task, r in d["tasks"].items():
@@ -412,6 +434,9 @@ def sample_efficiency(doc: Doc) -> None:
                     f"({raw_row['return_mean'] / src_row['return_mean']:.2f} of the source; "
                     f"`docs/results/deploy/paper-budget-{task}.json`): the floor a map must beat on this task.")
         sc = r["scratch"]["curve"]
+        matched = matched_budgets(plans, task, sc)
+        if matched:
+            doc.add("Matched budgets, PPO from scratch: " + "; ".join(matched) + ".")
         sc_log = [p for p in sc if p["steps"] > 0]  # the step-0 evaluation has no place on a log axis
         if sc_log:
             xs = [p["steps"] for p in sc_log]

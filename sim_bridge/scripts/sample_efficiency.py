@@ -69,8 +69,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     # LUMOS (MLP): many short sequences (docs/MLP.md); epochs from --mlp-epochs
     "polar-halfcheetah": dict(method="mlp", horizon=17, sequences=500, source_rollouts=10,
                               rollouts=[1, 2, 5, 10, 20]),
-    "pixelcartpole": dict(method="mlp", horizon=40, sequences=500, source_rollouts=5,
-                          rollouts=[1, 2, 5, 10, 20]),
+    # The paper's pixel settings (H 5, 20 source rollouts) at 200 sequences; run with
+    # --actions source --mlp-args '--mlp-arch plain --no-input-norm' (docs/MLP.md, session 25:
+    # the residual skip and per-pixel input scaling amplify pixel noise the moment loss cannot see).
+    "pixelcartpole": dict(method="mlp", horizon=5, sequences=200, source_rollouts=20,
+                          rollouts=[3, 5, 10, 25, 50]),
 }
 
 

@@ -45,6 +45,9 @@ def test_results_from_a_synthetic_results_dir(tmp_path: Path):
     # the sample-efficiency row: LUMOS reaches at 200 (350.5 >= 342), PPO never within 3000 steps
     assert "| rotated-swimmer | lin | 360 | 342 | 200 | 1 | >3,000 |" in text
     assert ">15x" in text and "| 20 | 1 | 123.4 |" in text
+    # matched budgets: PPO's first evaluation at or after each LUMOS budget (step 0 is before 20)
+    assert ("Matched budgets, PPO from scratch: 20 samples: PPO 100 at step 1,000 (LUMOS 123.4); "
+            "200 samples: PPO 100 at step 1,000 (LUMOS 350.5).") in text
     assert (res / "plots" / "sample_efficiency_rotated-swimmer.png").stat().st_size > 1000
     # sections without files say so and give the command
     assert text.count("*Not measured yet*") >= 4 and "lumos bench ingest" in text
