@@ -168,7 +168,7 @@ def main(argv=None) -> dict:
                 def undo(o, net=net):
                     with torch.no_grad():
                         o = torch.as_tensor(np.asarray(o, np.float32), device=dev)
-                        return net(o).cpu().numpy().astype(np.float64) * ys + ym
+                        return net(o).cpu().numpy() * ys + ym  # float32, as the committed runs
 
                 rounds = []
                 for r in range(a.dagger + 1):
