@@ -52,11 +52,13 @@ for step in "$@"; do
     # The checkpoint's name leaves out --epochs/--final-epochs, the flags a resume may change.
     ck=$W/pixel_gpu_r${ROLL:-500}_s$S$(echo "$X" | sed -E 's/--(final-)?epochs +[0-9]+//g' | tr -cd 'a-z0-9' | head -c 24 | sed 's/^./_&/').ck
     if [ ! -s $m ] && [ $kind = lumos ]; then
-      # The sampled data are checkpointed once, right after sampling (the whole 12 GB buffer), for
-      # resume and for retrain arms; not every 30 s, which would rewrite the growing buffer.
+      # The sampled data are checkpointed right after sampling (the whole 12 GB buffer), for resume
+      # and for retrain arms, then every CK_EVERY epochs (default 2500, about 2 min at the paper's
+      # budget), so a call stopped in training resumes near where it was; not every 30 s, which
+      # would rewrite the growing buffer while it is sampled.
       LD_PRELOAD=$TL/libtorch_cuda.so timeout ${CAL_S:-480} /tmp/bin/lumos calibrate --task pixelcartpole --method mlp --seed $S \
         --sequences 500 --rollouts ${ROLL:-500} --source-rollouts 20 --sims ${SIMS:-8} --device cuda --buffer-mb 14000 $X \
-        --checkpoint-secs 86400 --checkpoint-every 100000 --checkpoint $ck $([ -f $ck ] && echo --resume $ck) --json --out $m \
+        --checkpoint-secs 86400 --checkpoint-every ${CK_EVERY:-2500} --checkpoint $ck $([ -f $ck ] && echo --resume $ck) --json --out $m \
         > $W/$tag.report.json 2>> $W/$tag.err
       echo "$tag calibrate rc $? $(date +%T)"; tail -c 400 $W/$tag.err
     elif [ ! -s $m ] && [ -f $base ]; then
