@@ -312,9 +312,10 @@ def matched_budgets(plans: list, task: str, scratch_curve: list[dict]) -> list[s
         r = d["tasks"].get(task)
         for p in (r or {}).get("lumos", {}).get("curve", []):
             budgets.setdefault(p["samples"], []).append(p["lifted_mean"])
+    curve = sorted(scratch_curve, key=lambda p: p["steps"])
     out = []
     for b in sorted(budgets):
-        at = next((p for p in sorted(scratch_curve, key=lambda p: p["steps"]) if p["steps"] >= b), None)
+        at = next((p for p in curve if p["steps"] >= b), None)
         if at is None:
             continue
         lum = " / ".join(fmt(x, 4) for x in budgets[b])

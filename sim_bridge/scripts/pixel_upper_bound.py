@@ -135,6 +135,11 @@ def main(argv=None) -> dict:
         sys.exit(f"error: --sizes asks for {max(sizes)} training pairs, but --worlds x --steps "
                  f"collects {len(x)}")
     steps_per_fit = a.epochs * -(-min(sizes) // a.batch)
+
+    def epochs_for(pairs: int) -> int:
+        """Epochs that give `pairs` training pairs the smallest size's number of gradient steps."""
+        return max(a.min_epochs, -(-steps_per_fit // -(-pairs // a.batch)))
+
     rows = []
 
     def fit(net, opt, xt, yt, epochs):
@@ -150,7 +155,10 @@ def main(argv=None) -> dict:
     for spec in [h for h in a.hidden.split(";") if h.strip()]:
         widths = ints(spec)
         for n in sizes:
-            epochs = max(a.min_epochs, -(-steps_per_fit // -(-n // a.batch)))
+            epochs = epochs_for(n)
+            # Uploaded once per size: the seeds share the pairs (DAgger concatenates copies).
+            xn = torch.tensor(x[:n], device=dev)
+            yn = torch.tensor((y[:n] - ym) / ys, device=dev)
             for seed in ints(a.seeds):
                 torch.manual_seed(seed)
                 layers, d = [], x.shape[1]
@@ -159,8 +167,7 @@ def main(argv=None) -> dict:
                     d = w
                 net = torch.nn.Sequential(*layers, torch.nn.Linear(d, y.shape[1])).to(dev)
                 opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
-                xt = torch.tensor(x[:n], device=dev)
-                yt = torch.tensor((y[:n] - ym) / ys, device=dev)
+                xt, yt = xn, yn
                 t = time.perf_counter()
                 fit(net, opt, xt, yt, epochs)
                 fit_s = time.perf_counter() - t
@@ -178,8 +185,7 @@ def main(argv=None) -> dict:
                                          a.noise)
                         xt = torch.cat([xt, torch.tensor(xd, device=dev)])
                         yt = torch.cat([yt, torch.tensor((yd - ym) / ys, device=dev)])
-                        fit(net, opt, xt, yt, max(a.min_epochs,
-                                                  -(-steps_per_fit // -(-len(xt) // a.batch))))
+                        fit(net, opt, xt, yt, epochs_for(len(xt)))
                     err = (undo(xv) - yv) ** 2
                     r2 = 1.0 - err.mean(0) / yv.var(0)
                     r2s = (1.0 - err[still].mean(0) / yv[still].var(0)) if still.sum() > 1 \
